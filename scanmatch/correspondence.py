@@ -1,0 +1,127 @@
+"""From a spectral solution to a point-wise map, and the paper's refinement.
+
+Map recovery is a nearest-neighbour search in the aligned r-dimensional
+spectral embedding: row x of ``Phi_M[:, :r]`` against rows of ``Psi_N Q``.
+Refinement turns a sparse, well-spread subset of the current matches into
+localised smooth functions (heat kernels, built directly in the spectral
+domain, so no vertex-sized work is needed) and re-solves with them as the
+data term. Arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """Euclidean nearest neighbour of each query row among reference rows.
+
+    Brute force in BLAS-friendly chunks: in 20-50 dimensions this beats
+    KD-trees and its cost is predictable.
+
+    Args:
+        query: (p, d) float.
+        reference: (n, d) float.
+
+    Returns:
+        index (p,) int64 into reference, distance (p,) float.
+    """
+    ref_sq = np.einsum("ij,ij->i", reference, reference)
+    idx = np.empty(len(query), dtype=np.int64)
+    dist = np.empty(len(query))
+    for start in range(0, len(query), chunk):
+        qb = query[start:start + chunk]
+        d2 = ref_sq[None, :] - 2.0 * (qb @ reference.T)
+        j = np.argmin(d2, axis=1)
+        idx[start:start + chunk] = j
+        q_sq = np.einsum("ij,ij->i", qb, qb)
+        dist[start:start + chunk] = np.sqrt(np.maximum(d2[np.arange(len(qb)), j] + q_sq, 0.0))
+    return idx, dist
+
+
+def spectral_map(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Point-wise map from the partial to the full shape.
+
+    Args:
+        phi_partial: (p, k) float partial eigenvectors (only the first r used).
+        psi_full: (n, k) float full eigenvectors.
+        Q: (k, r) float solver output.
+
+    Returns:
+        match (p,) int64 full-vertex index per partial vertex, and the
+        embedding distance (p,) float of each match (a fit residual).
+    """
+    r = Q.shape[1]
+    return nearest_rows(phi_partial[:, :r], psi_full @ Q)
+
+
+def farthest_point_sampling(points: np.ndarray, count: int, seed: int = 0,
+                            candidates: np.ndarray | None = None) -> np.ndarray:
+    """Indices of ``count`` well-spread points (greedy farthest-point sampling).
+
+    Args:
+        points: (p, d) float, any embedding (3D positions work for a mesh).
+        count: samples wanted (clipped to the number of candidates).
+        seed: picks the first sample.
+        candidates: optional (c,) int subset to sample from.
+
+    Returns:
+        (count,) int64 indices into ``points``.
+    """
+    cand = np.arange(len(points)) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    count = int(min(count, len(cand)))
+    if count <= 0:
+        return np.zeros(0, dtype=np.int64)
+    pts = points[cand]
+    rng = np.random.default_rng(seed)
+    chosen = np.empty(count, dtype=np.int64)
+    chosen[0] = rng.integers(len(cand))
+    dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    for i in range(1, count):
+        chosen[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(pts - pts[chosen[i]], axis=1))
+    return cand[chosen]
+
+
+def heat_kernel_coefficients(evecs: np.ndarray, evals: np.ndarray, centers: np.ndarray, t: float) -> np.ndarray:
+    """Spectral coefficients of heat kernels ``k_t(x, c) = sum_i e^{-t l_i} phi_i(x) phi_i(c)``.
+
+    Their coefficients in the (M-orthonormal) basis are ``e^{-t l_i} phi_i(c)``:
+    localised smooth 'delta' functions at no vertex-sized cost.
+
+    Args:
+        evecs: (n, k) float.
+        evals: (k,) float.
+        centers: (c,) int vertex indices.
+        t: diffusion time, in the units of 1/evals.
+
+    Returns:
+        (k, c) float coefficient matrix, columns scaled to unit norm.
+    """
+    coef = np.exp(-t * evals)[:, None] * evecs[centers].T
+    return coef / np.maximum(np.linalg.norm(coef, axis=0, keepdims=True), 1e-300)
+
+
+def select_anchor_matches(match: np.ndarray, residual: np.ndarray, positions: np.ndarray,
+                          fraction: float, keep_best: float, seed: int = 0) -> np.ndarray:
+    """Partial vertices whose matches become the next data term.
+
+    Drop the worst-fitting ``1 - keep_best`` of matches (largest embedding
+    residual), then farthest-point-sample ``fraction`` of all partial
+    vertices from the rest so the anchors cover the part evenly.
+
+    Args:
+        match: (p,) int current map.
+        residual: (p,) float embedding distance of each match.
+        positions: (p, 3) float partial vertex positions (for spreading).
+        fraction: anchors as a fraction of p (paper: 0.1).
+        keep_best: fraction of matches trusted (reference code: ~0.9).
+
+    Returns:
+        (a,) int64 partial vertex indices.
+    """
+    p = len(match)
+    n_keep = max(1, int(round(keep_best * p)))
+    trusted = np.argsort(residual, kind="stable")[:n_keep]
+    return farthest_point_sampling(positions, max(1, int(round(fraction * p))), seed=seed, candidates=trusted)

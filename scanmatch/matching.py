@@ -1,0 +1,206 @@
+"""The end-to-end partial-to-full matcher: meshes in, a vertex map out.
+
+Glues the numerical cores together (eigenbasis -> descriptors -> solver ->
+map -> refinement) and owns the choices that make one default work across
+shapes: a common scale for both shapes, normalised eigenvalues and
+descriptor coefficients, and the rank rule. No file I/O except the
+optional eigenbasis cache.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from . import correspondence as corr
+from .descriptors import shot, shot_radius
+from .errors import InputError
+from .laplacian import Eigenbasis, cached_eigenbasis
+from .mesh import Mesh, surface_area, validate_mesh
+from .solver import SolverOptions, solve_partial
+
+
+@dataclass
+class MatchOptions:
+    """Every knob of :func:`match_partial`, with defaults measured on SHREC'16."""
+
+    k: int = 50
+    laplacian: str = "cotangent"
+    rank_rule: str = "area"          # "area" | "eigenvalues" | "full"
+    rank_cap: float = 0.9            # r <= rank_cap * k: the area ratio may exceed 1
+    shot_radius: float | None = None  # relative to sqrt(full area); None = area+resolution rule
+    mu: float = 1.0
+    max_iter: int = 300
+    inner_iter: int = 8
+    starts: int = 1
+    refine_rounds: int = 5
+    refine_fraction: float = 0.1
+    refine_keep: float = 0.9
+    refine_iter: int = 100
+    heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
+    seed: int = 0
+    cache: bool = True
+    cache_dir: str | None = None
+    allow_disconnected: bool = False
+
+    def validate(self) -> None:
+        if self.k < 2:
+            raise InputError(f"k must be >= 2, got {self.k}")
+        if self.rank_rule not in ("area", "eigenvalues", "full"):
+            raise InputError(f"rank_rule must be 'area', 'eigenvalues' or 'full', got {self.rank_rule!r}")
+        if not 0 < self.rank_cap <= 1:
+            raise InputError(f"rank_cap must be in (0, 1], got {self.rank_cap}")
+        if self.refine_rounds < 0 or self.starts < 1 or self.max_iter < 1:
+            raise InputError("refine_rounds must be >= 0, starts and max_iter >= 1")
+        if not 0 < self.refine_fraction <= 1 or not 0 < self.refine_keep <= 1:
+            raise InputError("refine_fraction and refine_keep must be in (0, 1]")
+
+
+@dataclass
+class MatchResult:
+    """Output of :func:`match_partial`.
+
+    Attributes:
+        map: (p,) int64, for each partial vertex the matched full vertex.
+        Q: (k, r) float final basis transform.
+        k, rank: basis size and reduced rank.
+        iterations: MADMM iterations of the descriptor solve (all starts).
+        refine_iterations: MADMM iterations over all refinement rounds.
+        objective: final eq. 14 objective of the descriptor solve.
+        timings: seconds per stage (laplacian, eigen, descriptors, solver,
+            refine, map, total).
+    """
+
+    map: np.ndarray
+    Q: np.ndarray
+    k: int
+    rank: int
+    iterations: int
+    refine_iterations: int
+    objective: float
+    timings: dict = field(default_factory=dict)
+
+    def report(self) -> dict:
+        return {"k": self.k, "rank": self.rank, "iterations": self.iterations,
+                "refine_iterations": self.refine_iterations, "objective": self.objective,
+                "timings": {key: round(v, 4) for key, v in self.timings.items()}}
+
+
+def estimate_rank(partial_basis: Eigenbasis, full_basis: Eigenbasis, area_ratio: float,
+                  k: int, rule: str, cap: float) -> int:
+    """Reduced rank r of the partial functional map.
+
+    ``area``: r = ratio * k (the slope of the slanted diagonal);
+    ``eigenvalues``: partial eigenvalues below the largest full one (the
+    reference code's part-to-full rule); ``full``: r = k. Capped at
+    ``cap * k`` because the ratio can exceed 1 and r = k loses the
+    partiality prior.
+    """
+    if rule == "area":
+        r = int(round(area_ratio * k))
+    elif rule == "eigenvalues":
+        r = int((partial_basis.evals < full_basis.evals[-1]).sum())
+    else:
+        r = k
+    return int(np.clip(r, 2, max(2, int(round(cap * k)))))
+
+
+def _scaled(basis: Eigenbasis, area: float) -> Eigenbasis:
+    """The eigenbasis of the mesh uniformly scaled by 1/sqrt(area)."""
+    return Eigenbasis(evals=basis.evals * area, evecs=basis.evecs * np.sqrt(area), mass=basis.mass / area)
+
+
+def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None) -> MatchResult:
+    """Dense map from a partial shape to a full shape (FSPM, part-to-full).
+
+    Args:
+        partial: the part (scan), a connected triangle mesh.
+        full: the full shape (template), a connected triangle mesh.
+        options: see :class:`MatchOptions`.
+
+    Returns:
+        MatchResult with ``map`` of shape (partial.n_vertices,).
+
+    Raises:
+        InputError: on empty, NaN, zero-area, disconnected or otherwise
+            unusable meshes, or bad options.
+    """
+    opts = options or MatchOptions()
+    opts.validate()
+    t_start = time.perf_counter()
+    for mesh in (partial, full):
+        validate_mesh(mesh, allow_disconnected=opts.allow_disconnected)
+        if mesh.n_vertices <= opts.k + 1:
+            raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {opts.k}")
+    timings = {"laplacian": 0.0, "eigen": 0.0}
+    # Small dense algebra (k ~ 50) only loses from BLAS threads; pin them.
+    with threadpool_limits(limits=1, user_api="blas"):
+        cache_dir = (Path(opts.cache_dir) if opts.cache_dir else None) if opts.cache else False
+        bases = []
+        for mesh in (partial, full):
+            t = {}
+            bases.append(cached_eigenbasis(mesh.vertices, mesh.faces, opts.k, opts.laplacian, cache_dir, t))
+            timings["laplacian"] += t["laplacian"]
+            timings["eigen"] += t["eigen"]
+        full_area = surface_area(full.vertices, full.faces)
+        partial_area = surface_area(partial.vertices, partial.faces)
+        # One common scale (the full shape's area): the part keeps its relative
+        # size, which the rank and the heat kernels rely on.
+        phi = _scaled(bases[0], full_area)
+        psi = _scaled(bases[1], full_area)
+
+        t0 = time.perf_counter()
+        radius = shot_radius(full.vertices, full.faces, relative=opts.shot_radius)
+        F = shot(partial.vertices, partial.faces, radius)
+        G = shot(full.vertices, full.faces, radius)
+        timings["descriptors"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        evals = psi.evals / psi.evals[-1]
+        A = phi.project(F)
+        B = psi.project(G)
+        norm = np.linalg.norm(B, axis=0).mean()
+        A, B = A / norm, B / norm
+        r = estimate_rank(phi, psi, partial_area / full_area, opts.k, opts.rank_rule, opts.rank_cap)
+        solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter)
+        best = None
+        iterations = 0
+        for start in range(opts.starts):
+            res = solve_partial(evals, A, B, r, options=solver_opts, seed=opts.seed + start)
+            iterations += res.iterations
+            if best is None or res.objective < best.objective:
+                best = res
+        timings["solver"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        match, residual = corr.spectral_map(phi.evecs, psi.evecs, best.Q)
+        timings["map"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        Q = best.Q
+        refine_iterations = 0
+        if opts.refine_rounds:
+            t_heat = opts.heat_time / psi.evals[-1]
+            refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+            for round_ in range(opts.refine_rounds):
+                anchors = corr.select_anchor_matches(match, residual, partial.vertices,
+                                                     opts.refine_fraction, opts.refine_keep, seed=opts.seed + round_)
+                A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, anchors, t_heat)
+                B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, match[anchors], t_heat)
+                res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)
+                refine_iterations += res.iterations
+                Q = res.Q
+                match, residual = corr.spectral_map(phi.evecs, psi.evecs, Q)
+        timings["refine"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
+                       refine_iterations=refine_iterations, objective=best.objective, timings=timings)
+
+
+def options_dict(opts: MatchOptions) -> dict:
+    """Options as a plain dict (for reports)."""
+    return asdict(opts)

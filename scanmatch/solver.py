@@ -1,0 +1,226 @@
+"""The Fully Spectral Partial Matching solver (Litany et al. 2017, eq. 14).
+
+Solves, over the Stiefel manifold ``St(k, r) = {Q in R^{k x r}: Q^T Q = I}``::
+
+    min_Q  off(Q^T Lambda Q) + mu * || A_r - Q^T B ||_{2,1}
+
+with MADMM (Kovnatsky, Glashoff & Bronstein 2016): split ``Z = A_r - Q^T B``;
+the Q-step is a smooth problem on the manifold solved by a few Riemannian
+gradient steps (Barzilai-Borwein step, Armijo backtracking, polar
+retraction); the Z-step is the exact proximal map of the l2,1 norm (column
+shrinkage). The penalty rho adapts by residual balancing and the loop stops
+on primal and dual residuals.
+
+Every iteration costs O(k^2 r + k r q) with k ~ 50: nothing depends on the
+number of vertices. Arrays in, arrays out; no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass
+class SolverOptions:
+    """Knobs of :func:`solve_partial`. Defaults assume normalised inputs
+    (see :func:`normalize_problem`)."""
+
+    mu: float = 1.0
+    rho: float = 1.0
+    max_iter: int = 300
+    inner_iter: int = 8
+    tol_abs: float = 1e-5
+    tol_rel: float = 1e-4
+    adapt_rho: bool = True
+
+
+@dataclass
+class SolverResult:
+    """Output of :func:`solve_partial`.
+
+    Attributes:
+        Q: (k, r) float with ``Q^T Q = I``.
+        iterations: outer MADMM iterations run.
+        converged: True when the residual test stopped the loop.
+        objective: final value of the (non-smooth) objective.
+        history: objective per outer iteration.
+    """
+
+    Q: np.ndarray
+    iterations: int
+    converged: bool
+    objective: float
+    history: list = field(default_factory=list)
+
+
+def off_diagonal_energy(Q: np.ndarray, evals: np.ndarray) -> float:
+    """``off(Q^T diag(evals) Q)``: sum of squared off-diagonal entries."""
+    M = Q.T @ (evals[:, None] * Q)
+    return float((M * M).sum() - (np.diag(M) ** 2).sum())
+
+
+def l21_norm(X: np.ndarray) -> float:
+    """Sum of the column norms of X."""
+    return float(np.linalg.norm(X, axis=0).sum())
+
+
+def prox_l21(W: np.ndarray, threshold: float) -> np.ndarray:
+    """Proximal map of ``threshold * ||.||_{2,1}``: shrink each column's norm.
+
+    ``Z_j = max(0, 1 - threshold / ||W_j||) W_j``; exact, not an approximation.
+    """
+    norms = np.linalg.norm(W, axis=0)
+    scale = np.maximum(0.0, 1.0 - threshold / np.maximum(norms, 1e-300))
+    return W * scale
+
+
+def objective(Q: np.ndarray, evals: np.ndarray, A_r: np.ndarray, B: np.ndarray, mu: float) -> float:
+    """The eq. 14 objective."""
+    return off_diagonal_energy(Q, evals) + mu * l21_norm(A_r - Q.T @ B)
+
+
+def polar_retraction(X: np.ndarray) -> np.ndarray:
+    """Nearest Stiefel point to X (orthogonal polar factor)."""
+    U, _, Vt = np.linalg.svd(X, full_matrices=False)
+    return U @ Vt
+
+
+def random_stiefel(k: int, r: int, seed: int | np.random.Generator | None = 0) -> np.ndarray:
+    """A (k, r) matrix with orthonormal columns, deterministic for a seed."""
+    rng = np.random.default_rng(seed)
+    q, rr = np.linalg.qr(rng.standard_normal((k, r)))
+    return q * np.sign(np.diag(rr))
+
+
+def _validate(evals: np.ndarray, A: np.ndarray, B: np.ndarray, r: int) -> None:
+    k = evals.shape[0]
+    if A.ndim != 2 or B.ndim != 2 or A.shape[0] != k or B.shape[0] != k or A.shape[1] != B.shape[1]:
+        raise InputError(
+            f"solver needs A and B of shape (k, q) with k = {k}; got {A.shape} and {B.shape}")
+    if not 1 <= r <= k:
+        raise InputError(f"rank r must be in [1, k = {k}], got {r}")
+    for name, arr in (("eigenvalues", evals), ("A", A), ("B", B)):
+        if not np.isfinite(arr).all():
+            raise InputError(f"solver input {name} contains NaN or infinite values")
+
+
+def _q_step(Q, evals, BBt, BCt, rho, n_steps, step):
+    """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2.
+
+    ``BBt = B B^T`` and ``BCt = B C^T`` are precomputed, so the cost is
+    independent of the descriptor count q. ``step`` carries the BB step size
+    between calls (warm start).
+    """
+    lam = evals[:, None]
+
+    def cost_grad(X):
+        LX = lam * X
+        M = X.T @ LX
+        dM = M - np.diag(np.diag(M))
+        BX = BBt @ X
+        f = float((dM * dM).sum()) + 0.5 * rho * float((X * (BX - 2.0 * BCt)).sum())
+        g = 4.0 * LX @ dM + rho * (BX - BCt)
+        return f, g
+
+    f, g = cost_grad(Q)
+    rg = g - Q @ (0.5 * (Q.T @ g + g.T @ Q))
+    for _ in range(n_steps):
+        gnorm2 = float((rg * rg).sum())
+        if gnorm2 < 1e-24:
+            break
+        t = step
+        for _ in range(20):  # Armijo backtracking
+            Qn = polar_retraction(Q - t * rg)
+            fn, gn = cost_grad(Qn)
+            if fn <= f - 1e-4 * t * gnorm2:
+                break
+            t *= 0.5
+        else:
+            break
+        rgn = gn - Qn @ (0.5 * (Qn.T @ gn + gn.T @ Qn))
+        s, y = Qn - Q, rgn - rg
+        sy = abs(float((s * y).sum()))
+        step = float((s * s).sum()) / sy if sy > 1e-30 else t * 2.0
+        step = min(max(step, 1e-8), 1e8)
+        Q, f, rg = Qn, fn, rgn
+    return Q, step
+
+
+def solve_partial(
+    evals: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+    r: int,
+    Q0: np.ndarray | None = None,
+    options: SolverOptions | None = None,
+    seed: int = 0,
+) -> SolverResult:
+    """Solve eq. 14 for the (k, r) basis transform Q.
+
+    Args:
+        evals: (k,) float full-shape eigenvalues (normalised, e.g. max 1).
+        A: (k, q) float partial-shape coefficients ``Phi_M^T S_M F``.
+        B: (k, q) float full-shape coefficients ``Psi_N^T S_N G``.
+        r: reduced rank, 1 <= r <= k.
+        Q0: (k, r) warm start; a seeded random Stiefel point when None.
+        options: solver knobs.
+        seed: seed for the random start.
+
+    Returns:
+        SolverResult with Q satisfying ``Q^T Q = I`` to machine precision.
+    """
+    opts = options or SolverOptions()
+    evals = np.asarray(evals, dtype=np.float64)
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    _validate(evals, A, B, r)
+    k, q = B.shape
+    if Q0 is None:
+        Q = random_stiefel(k, r, seed)
+    else:
+        if Q0.shape != (k, r):
+            raise InputError(f"warm start has shape {Q0.shape}, expected {(k, r)}")
+        Q = polar_retraction(np.asarray(Q0, dtype=np.float64))
+    A_r = A[:r]
+    BBt = B @ B.T
+    BAt = B @ A_r.T
+    rho, mu = float(opts.rho), float(opts.mu)
+    QtB = Q.T @ B
+    Z = prox_l21(A_r - QtB, mu / rho)
+    U = np.zeros_like(Z)
+    step = 1.0
+    history: list[float] = []
+    converged = False
+    it = 0
+    scale = np.sqrt(r * q)
+    for it in range(1, opts.max_iter + 1):
+        # Q-step: C = A_r - Z + U, so B C^T = B A_r^T - B (Z - U)^T.
+        BCt = BAt - B @ (Z - U).T
+        Q, step = _q_step(Q, evals, BBt, BCt, rho, opts.inner_iter, step)
+        QtB = Q.T @ B
+        R = A_r - QtB
+        Z_old = Z
+        Z = prox_l21(R + U, mu / rho)
+        primal = R - Z
+        U = U + primal
+        r_norm = float(np.linalg.norm(primal))
+        s_norm = rho * float(np.linalg.norm(Z - Z_old))
+        history.append(off_diagonal_energy(Q, evals) + mu * l21_norm(R))
+        eps_pri = opts.tol_abs * scale + opts.tol_rel * max(np.linalg.norm(R), np.linalg.norm(Z))
+        eps_dual = opts.tol_abs * scale + opts.tol_rel * rho * float(np.linalg.norm(U))
+        if it > 5 and r_norm < eps_pri and s_norm < eps_dual:
+            converged = True
+            break
+        if opts.adapt_rho:
+            if r_norm > 10.0 * s_norm:
+                rho *= 2.0
+                U *= 0.5
+            elif s_norm > 10.0 * r_norm:
+                rho *= 0.5
+                U *= 2.0
+    return SolverResult(Q=Q, iterations=it, converged=converged,
+                        objective=objective(Q, evals, A_r, B, mu), history=history)
