@@ -18,16 +18,34 @@ def icosphere(subdivisions: int = 3, radius: float = 1.0) -> tuple[np.ndarray, n
                   [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     for _ in range(subdivisions):
-        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        uniq, inverse = np.unique(edges, axis=0, return_inverse=True)
-        mids = v[uniq[:, 0]] + v[uniq[:, 1]]
-        mids /= np.linalg.norm(mids, axis=1, keepdims=True)
-        m = len(f)
-        e01, e12, e20 = (inverse[i * m:(i + 1) * m] + len(v) for i in range(3))
-        v = np.vstack([v, mids])
-        f = np.concatenate([np.stack([f[:, 0], e01, e20], 1), np.stack([f[:, 1], e12, e01], 1),
-                            np.stack([f[:, 2], e20, e12], 1), np.stack([e01, e12, e20], 1)])
+        v, f = _split_faces(v, f)
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
     return v * radius, f
+
+
+def _split_faces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One 1-to-4 midpoint split; new vertices are appended after the old ones."""
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, inverse = np.unique(edges, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    mids = 0.5 * (v[uniq[:, 0]] + v[uniq[:, 1]])
+    m = len(f)
+    e01, e12, e20 = (inverse[i * m:(i + 1) * m] + len(v) for i in range(3))
+    f = np.concatenate([np.stack([f[:, 0], e01, e20], 1), np.stack([f[:, 1], e12, e01], 1),
+                        np.stack([f[:, 2], e20, e12], 1), np.stack([e01, e12, e20], 1)])
+    return np.vstack([v, mids]), f
+
+
+def subdivide(vertices: np.ndarray, faces: np.ndarray, levels: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoint subdivision (geometry unchanged, ~4x vertices per level).
+
+    The original vertices keep their indices, so maps onto the coarse mesh
+    remain valid on the fine one.
+    """
+    v, f = np.asarray(vertices, dtype=float), np.asarray(faces, dtype=np.int64)
+    for _ in range(levels):
+        v, f = _split_faces(v, f)
+    return v, f
 
 
 def torus(major: float = 1.0, minor: float = 0.3, n_major: int = 64, n_minor: int = 24) -> tuple[np.ndarray, np.ndarray]:

@@ -41,6 +41,7 @@ class MatchOptions:
     refine_fraction: float = 0.1
     refine_keep: float = 0.9
     refine_iter: int = 100
+    icp_rounds: int = 0
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
     seed: int = 0
     cache: bool = True
@@ -114,6 +115,50 @@ def _scaled(basis: Eigenbasis, area: float) -> Eigenbasis:
     return Eigenbasis(evals=basis.evals * area, evecs=basis.evecs * np.sqrt(area), mass=basis.mass / area)
 
 
+@dataclass
+class PreparedShape:
+    """A validated mesh with its eigenbasis and descriptors (reusable across matches).
+
+    Attributes:
+        mesh: the input mesh.
+        basis: eigenbasis in the mesh's own units.
+        area: surface area (squared units).
+        descriptors: (n, q) float descriptor field.
+    """
+
+    mesh: Mesh
+    basis: Eigenbasis
+    area: float
+    descriptors: np.ndarray
+
+
+def prepare_shape(mesh: Mesh, options: MatchOptions, radius: float, timings: dict | None = None) -> PreparedShape:
+    """Validate ``mesh``, compute (or load) its eigenbasis and its SHOT field.
+
+    ``radius`` is the absolute SHOT radius; for a partial shape use the full
+    shape's (see :func:`descriptor_radius`) so both describe the same size.
+    """
+    timings = {} if timings is None else timings
+    validate_mesh(mesh, allow_disconnected=options.allow_disconnected)
+    if mesh.n_vertices <= options.k + 1:
+        raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {options.k}")
+    cache_dir = (Path(options.cache_dir) if options.cache_dir else None) if options.cache else False
+    t: dict = {}
+    with threadpool_limits(limits=1, user_api="blas"):
+        basis = cached_eigenbasis(mesh.vertices, mesh.faces, options.k, options.laplacian, cache_dir, t)
+        t0 = time.perf_counter()
+        descriptors = shot(mesh.vertices, mesh.faces, radius)
+    for key, value in (("laplacian", t["laplacian"]), ("eigen", t["eigen"]),
+                       ("descriptors", time.perf_counter() - t0)):
+        timings[key] = timings.get(key, 0.0) + value
+    return PreparedShape(mesh, basis, surface_area(mesh.vertices, mesh.faces), descriptors)
+
+
+def descriptor_radius(full: Mesh, options: MatchOptions) -> float:
+    """Absolute SHOT radius, set by the full shape's area and resolution."""
+    return shot_radius(full.vertices, full.faces, relative=options.shot_radius)
+
+
 def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None) -> MatchResult:
     """Dense map from a partial shape to a full shape (FSPM, part-to-full).
 
@@ -132,40 +177,33 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     opts = options or MatchOptions()
     opts.validate()
     t_start = time.perf_counter()
-    for mesh in (partial, full):
-        validate_mesh(mesh, allow_disconnected=opts.allow_disconnected)
-        if mesh.n_vertices <= opts.k + 1:
-            raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {opts.k}")
-    timings = {"laplacian": 0.0, "eigen": 0.0}
-    # Small dense algebra (k ~ 50) only loses from BLAS threads; pin them.
+    timings: dict = {}
+    validate_mesh(full, allow_disconnected=opts.allow_disconnected)
+    radius = descriptor_radius(full, opts)
+    prepared_partial = prepare_shape(partial, opts, radius, timings)
+    prepared_full = prepare_shape(full, opts, radius, timings)
+    result = match_prepared(prepared_partial, prepared_full, opts)
+    result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
+    return result
+
+
+def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOptions) -> MatchResult:
+    """The spectral part of the matcher: solve, map, refine (no vertex-sized solve)."""
+    opts = options
+    timings: dict = {}
+    t_start = time.perf_counter()
     with threadpool_limits(limits=1, user_api="blas"):
-        cache_dir = (Path(opts.cache_dir) if opts.cache_dir else None) if opts.cache else False
-        bases = []
-        for mesh in (partial, full):
-            t = {}
-            bases.append(cached_eigenbasis(mesh.vertices, mesh.faces, opts.k, opts.laplacian, cache_dir, t))
-            timings["laplacian"] += t["laplacian"]
-            timings["eigen"] += t["eigen"]
-        full_area = surface_area(full.vertices, full.faces)
-        partial_area = surface_area(partial.vertices, partial.faces)
         # One common scale (the full shape's area): the part keeps its relative
         # size, which the rank and the heat kernels rely on.
-        phi = _scaled(bases[0], full_area)
-        psi = _scaled(bases[1], full_area)
-
-        t0 = time.perf_counter()
-        radius = shot_radius(full.vertices, full.faces, relative=opts.shot_radius)
-        F = shot(partial.vertices, partial.faces, radius)
-        G = shot(full.vertices, full.faces, radius)
-        timings["descriptors"] = time.perf_counter() - t0
-
+        phi = _scaled(partial.basis, full.area)
+        psi = _scaled(full.basis, full.area)
         t0 = time.perf_counter()
         evals = psi.evals / psi.evals[-1]
-        A = phi.project(F)
-        B = psi.project(G)
+        A = phi.project(partial.descriptors)
+        B = psi.project(full.descriptors)
         norm = np.linalg.norm(B, axis=0).mean()
         A, B = A / norm, B / norm
-        r = estimate_rank(phi, psi, partial_area / full_area, opts.k, opts.rank_rule, opts.rank_cap)
+        r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
         solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter)
         best = None
         iterations = 0
@@ -187,7 +225,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
             t_heat = opts.heat_time / psi.evals[-1]
             refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
             for round_ in range(opts.refine_rounds):
-                anchors = corr.select_anchor_matches(match, residual, partial.vertices,
+                anchors = corr.select_anchor_matches(match, residual, partial.mesh.vertices,
                                                      opts.refine_fraction, opts.refine_keep, seed=opts.seed + round_)
                 A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, anchors, t_heat)
                 B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, match[anchors], t_heat)
@@ -195,6 +233,9 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
                 refine_iterations += res.iterations
                 Q = res.Q
                 match, residual = corr.spectral_map(phi.evecs, psi.evecs, Q)
+        if opts.icp_rounds:
+            ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
+            Q, match, residual = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
         timings["refine"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,

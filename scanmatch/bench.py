@@ -1,0 +1,258 @@
+"""Benchmarks: accuracy on SHREC'16 partial, end-to-end speed, size scaling.
+
+Each suite writes its tables and figures into an output folder and prints a
+short summary; the README quotes these outputs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from . import evaluation as ev
+from . import io
+from .errors import InputError
+from .matching import MatchOptions, match_partial
+from .mesh import Mesh, surface_area
+
+TIMING_KEYS = ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "total")
+
+
+def _rigid_motion(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    from data_tools.shapes import random_rigid_motion
+
+    return random_rigid_motion(seed, translation_scale=50.0)
+
+
+def shrec16_pairs(data: Path, sets: list[str]) -> list[tuple[str, str, Path, Path]]:
+    """(set, class, partial .off, null .off) for every shape found, in a stable order."""
+    pairs = []
+    for set_name in sets:
+        folder = data / set_name
+        if not folder.is_dir():
+            raise InputError(f"{folder}: no such folder (expected SHREC'16 partial layout: cuts/, holes/, null/)")
+        for path in sorted(folder.glob("*.off"), key=lambda p: [int(t) if t.isdigit() else t
+                                                               for t in re.split(r"(\d+)", p.name)]):
+            m = re.match(rf"{set_name}_(\w+?)_shape_\d+\.off$", path.name)
+            if not m:
+                continue
+            null = data / "null" / f"{m.group(1)}.off"
+            if not null.exists():
+                raise InputError(f"{null}: null shape for {path.name} is missing")
+            pairs.append((set_name, m.group(1), path, null))
+    if not pairs:
+        raise InputError(f"{data}: no SHREC'16 partial shapes found")
+    return pairs
+
+
+def _gt_positions(full: Mesh, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    tri = full.vertices[full.faces[np.maximum(face, 0)]]
+    return np.einsum("pj,pjk->pk", bary, tri)
+
+
+def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets: list[str] | None = None,
+                        limit: int | None = None, seed: int = 0) -> int:
+    """Match every partial shape to its null shape and score it (Princeton protocol).
+
+    Every partial shape is moved by a seeded random rigid motion first, so
+    shapes stored in their null pose cannot profit from extrinsic alignment.
+    Writes ``per_shape.csv``, ``summary.json``, ``summary.txt`` and
+    ``cumulative.png`` into ``out``.
+    """
+    from tqdm import tqdm
+
+    if not data:
+        raise InputError("--data is required for shrec16-partial (folder with cuts/, holes/, null/)")
+    data_dir, out_dir = Path(data), Path(out)
+    pairs = shrec16_pairs(data_dir, sets or ["cuts", "holes"])
+    if limit:
+        by_set: dict[str, list] = {}
+        for p in pairs:
+            by_set.setdefault(p[0], []).append(p)
+        pairs = [p for group in by_set.values() for p in group[:limit]]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    nulls: dict[str, tuple[Mesh, np.ndarray, float]] = {}
+    rows = []
+    errors_by_group: dict[str, list[np.ndarray]] = {}
+    bar = tqdm(pairs, desc="shrec16-partial", unit="pair", file=sys.stderr)
+    for i, (set_name, cls, partial_path, null_path) in enumerate(bar):
+        if cls not in nulls:
+            full = io.read_mesh(null_path)
+            bar.set_postfix_str(f"geodesics {cls}")
+            geo = ev.cached_geodesic_matrix(full.vertices, full.faces)
+            nulls[cls] = (full, geo, surface_area(full.vertices, full.faces))
+        full, geo, full_area = nulls[cls]
+        partial = io.read_mesh(partial_path)
+        gt_face, gt_bary = io.read_baryc_gt(partial_path.with_suffix(".baryc_gt"))
+        sym_face, sym_bary = io.read_baryc_gt(partial_path.with_suffix(".baryc_gt_sym"))
+        valid = gt_face >= 0
+        offset = np.linalg.norm(partial.vertices[valid] - _gt_positions(full, gt_face, gt_bary)[valid], axis=1)
+        null_pose = bool(np.median(offset) < 1e-3 * np.sqrt(full_area))
+        R, t = _rigid_motion(seed * 100003 + i)
+        moved = Mesh(partial.vertices @ R.T + t, partial.faces, name=partial.name)
+        bar.set_postfix_str(partial_path.stem)
+        result = match_partial(moved, full, options)
+        err_direct = ev.point_errors(geo, full.faces, result.map, gt_face, gt_bary, full_area)
+        err_sym = ev.point_errors(geo, full.faces, result.map, sym_face, sym_bary, full_area)
+        err, used_sym = ev.symmetric_best(err_direct, err_sym)
+        row = {"set": set_name, "class": cls, "shape": partial_path.stem, "null_pose": null_pose,
+               "vertices": partial.n_vertices, "area_ratio": round(surface_area(partial.vertices, partial.faces) / full_area, 4),
+               "rank": result.rank, "iterations": result.iterations, "refine_iterations": result.refine_iterations,
+               "error": float(np.nanmean(err)), "error_direct": float(np.nanmean(err_direct)),
+               "error_sym": float(np.nanmean(err_sym)), "used_sym": used_sym,
+               "under_0.05": float(np.nanmean(err[~np.isnan(err)] <= 0.05)),
+               "under_0.10": float(np.nanmean(err[~np.isnan(err)] <= 0.10))}
+        row.update({f"t_{k}": round(result.timings.get(k, 0.0), 4) for k in TIMING_KEYS})
+        rows.append(row)
+        for group in (set_name, f"{set_name}/{cls}", f"{set_name}/{'null' if null_pose else 'other'}-pose"):
+            errors_by_group.setdefault(group, []).append(err[~np.isnan(err)])
+        bar.set_postfix_str(f"{partial_path.stem} err {100 * row['error']:.1f}")
+    bar.close()
+
+    with io.atomic_write(out_dir / "per_shape.csv", "w") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    summary = {"options": asdict(options), "pose_seed": seed, "groups": {}}
+    for group, errs in sorted(errors_by_group.items()):
+        all_err = np.concatenate(errs)
+        members = [r for r in rows if group in (r["set"], f"{r['set']}/{r['class']}",
+                                                f"{r['set']}/{'null' if r['null_pose'] else 'other'}-pose")]
+        summary["groups"][group] = {
+            "shapes": len(members),
+            # Mean over shapes of the per-shape mean (SHREC'16 style), and over all vertices.
+            "mean_error_x100": round(100 * float(np.mean([r["error"] for r in members])), 2),
+            "mean_error_x100_vertices": round(100 * float(all_err.mean()), 2),
+            "under_0.05": round(float((all_err <= 0.05).mean()), 4),
+            "under_0.10": round(float((all_err <= 0.10).mean()), 4),
+            "median_time_s": {k: round(statistics.median(r[f"t_{k}"] for r in members), 3) for k in TIMING_KEYS},
+        }
+    io.write_json(out_dir / "summary.json", summary)
+    lines = [f"{'group':28s} {'shapes':>6s} {'err x100':>9s} {'<0.05':>6s} {'<0.10':>6s} {'solver+refine s':>15s} {'total s':>8s}"]
+    for group, s in summary["groups"].items():
+        t = s["median_time_s"]
+        lines.append(f"{group:28s} {s['shapes']:6d} {s['mean_error_x100']:9.2f} {s['under_0.05']:6.3f} "
+                     f"{s['under_0.10']:6.3f} {t['solver'] + t['refine']:15.2f} {t['total']:8.2f}")
+    text = "\n".join(lines) + "\n"
+    with io.atomic_write(out_dir / "summary.txt", "w") as fh:
+        fh.write(text)
+    thresholds = np.linspace(0, 0.25, 101)
+    curves = {f"{g} ({summary['groups'][g]['mean_error_x100']:.1f})": (thresholds, ev.cumulative_curve(np.concatenate(errors_by_group[g]), thresholds))
+              for g in sorted(errors_by_group) if "/" not in g or g.endswith("-pose")}
+    ev.plot_cumulative_curves(curves, out_dir / "cumulative.png", "SHREC'16 partial: scanmatch FSPM")
+    print(text, end="")
+    print(f"wrote {out_dir}/per_shape.csv, summary.json, summary.txt, cumulative.png")
+    return 0
+
+
+def _median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def run_speed(data: str | None, out: str, repeats: int = 5) -> int:
+    """``scanmatch match`` end to end (a fresh process, no cache) against eigsh alone.
+
+    Alternates the two measurements in one run so machine load hits both
+    alike; reports medians and their ratio, per pair.
+    """
+    from .laplacian import cotangent_laplacian, eigenbasis
+
+    if not data:
+        raise InputError("--data is required for speed (SHREC'16 partial folder)")
+    data_dir, out_dir = Path(data), Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pairs = [p for p in shrec16_pairs(data_dir, ["cuts", "holes"]) if p[1] != "wolf"]
+    chosen = [pairs[0], pairs[len(pairs) // 3], pairs[-1]]
+    results = []
+    for set_name, cls, partial_path, null_path in chosen:
+        full = io.read_mesh(null_path)
+        eig_times, match_times, reports = [], [], []
+        for rep in range(repeats):
+            t0 = time.perf_counter()
+            L, mass = cotangent_laplacian(full.vertices, full.faces)
+            t1 = time.perf_counter()
+            eigenbasis(L, mass, 50)
+            eig_times.append(time.perf_counter() - t1)
+            report = out_dir / f"report_{partial_path.stem}.json"
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-m", "scanmatch.cli", "match", str(partial_path), str(null_path),
+                                   "--out", str(out_dir / f"{partial_path.stem}.map"), "--report", str(report),
+                                   "--no-cache"], capture_output=True, text=True)
+            match_times.append(time.perf_counter() - t0)
+            if proc.returncode != 0:
+                raise InputError(f"scanmatch match failed on {partial_path.name}: {proc.stderr.strip()}")
+            reports.append(json.loads(report.read_text())["timings"])
+        med = {k: round(statistics.median(r[k] for r in reports), 3) for k in reports[0]}
+        row = {"pair": f"{partial_path.stem} -> {cls}", "eigsh_full_s": round(statistics.median(eig_times), 3),
+               "match_end_to_end_s": round(statistics.median(match_times), 3), "stage_medians_s": med}
+        row["ratio"] = round(row["match_end_to_end_s"] / row["eigsh_full_s"], 2)
+        results.append(row)
+        print(f"{row['pair']:32s} eigsh {row['eigsh_full_s']:.3f} s  match {row['match_end_to_end_s']:.3f} s  "
+              f"ratio {row['ratio']:.2f}  solver+refine {med['solver'] + med['refine']:.3f} s")
+    io.write_json(out_dir / "speed.json", {"repeats": repeats, "pairs": results})
+    print(f"wrote {out_dir}/speed.json")
+    return 0
+
+
+def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
+    """Solver time (with refinement) at ~10k and ~160k vertices (paper Fig. 13).
+
+    The bigger meshes are the same shapes, midpoint-subdivided twice, so the
+    only change is the vertex count.
+    """
+    from data_tools.shapes import bumpy_sphere, subdivide
+
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if data and (Path(data) / "null" / "david.off").exists():
+        base = io.read_mesh(Path(data) / "null" / "david.off")
+        part = io.read_mesh(sorted((Path(data) / "cuts").glob("cuts_david_shape_*.off"))[0])
+        label = "SHREC'16 david"
+    else:
+        v, f = bumpy_sphere(5)  # 10242 vertices
+        base = Mesh(v, f, name="bumpy")
+        keep = v[:, 0] < 0.6 * v[:, 0].max()
+        part = _cut(base, keep)
+        label = "generated bumpy sphere"
+    results = []
+    for level in (0, 2):
+        full = Mesh(*subdivide(base.vertices, base.faces, level), name=f"full-{level}")
+        partial = Mesh(*subdivide(part.vertices, part.faces, level), name=f"part-{level}")
+        opts = MatchOptions(cache=False)
+        times, solver_times = [], []
+        for _ in range(repeats):
+            res = match_partial(partial, full, opts)
+            solver_times.append(res.timings["solver"] + res.timings["refine"])
+            times.append(res.timings)
+        results.append({"vertices_full": full.n_vertices, "vertices_partial": partial.n_vertices,
+                        "solver_plus_refine_s": round(statistics.median(solver_times), 3),
+                        "stage_medians_s": {k: round(statistics.median(t[k] for t in times), 3) for k in times[0]}})
+        print(f"{full.n_vertices:7d} vertices: solver+refine median {results[-1]['solver_plus_refine_s']:.3f} s")
+    ratio = results[1]["solver_plus_refine_s"] / results[0]["solver_plus_refine_s"]
+    io.write_json(out_dir / "scaling.json", {"shape": label, "repeats": repeats, "levels": results, "ratio": round(ratio, 3)})
+    print(f"ratio {results[1]['vertices_full']} / {results[0]['vertices_full']} vertices: {ratio:.2f}; wrote {out_dir}/scaling.json")
+    return 0
+
+
+def _cut(mesh: Mesh, keep_vertex: np.ndarray) -> Mesh:
+    """The sub-mesh of faces whose vertices are all kept, re-indexed."""
+    faces = mesh.faces[keep_vertex[mesh.faces].all(axis=1)]
+    used = np.unique(faces)
+    remap = -np.ones(mesh.n_vertices, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return Mesh(mesh.vertices[used], remap[faces], name=f"{mesh.name}-cut")
+
