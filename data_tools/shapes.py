@@ -108,6 +108,19 @@ def bumpy_sphere(subdivisions: int = 4, amplitude: float = 0.15, seed: int = 0) 
     return v * (1.0 + amplitude * field)[:, None] * np.array([1.3, 1.0, 0.8]), f
 
 
+def ridged_sphere(subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A sphere with bumps at about SHOT's support scale.
+
+    Anisotropic neighbourhoods give well-separated local-frame eigenvalues
+    (a smooth, near-umbilic surface has an unstable SHOT x axis).
+    """
+    v, f = icosphere(subdivisions)
+    x, y, z = v.T
+    r = (1.0 + 0.15 * np.sin(7.0 * x + 1.0) * np.cos(5.0 * y - 0.5)
+         + 0.1 * np.sin(9.0 * z + 2.0 * x) + 0.08 * np.cos(6.0 * y + 4.0 * z))
+    return v * r[:, None], f
+
+
 def random_rigid_motion(seed: int = 0, translation_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """A random proper rotation (3, 3) and translation (3,)."""
     rng = np.random.default_rng(seed)

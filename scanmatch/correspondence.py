@@ -48,32 +48,29 @@ def spectral_map(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray) -
     return nearest_rows(phi_partial[:, :r], psi_full @ Q)
 
 
-def farthest_point_sampling(points: np.ndarray, count: int, seed: int = 0,
-                            candidates: np.ndarray | None = None) -> np.ndarray:
+def farthest_point_sampling(points: np.ndarray, count: int, first: int = 0) -> np.ndarray:
     """Indices of ``count`` well-spread points (greedy farthest-point sampling).
 
     Args:
         points: (p, d) float, any embedding (3D positions work for a mesh).
-        count: samples wanted (clipped to the number of candidates).
-        seed: picks the first sample.
-        candidates: optional (c,) int subset to sample from.
+        count: samples wanted (clipped to p).
+        first: index of the first sample. The default, vertex 0, depends only
+            on the vertex order, so the samples are invariant to rigid
+            motions and scaling of ``points``.
 
     Returns:
-        (count,) int64 indices into ``points``.
+        (count,) int64 indices into ``points``, in sampling order.
     """
-    cand = np.arange(len(points)) if candidates is None else np.asarray(candidates, dtype=np.int64)
-    count = int(min(count, len(cand)))
+    count = int(min(count, len(points)))
     if count <= 0:
         return np.zeros(0, dtype=np.int64)
-    pts = points[cand]
-    rng = np.random.default_rng(seed)
     chosen = np.empty(count, dtype=np.int64)
-    chosen[0] = rng.integers(len(cand))
-    dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    chosen[0] = first
+    dist = np.linalg.norm(points - points[first], axis=1)
     for i in range(1, count):
         chosen[i] = int(np.argmax(dist))
-        dist = np.minimum(dist, np.linalg.norm(pts - pts[chosen[i]], axis=1))
-    return cand[chosen]
+        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[i]], axis=1))
+    return chosen
 
 
 def heat_kernel_coefficients(evecs: np.ndarray, evals: np.ndarray, centers: np.ndarray, t: float) -> np.ndarray:
@@ -95,28 +92,25 @@ def heat_kernel_coefficients(evecs: np.ndarray, evals: np.ndarray, centers: np.n
     return coef / np.maximum(np.linalg.norm(coef, axis=0, keepdims=True), 1e-300)
 
 
-def select_anchor_matches(match: np.ndarray, residual: np.ndarray, positions: np.ndarray,
-                          fraction: float, keep_best: float, seed: int = 0) -> np.ndarray:
+def select_anchors(sample_order: np.ndarray, residual: np.ndarray, keep_best: float) -> np.ndarray:
     """Partial vertices whose matches become the next data term.
 
-    Drop the worst-fitting ``1 - keep_best`` of matches (largest embedding
-    residual), then farthest-point-sample ``fraction`` of all partial
-    vertices from the rest so the anchors cover the part evenly.
+    ``sample_order`` is a fixed farthest-point sample of the part (computed
+    once, so anchors do not jump between rounds or under tiny input
+    perturbations); the samples whose match is among the worst-fitting
+    ``1 - keep_best`` (largest embedding residual) are dropped.
 
     Args:
-        match: (p,) int current map.
-        residual: (p,) float embedding distance of each match.
-        positions: (p, 3) float partial vertex positions (for spreading).
-        fraction: anchors as a fraction of p (paper: 0.1).
+        sample_order: (s,) int partial vertex indices, well spread.
+        residual: (p,) float embedding distance of each current match.
         keep_best: fraction of matches trusted (reference code: ~0.9).
 
     Returns:
-        (a,) int64 partial vertex indices.
+        (a,) int64 partial vertex indices, a subset of ``sample_order``.
     """
-    p = len(match)
-    n_keep = max(1, int(round(keep_best * p)))
-    trusted = np.argsort(residual, kind="stable")[:n_keep]
-    return farthest_point_sampling(positions, max(1, int(round(fraction * p))), seed=seed, candidates=trusted)
+    threshold = np.quantile(residual, keep_best)
+    anchors = sample_order[residual[sample_order] <= threshold]
+    return anchors if len(anchors) else sample_order
 
 
 def procrustes_stiefel(X: np.ndarray, Y: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ from . import correspondence as corr
 from .descriptors import shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
-from .mesh import Mesh, surface_area, validate_mesh
+from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
 from .solver import SolverOptions, solve_partial
 
 
@@ -110,11 +110,6 @@ def estimate_rank(partial_basis: Eigenbasis, full_basis: Eigenbasis, area_ratio:
     return int(np.clip(r, 2, max(2, int(round(cap * k)))))
 
 
-def _scaled(basis: Eigenbasis, area: float) -> Eigenbasis:
-    """The eigenbasis of the mesh uniformly scaled by 1/sqrt(area)."""
-    return Eigenbasis(evals=basis.evals * area, evecs=basis.evecs * np.sqrt(area), mass=basis.mass / area)
-
-
 @dataclass
 class PreparedShape:
     """A validated mesh with its eigenbasis and descriptors (reusable across matches).
@@ -132,11 +127,23 @@ class PreparedShape:
     descriptors: np.ndarray
 
 
-def prepare_shape(mesh: Mesh, options: MatchOptions, radius: float, timings: dict | None = None) -> PreparedShape:
+def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
+                  timings: dict | None = None) -> PreparedShape:
     """Validate ``mesh``, compute (or load) its eigenbasis and its SHOT field.
 
-    ``radius`` is the absolute SHOT radius; for a partial shape use the full
-    shape's (see :func:`descriptor_radius`) so both describe the same size.
+    Args:
+        mesh: the shape.
+        options: matcher options.
+        unit: the common length unit of both shapes being matched, sqrt of the
+            full shape's area (see :func:`common_unit`).
+        radius: SHOT radius in that unit, the same for both shapes (see
+            :func:`descriptor_radius`).
+        timings: receives laplacian / eigen / descriptors seconds (summed).
+
+    Returns:
+        PreparedShape in canonical coordinates: the eigenbasis is that of the
+        shape scaled by ``1 / unit`` (the part keeps its size relative to the
+        full shape, which the rank and heat kernels rely on).
     """
     timings = {} if timings is None else timings
     validate_mesh(mesh, allow_disconnected=options.allow_disconnected)
@@ -144,19 +151,26 @@ def prepare_shape(mesh: Mesh, options: MatchOptions, radius: float, timings: dic
         raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {options.k}")
     cache_dir = (Path(options.cache_dir) if options.cache_dir else None) if options.cache else False
     t: dict = {}
+    vertices = canonical_coordinates(mesh.vertices, unit)
     with threadpool_limits(limits=1, user_api="blas"):
-        basis = cached_eigenbasis(mesh.vertices, mesh.faces, options.k, options.laplacian, cache_dir, t)
+        basis = cached_eigenbasis(vertices, mesh.faces, options.k, options.laplacian, cache_dir, t)
         t0 = time.perf_counter()
-        descriptors = shot(mesh.vertices, mesh.faces, radius)
+        descriptors = shot(vertices, mesh.faces, radius)
     for key, value in (("laplacian", t["laplacian"]), ("eigen", t["eigen"]),
                        ("descriptors", time.perf_counter() - t0)):
         timings[key] = timings.get(key, 0.0) + value
-    return PreparedShape(mesh, basis, surface_area(mesh.vertices, mesh.faces), descriptors)
+    return PreparedShape(mesh, basis, surface_area(vertices, mesh.faces), descriptors)
+
+
+def common_unit(full: Mesh) -> float:
+    """The length unit shared by both shapes of a match: sqrt(full area)."""
+    return float(np.sqrt(surface_area(full.vertices, full.faces)))
 
 
 def descriptor_radius(full: Mesh, options: MatchOptions) -> float:
-    """Absolute SHOT radius, set by the full shape's area and resolution."""
-    return shot_radius(full.vertices, full.faces, relative=options.shot_radius)
+    """SHOT radius in the common unit, from the full shape's area and resolution."""
+    radius = shot_radius(full.vertices / common_unit(full), full.faces, relative=options.shot_radius)
+    return round(radius, 10)  # the same bits whatever the input units
 
 
 def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None) -> MatchResult:
@@ -179,9 +193,9 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     t_start = time.perf_counter()
     timings: dict = {}
     validate_mesh(full, allow_disconnected=opts.allow_disconnected)
-    radius = descriptor_radius(full, opts)
-    prepared_partial = prepare_shape(partial, opts, radius, timings)
-    prepared_full = prepare_shape(full, opts, radius, timings)
+    unit, radius = common_unit(full), descriptor_radius(full, opts)
+    prepared_partial = prepare_shape(partial, opts, unit, radius, timings)
+    prepared_full = prepare_shape(full, opts, unit, radius, timings)
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
     return result
@@ -193,10 +207,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     timings: dict = {}
     t_start = time.perf_counter()
     with threadpool_limits(limits=1, user_api="blas"):
-        # One common scale (the full shape's area): the part keeps its relative
-        # size, which the rank and the heat kernels rely on.
-        phi = _scaled(partial.basis, full.area)
-        psi = _scaled(full.basis, full.area)
+        phi, psi = partial.basis, full.basis  # both already in the common unit
         t0 = time.perf_counter()
         evals = psi.evals / psi.evals[-1]
         A = phi.project(partial.descriptors)
@@ -224,9 +235,10 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         if opts.refine_rounds:
             t_heat = opts.heat_time / psi.evals[-1]
             refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
-            for round_ in range(opts.refine_rounds):
-                anchors = corr.select_anchor_matches(match, residual, partial.mesh.vertices,
-                                                     opts.refine_fraction, opts.refine_keep, seed=opts.seed + round_)
+            samples = corr.farthest_point_sampling(partial.mesh.vertices,
+                                                   max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
+            for _ in range(opts.refine_rounds):
+                anchors = corr.select_anchors(samples, residual, opts.refine_keep)
                 A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, anchors, t_heat)
                 B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, match[anchors], t_heat)
                 res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)

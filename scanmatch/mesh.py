@@ -171,3 +171,32 @@ def validate_mesh(mesh: Mesh, *, require_faces: bool = True, allow_disconnected:
             raise InputError(
                 f"{name}: mesh has {n_comp} connected components (largest {sizes.max()} of "
                 f"{len(v)} vertices); keep the largest one (e.g. `scanmatch run` repair stage)")
+
+
+def canonical_coordinates(vertices: np.ndarray, unit: float, resolution: float = 1e-9) -> np.ndarray:
+    """Positions in a canonical frame and unit, snapped to a fine grid.
+
+    Centres on the centroid, rotates onto the principal axes (signs fixed by
+    the third moment along each axis), divides by ``unit`` and rounds to
+    ``resolution``. Everything downstream is intrinsic or rigid-invariant
+    in exact arithmetic; this makes it so in floating point too: a rigidly
+    moved or uniformly rescaled copy (``unit`` scaled alike) yields the
+    same bits except where an axis or sign is genuinely ambiguous, so maps
+    do not drift through the solver's sensitivity to round-off.
+
+    Args:
+        vertices: (n, 3) float.
+        unit: length that becomes 1 (e.g. sqrt of the full shape's area).
+        resolution: grid step in canonical units.
+
+    Returns:
+        (n, 3) float canonical positions (same vertex order).
+    """
+    centred = vertices - vertices.mean(axis=0)
+    _, axes = np.linalg.eigh(centred.T @ centred)
+    local = centred @ axes[:, ::-1]
+    skew = np.sign((local ** 3).sum(axis=0))
+    local *= np.where(skew == 0, 1.0, skew)
+    if np.linalg.det(axes[:, ::-1] * np.where(skew == 0, 1.0, skew)) < 0:
+        local[:, 2] = -local[:, 2]  # stay a proper rotation: SHOT is not mirror-invariant
+    return np.round(local / (unit * resolution)) * resolution

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from data_tools.shapes import icosphere, ridged_sphere
 from scanmatch.descriptors import (SHOT_DIM, LocalFrames, multiscale_shot, shot, shot_lrf,
                                    shot_radius)
 from scanmatch.errors import InputError
@@ -18,50 +19,9 @@ from scanmatch.mesh import surface_area, vertex_normals
 
 # ------------------------------------------------------------------ meshes
 
-def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unit icosphere: (n, 3) vertices, (m, 3) faces."""
-    t = (1.0 + 5 ** 0.5) / 2.0
-    v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
-         [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
-    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
-    verts = [np.array(p, float) / np.linalg.norm(p) for p in v]
-    faces = f
-    for _ in range(subdivisions):
-        cache: dict[tuple[int, int], int] = {}
-
-        def mid(a: int, b: int) -> int:
-            key = (min(a, b), max(a, b))
-            if key not in cache:
-                p = verts[a] + verts[b]
-                verts.append(p / np.linalg.norm(p))
-                cache[key] = len(verts) - 1
-            return cache[key]
-
-        new = []
-        for a, b, c in faces:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-            new += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
-        faces = new
-    return np.array(verts), np.array(faces, dtype=np.int64)
-
-
-def bumpy_sphere(subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Icosphere with a smooth, non-symmetric radial displacement."""
-    v, f = icosphere(subdivisions)
-    x, y, z = v.T
-    # Bumps at about the support radius's scale: anisotropic neighbourhoods,
-    # hence well-separated LRF eigenvalues (a smooth near-umbilic surface has
-    # lambda1 ~ lambda2 and an unstable x axis, SHOT's known weak spot).
-    r = (1.0 + 0.15 * np.sin(7.0 * x + 1.0) * np.cos(5.0 * y - 0.5)
-         + 0.1 * np.sin(9.0 * z + 2.0 * x) + 0.08 * np.cos(6.0 * y + 4.0 * z))
-    return v * r[:, None], f
-
-
 @pytest.fixture(scope="module")
 def bumpy() -> tuple[np.ndarray, np.ndarray]:
-    return bumpy_sphere(4)  # 2562 vertices
+    return ridged_sphere(4)  # 2562 vertices
 
 
 def well_conditioned(vertices: np.ndarray, radius: float, gap: float = 0.05) -> np.ndarray:
@@ -198,7 +158,7 @@ def test_shape_dtype_and_unit_norm(bumpy):
 
 @pytest.mark.parametrize("subdiv, scale", [(3, 1.0), (4, 0.3)])
 def test_matches_per_point_pcl_transcription(subdiv, scale):
-    v, f = bumpy_sphere(subdiv)
+    v, f = ridged_sphere(subdiv)
     v = v * scale
     radius = 0.15 * np.sqrt(surface_area(v, f))
     pts = np.arange(0, len(v), max(1, len(v) // 40))
@@ -329,7 +289,7 @@ def test_shot_radius_rule(bumpy):
     assert shot_radius(v, f, spacing_factor=0) == pytest.approx(0.04 * np.sqrt(area))
     assert shot_radius(v, f, 0.2) == pytest.approx(0.2 * np.sqrt(area))
     # Coarser meshes of the same shape get a larger relative radius.
-    vc, fc = bumpy_sphere(2)
+    vc, fc = ridged_sphere(2)
     assert shot_radius(vc, fc) / np.sqrt(surface_area(vc, fc)) > shot_radius(v, f) / np.sqrt(area)
     # A partial shape uses the full shape's scale.
     keep = np.all(v[f][:, :, 0] > 0, axis=1)

@@ -1,0 +1,98 @@
+"""End-to-end matcher behaviour on generated shapes with known answers, and one real pair."""
+
+import numpy as np
+import pytest
+
+from data_tools.shapes import bumpy_sphere, random_rigid_motion
+from scanmatch import evaluation as ev
+from scanmatch import io
+from scanmatch.bench import _cut
+from scanmatch.errors import InputError
+from scanmatch.matching import MatchOptions, match_partial
+from scanmatch.mesh import Mesh, surface_area
+
+FAST = dict(k=30, cache=False, max_iter=200, refine_rounds=3)
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    v, f = bumpy_sphere(4, seed=3)
+    return Mesh(v, f, name="bumpy")
+
+
+@pytest.fixture(scope="module")
+def bumpy_part(bumpy):
+    return _cut(bumpy, bumpy.vertices[:, 0] < 0.55)
+
+
+def _mean_euclidean_error(full: Mesh, match: np.ndarray, truth: np.ndarray) -> float:
+    area = surface_area(full.vertices, full.faces)
+    return float(np.linalg.norm(full.vertices[match] - full.vertices[truth], axis=1).mean() / np.sqrt(area))
+
+
+def _part_truth(full: Mesh, part: Mesh) -> np.ndarray:
+    # _cut keeps vertex order, so part vertex i is the i-th kept full vertex.
+    lookup = {tuple(p): i for i, p in enumerate(full.vertices)}
+    return np.array([lookup[tuple(p)] for p in part.vertices])
+
+
+def test_self_match_is_identity(bumpy):
+    res = match_partial(bumpy, bumpy, MatchOptions(**FAST))
+    assert np.mean(res.map == np.arange(bumpy.n_vertices)) > 0.9
+    assert _mean_euclidean_error(bumpy, res.map, np.arange(bumpy.n_vertices)) < 0.01
+
+
+def test_partial_match_is_accurate(bumpy, bumpy_part):
+    res = match_partial(bumpy_part, bumpy, MatchOptions(**FAST))
+    assert res.map.shape == (bumpy_part.n_vertices,)
+    assert res.rank < res.k
+    assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
+
+
+def test_map_invariant_to_rigid_motion_and_common_scale(bumpy, bumpy_part):
+    base = match_partial(bumpy_part, bumpy, MatchOptions(**FAST)).map
+    R, t = random_rigid_motion(7, translation_scale=10.0)
+    moved = Mesh(bumpy_part.vertices @ R.T + t, bumpy_part.faces)
+    assert np.mean(match_partial(moved, bumpy, MatchOptions(**FAST)).map == base) > 0.98
+    # Millimetres instead of metres, both shapes together.
+    scaled = match_partial(Mesh(bumpy_part.vertices * 1000, bumpy_part.faces),
+                           Mesh(bumpy.vertices * 1000, bumpy.faces), MatchOptions(**FAST)).map
+    assert np.mean(scaled == base) > 0.98
+
+
+@pytest.mark.parametrize("problem", ["nan", "empty", "zero_area", "disconnected", "index_base"])
+def test_bad_meshes_are_rejected_not_matched(bumpy, problem):
+    v, f = bumpy.vertices.copy(), bumpy.faces.copy()
+    if problem == "nan":
+        v[5] = np.nan
+    elif problem == "empty":
+        v, f = np.zeros((0, 3)), np.zeros((0, 3), dtype=int)
+    elif problem == "zero_area":
+        v[:, 2] = 0.0
+        v[:, 1] = 0.0
+    elif problem == "disconnected":
+        v = np.vstack([v, v + 10.0])
+        f = np.vstack([f, f + len(bumpy.vertices)])
+    elif problem == "index_base":
+        f = f + 1
+    with pytest.raises(InputError):
+        match_partial(Mesh(v, f, name=problem), bumpy, MatchOptions(**FAST))
+
+
+def test_real_shrec16_pair_rigidly_moved(shared_data):
+    root = shared_data / "shrec16_partial"
+    if not (root / "cuts" / "cuts_michael_shape_2.off").exists():
+        pytest.skip("SHREC'16 partial data not present")
+    partial = io.read_mesh(root / "cuts" / "cuts_michael_shape_2.off")
+    full = io.read_mesh(root / "null" / "michael.off")
+    R, t = random_rigid_motion(1, translation_scale=100.0)
+    partial.vertices = partial.vertices @ R.T + t
+    res = match_partial(partial, full, MatchOptions(cache=False))
+    gf, gb = io.read_baryc_gt(root / "cuts" / "cuts_michael_shape_2.baryc_gt")
+    sf, sb = io.read_baryc_gt(root / "cuts" / "cuts_michael_shape_2.baryc_gt_sym")
+    sources = np.unique(res.map)
+    geo = ev.geodesic_from_sources(full.vertices, full.faces, sources)
+    area = surface_area(full.vertices, full.faces)
+    err, _ = ev.symmetric_best(ev.point_errors(geo, full.faces, res.map, gf, gb, area, geo_sources=sources),
+                               ev.point_errors(geo, full.faces, res.map, sf, sb, area, geo_sources=sources))
+    assert np.nanmean(err) < 0.06
