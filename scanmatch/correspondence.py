@@ -14,12 +14,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def nearest_rows(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 1024,
+                 candidates: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean nearest neighbour of each query row among reference rows.
 
-    A KD-tree: spectral embeddings of surfaces have a low intrinsic
-    dimension, so it is ~50x faster than brute force even in 30-50
-    dimensions (measured on 10k-vertex SHREC'16 shapes).
+    Brute force, so the cost is predictable (a KD-tree in 20-50 dimensions
+    is fast on well-aligned embeddings but degrades by 100x on poorly
+    aligned ones): float32 matrix products shortlist ``candidates`` rows,
+    which are then ranked exactly in float64.
 
     Args:
         query: (p, d) float.
@@ -28,24 +30,42 @@ def nearest_rows(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, 
     Returns:
         index (p,) int64 into reference, distance (p,) float.
     """
-    dist, idx = cKDTree(reference).query(query, k=1)
-    return idx.astype(np.int64), dist
+    ref64 = np.ascontiguousarray(reference, dtype=np.float64)
+    ref32 = ref64.astype(np.float32)
+    ref_sq = np.einsum("ij,ij->i", ref32, ref32)
+    c = int(min(candidates, len(ref64)))
+    idx = np.empty(len(query), dtype=np.int64)
+    dist = np.empty(len(query))
+    for start in range(0, len(query), chunk):
+        qb = np.asarray(query[start:start + chunk], dtype=np.float64)
+        d2 = ref_sq[None, :] - 2.0 * (qb.astype(np.float32) @ ref32.T)
+        short = np.argpartition(d2, c - 1, axis=1)[:, :c] if c < len(ref64) else np.tile(np.arange(c), (len(qb), 1))
+        exact = ((ref64[short] - qb[:, None, :]) ** 2).sum(axis=2)
+        best = np.argmin(exact, axis=1)
+        rows = np.arange(len(qb))
+        idx[start:start + len(qb)] = short[rows, best]
+        dist[start:start + len(qb)] = np.sqrt(exact[rows, best])
+    return idx, dist
 
 
-def spectral_map(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def spectral_map(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray,
+                 rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Point-wise map from the partial to the full shape.
 
     Args:
         phi_partial: (p, k) float partial eigenvectors (only the first r used).
         psi_full: (n, k) float full eigenvectors.
         Q: (k, r) float solver output.
+        rows: optional partial vertex subset to map (default all); the
+            outputs then have its length.
 
     Returns:
         match (p,) int64 full-vertex index per partial vertex, and the
         embedding distance (p,) float of each match (a fit residual).
     """
     r = Q.shape[1]
-    return nearest_rows(phi_partial[:, :r], psi_full @ Q)
+    query = phi_partial[:, :r] if rows is None else phi_partial[rows, :r]
+    return nearest_rows(query, psi_full @ Q)
 
 
 def farthest_point_sampling(points: np.ndarray, count: int, first: int = 0) -> np.ndarray:
@@ -92,7 +112,7 @@ def heat_kernel_coefficients(evecs: np.ndarray, evals: np.ndarray, centers: np.n
     return coef / np.maximum(np.linalg.norm(coef, axis=0, keepdims=True), 1e-300)
 
 
-def select_anchors(sample_order: np.ndarray, residual: np.ndarray, keep_best: float) -> np.ndarray:
+def select_anchors(sample_order: np.ndarray, sample_residual: np.ndarray, keep_best: float) -> np.ndarray:
     """Partial vertices whose matches become the next data term.
 
     ``sample_order`` is a fixed farthest-point sample of the part (computed
@@ -102,15 +122,15 @@ def select_anchors(sample_order: np.ndarray, residual: np.ndarray, keep_best: fl
 
     Args:
         sample_order: (s,) int partial vertex indices, well spread.
-        residual: (p,) float embedding distance of each current match.
+        sample_residual: (s,) float embedding distance of each sample's match.
         keep_best: fraction of matches trusted (reference code: ~0.9).
 
     Returns:
-        (a,) int64 partial vertex indices, a subset of ``sample_order``.
+        (a,) int64 positions into ``sample_order`` of the trusted samples.
     """
-    threshold = np.quantile(residual, keep_best)
-    anchors = sample_order[residual[sample_order] <= threshold]
-    return anchors if len(anchors) else sample_order
+    threshold = np.quantile(sample_residual, keep_best)
+    anchors = np.flatnonzero(sample_residual <= threshold)
+    return anchors if len(anchors) else np.arange(len(sample_order))
 
 
 def procrustes_stiefel(X: np.ndarray, Y: np.ndarray, weights: np.ndarray) -> np.ndarray:

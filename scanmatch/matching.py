@@ -226,10 +226,6 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         timings["solver"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        match, residual = corr.spectral_map(phi.evecs, psi.evecs, best.Q)
-        timings["map"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
         Q = best.Q
         refine_iterations = 0
         if opts.refine_rounds:
@@ -238,17 +234,21 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             samples = corr.farthest_point_sampling(partial.mesh.vertices,
                                                    max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
             for _ in range(opts.refine_rounds):
-                anchors = corr.select_anchors(samples, residual, opts.refine_keep)
-                A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, anchors, t_heat)
-                B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, match[anchors], t_heat)
+                # Only the samples' matches feed the next round: map just those.
+                sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=samples)
+                anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
+                A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
+                B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)
                 res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)
                 refine_iterations += res.iterations
                 Q = res.Q
-                match, residual = corr.spectral_map(phi.evecs, psi.evecs, Q)
         if opts.icp_rounds:
             ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
-            Q, match, residual = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
+            Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
         timings["refine"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
+        timings["map"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
                        refine_iterations=refine_iterations, objective=best.objective, timings=timings)

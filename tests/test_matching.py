@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from data_tools.shapes import bumpy_sphere, random_rigid_motion
+from data_tools.shapes import random_rigid_motion, ridged_sphere
 from scanmatch import evaluation as ev
 from scanmatch import io
 from scanmatch.bench import _cut
@@ -16,7 +16,7 @@ FAST = dict(k=30, cache=False, max_iter=200, refine_rounds=3)
 
 @pytest.fixture(scope="module")
 def bumpy():
-    v, f = bumpy_sphere(4, seed=3)
+    v, f = ridged_sphere(4)
     return Mesh(v, f, name="bumpy")
 
 
