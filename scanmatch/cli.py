@@ -88,6 +88,41 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     raise AssertionError(args.suite)
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .config import load_pipeline
+    from .pipeline import plan, run_pipeline
+
+    config = load_pipeline(args.pipeline, args.set)
+    out = Path(args.out or config.run.out or "out/run")
+    if args.dry_run:
+        for row in plan(config, out):
+            state = "finished before (stages cached)" if row["finished_before"] else "to run"
+            print(f"{row['scan']} -> {row['out']}: {state}")
+        print(f"pipeline {args.pipeline} is valid")
+        return 0
+    results = run_pipeline(config, out, set(args.force or []))
+    failed = 0
+    for scan, report, error in results:
+        if error:
+            failed += 1
+            print(f"scanmatch: error: {scan}: {error}", file=sys.stderr)
+            continue
+        target = Path(report["outputs"])
+        line = f"{scan}: {report['seconds']:.1f} s -> {target}/mesh_to_template.map, scan_to_template.map, report.json"
+        ev = report.get("evaluation")
+        if ev:
+            line += f"; mean geodesic error x100 {ev['error_direct_x100']:.2f} (direct)"
+            if "error_symmetric_x100" in ev:
+                line += f", {ev['error_symmetric_x100']:.2f} (symmetric)"
+        print(line)
+    if failed:
+        print(f"scanmatch: {failed} of {len(results)} scans failed", file=sys.stderr)
+        return 2
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -114,6 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
     _add_match_options(b)
     b.set_defaults(func=_cmd_bench)
+
+    r = sub.add_parser("run", help="run a YAML pipeline (raw scan -> mesh -> map to template)")
+    r.add_argument("pipeline", help="pipeline file, e.g. pipelines/scan_to_template.yaml")
+    r.add_argument("--set", action="append", metavar="KEY.PATH=VALUE", help="override any config key")
+    r.add_argument("--out", help="output folder (one sub-folder per scan in a batch)")
+    r.add_argument("--dry-run", action="store_true", help="validate and show the plan, run nothing")
+    r.add_argument("--force", action="append", metavar="STAGE", help="recompute STAGE and everything after it")
+    r.set_defaults(func=_cmd_run)
 
     return parser
 

@@ -185,3 +185,63 @@ def spectral_icp(phi_partial: np.ndarray, mass_partial: np.ndarray, psi_full: np
         Q = procrustes_stiefel(psi_full[match, :k], phi_partial[:, :r], mass_partial)
         match, residual = spectral_map(phi_partial, psi_full, Q)
     return Q, match, residual
+
+
+def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
+                      full_faces: np.ndarray, match: np.ndarray, samples: int = 400, seed: int = 0) -> float:
+    """How orientation-preserving a map is, in [-1, 1] (needs no ground truth).
+
+    Intrinsic quantities cannot tell a body from its mirror image: a
+    left/right flip is as good as the true map for the spectral energy.
+    Orientation can: small triangles spread over the part, wound
+    counter-clockwise around the part's outward normal, are pushed through
+    the map; on an orientation-preserving map their images wind
+    counter-clockwise around the full shape's normal as well, on a mirrored
+    one clockwise. Returns the mean sign over the triangles.
+
+    Args:
+        part_vertices: (p, 3) float; part_faces: (f, 3) int, outward wound.
+        full_vertices: (n, 3) float; full_faces: (g, 3) int, outward wound.
+        match: (p,) int full vertex per part vertex.
+        samples: number of test triangles.
+    """
+    from .mesh import vertex_normals
+
+    part_n = vertex_normals(part_vertices, part_faces)
+    full_n = vertex_normals(full_vertices, full_faces)
+    centers = farthest_point_sampling(part_vertices, min(samples * 4, len(part_vertices)))
+    tree = cKDTree(part_vertices[centers])
+    _, nbr = tree.query(part_vertices[centers], k=min(7, len(centers)))
+    rng = np.random.default_rng(seed)
+    a = centers
+    pick = rng.integers(1, nbr.shape[1], size=(len(centers), 2))
+    b, c = centers[nbr[np.arange(len(a)), pick[:, 0]]], centers[nbr[np.arange(len(a)), pick[:, 1]]]
+    keep = b != c
+    a, b, c = a[keep], b[keep], c[keep]
+    pv = part_vertices
+    wind = np.einsum("ij,ij->i", np.cross(pv[b] - pv[a], pv[c] - pv[a]), part_n[a])
+    b, c = np.where(wind > 0, b, c), np.where(wind > 0, c, b)
+    fv = full_vertices
+    ma, mb, mc = match[a], match[b], match[c]
+    image = np.einsum("ij,ij->i", np.cross(fv[mb] - fv[ma], fv[mc] - fv[ma]), full_n[ma] + full_n[mb] + full_n[mc])
+    valid = (np.abs(wind) > 0) & (ma != mb) & (mb != mc) & (ma != mc)
+    if not valid.any():
+        return 0.0
+    return float(np.sign(image[valid]).mean())
+
+
+def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
+                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Keep ``match`` or its mirror ``symmetry[match]``, whichever preserves orientation.
+
+    Args:
+        symmetry: (n,) int the full shape's left/right self-map.
+
+    Returns:
+        The chosen (p,) map and figures (both scores, whether it flipped).
+    """
+    mirrored = symmetry[match]
+    kept = orientation_score(part_vertices, part_faces, full_vertices, full_faces, match)
+    flipped = orientation_score(part_vertices, part_faces, full_vertices, full_faces, mirrored)
+    info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept)}
+    return (mirrored if flipped > kept else match), info

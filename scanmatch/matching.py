@@ -42,6 +42,7 @@ class MatchOptions:
     refine_keep: float = 0.9
     refine_iter: int = 100
     icp_rounds: int = 0
+    select: str = "orientation"     # how to pick among starts: "orientation" | "objective"
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
     seed: int = 0
     cache: bool = True
@@ -216,42 +217,60 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         A, B = A / norm, B / norm
         r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
         solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter)
-        best = None
-        iterations = 0
+        samples = corr.farthest_point_sampling(partial.mesh.vertices,
+                                               max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
+        candidates = []
         for start in range(opts.starts):
+            t0 = time.perf_counter()
             res = solve_partial(evals, A, B, r, options=solver_opts, seed=opts.seed + start)
-            iterations += res.iterations
-            if best is None or res.objective < best.objective:
-                best = res
-        timings["solver"] = time.perf_counter() - t0
-
+            timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
+            t0 = time.perf_counter()
+            Q, refine_iterations = _refine(phi, psi, evals, res.Q, r, samples, opts)
+            timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+            candidates.append((res, Q, refine_iterations))
         t0 = time.perf_counter()
-        Q = best.Q
-        refine_iterations = 0
-        if opts.refine_rounds:
-            t_heat = opts.heat_time / psi.evals[-1]
-            refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
-            samples = corr.farthest_point_sampling(partial.mesh.vertices,
-                                                   max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
-            for _ in range(opts.refine_rounds):
-                # Only the samples' matches feed the next round: map just those.
-                sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=samples)
-                anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
-                A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
-                B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)
-                res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)
-                refine_iterations += res.iterations
-                Q = res.Q
-        if opts.icp_rounds:
-            ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
-            Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
-        timings["refine"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
+        scores = []
+        for res, Q, _ in candidates:
+            match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
+            if len(candidates) == 1:
+                scores.append(0.0)
+            elif opts.select == "objective":
+                scores.append(-res.objective)
+            else:  # orientation: mirrored or partly flipped maps score low
+                scores.append(corr.orientation_score(partial.mesh.vertices, partial.mesh.faces,
+                                                     full.mesh.vertices, full.mesh.faces, match))
+            if scores[-1] == max(scores):
+                best_match, best = match, (res, Q, _)
         timings["map"] = time.perf_counter() - t0
+        res, Q, refine_iterations = best
+        match = best_match
+        iterations = sum(c[0].iterations for c in candidates)
+        refine_iterations = sum(c[2] for c in candidates)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
-                       refine_iterations=refine_iterations, objective=best.objective, timings=timings)
+                       refine_iterations=refine_iterations, objective=res.objective, timings=timings)
+
+
+def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, r: int,
+            samples: np.ndarray, opts: MatchOptions) -> tuple[np.ndarray, int]:
+    """The paper's refinement: matched samples -> heat kernels -> re-solve, warm-started."""
+    iterations = 0
+    if opts.refine_rounds:
+        t_heat = opts.heat_time / psi.evals[-1]
+        refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+        for _ in range(opts.refine_rounds):
+            # Only the samples' matches feed the next round: map just those.
+            sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=samples)
+            anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
+            A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
+            B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)
+            res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)
+            iterations += res.iterations
+            Q = res.Q
+    if opts.icp_rounds:
+        ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
+        Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
+    return Q, iterations
 
 
 def options_dict(opts: MatchOptions) -> dict:

@@ -1,0 +1,113 @@
+"""Pipeline outputs: maps, meshes a person can open, and scan-level scoring.
+
+Output contract (other tools read these exactly):
+- ``mesh.ply``: the cleaned, reconstructed, remeshed scan mesh;
+- ``mesh_to_template.map``: one line per vertex of ``mesh.ply``, the 0-based
+  template vertex it matches;
+- ``scan_to_template.map``: one line per point of the input scan, in input
+  order, the 0-based template vertex it matches, -1 for a discarded point;
+- ``template_colored.ply`` / ``mesh_colored.ply``: same colour = corresponding
+  point (colours from the template's positions);
+- optional ``mesh_to_template.corr`` (SHREC'16 format).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import io
+from .mesh import Mesh, surface_area
+
+
+def correspondence_colors(template_vertices: np.ndarray) -> np.ndarray:
+    """(n, 3) float RGB in [0, 1]: the template's normalised coordinates.
+
+    A smooth, injective-looking colouring: corresponding points share a colour.
+    """
+    lo, hi = template_vertices.min(axis=0), template_vertices.max(axis=0)
+    return (template_vertices - lo) / np.maximum(hi - lo, 1e-12)
+
+
+def scan_point_map(points: np.ndarray, kept_index: np.ndarray, merged_into: np.ndarray,
+                   mesh_vertices: np.ndarray, mesh_map: np.ndarray) -> np.ndarray:
+    """Template vertex for every input point, -1 where the point was discarded.
+
+    Args:
+        points: (p, 3) float input scan points.
+        kept_index: (q,) int input indices that survived cleaning.
+        merged_into: (p,) int for each input point the kept point (index into
+            ``kept_index``) it was merged into by downsampling, or -1 when it
+            was discarded as an outlier.
+        mesh_vertices: (v, 3) float final mesh.
+        mesh_map: (v,) int template vertex of each mesh vertex.
+
+    Returns:
+        (p,) int64.
+    """
+    out = np.full(len(points), -1, dtype=np.int64)
+    surviving = np.flatnonzero(merged_into >= 0)
+    if len(surviving):
+        # Each surviving point goes to the mesh vertex nearest to its own position.
+        _, nearest = cKDTree(mesh_vertices).query(points[surviving])
+        out[surviving] = mesh_map[nearest]
+    out[kept_index] = mesh_map[cKDTree(mesh_vertices).query(points[kept_index])[1]]
+    return out
+
+
+def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged_into: np.ndarray,
+                   mesh: Mesh, mesh_map: np.ndarray, template: Mesh, params: dict) -> dict:
+    """Write the output contract's files into ``out``; returns figures for the report."""
+    io.write_mesh(out / "mesh.ply", mesh)
+    io.write_map(out / "mesh_to_template.map", mesh_map)
+    scan_map = scan_point_map(points, kept_index, merged_into, mesh.vertices, mesh_map)
+    io.write_map(out / "scan_to_template.map", scan_map)
+    figures = {"mesh_vertices": mesh.n_vertices, "scan_points": len(points),
+               "scan_points_unmatched": int((scan_map < 0).sum()),
+               "template_vertices_hit": int(len(np.unique(mesh_map)))}
+    if params.get("colored_ply", True):
+        colors = correspondence_colors(template.vertices)
+        io.write_mesh(out / "template_colored.ply", Mesh(template.vertices, template.faces), colors=colors)
+        io.write_mesh(out / "mesh_colored.ply", mesh, colors=colors[mesh_map])
+    if params.get("corr"):
+        face, bary = io.vertex_map_to_corr(template.faces, mesh_map)
+        io.write_corr(out / "mesh_to_template.corr", face, bary)
+    return figures
+
+
+def score_scan_map(map_path: Path, gt_path: str | Path, template: Mesh,
+                   symmetry: np.ndarray | None) -> dict:
+    """Mean geodesic error x100 of a scan-to-template map against ground truth.
+
+    Ground truth: ``.gt.txt`` rows of (template face, 3 barycentric weights),
+    -1 for outliers (which are not scored). Reports the direct score (a
+    left/right flip counts as an error), the symmetric one (the better of
+    direct and mirrored ground truth for the whole shape) and the point-wise
+    best (the better of the two per point: hides partial limb swaps).
+    """
+    from . import evaluation as ev
+    from data_tools.virtual_scan import read_scan_gt
+
+    pred = io.read_map(map_path, n_target=template.n_vertices)
+    face, bary = read_scan_gt(gt_path)
+    if len(face) != len(pred):
+        raise ValueError(f"{gt_path}: {len(face)} ground-truth rows for {len(pred)} scan points")
+    valid = (face >= 0) & (pred >= 0)
+    area = surface_area(template.vertices, template.faces)
+    sources = np.unique(pred[valid])
+    geo = ev.geodesic_from_sources(template.vertices, template.faces, sources)
+    direct = ev.point_errors(geo, template.faces, np.where(valid, pred, -1), face, bary, area, geo_sources=sources)
+    result = {"points_scored": int(valid.sum()), "discarded_points": int((pred < 0).sum()),
+              "error_direct_x100": round(100 * float(np.nanmean(direct)), 3)}
+    if symmetry is not None:
+        # Mirror the ground truth by mapping its nearest template vertex through the symmetry.
+        tri = template.faces[np.maximum(face, 0)]
+        gt_vertex = tri[np.arange(len(face)), np.argmax(np.nan_to_num(bary, nan=-1.0), axis=1)]
+        mirrored = np.where(face >= 0, symmetry[gt_vertex], -1)
+        sym = ev.vertex_gt_errors(geo, np.where(valid, pred, -1), mirrored, area, geo_sources=sources)
+        result["error_symmetric_x100"] = round(100 * min(float(np.nanmean(direct)), float(np.nanmean(sym))), 3)
+        result["error_pointwise_best_x100"] = round(100 * float(np.nanmean(np.fmin(direct, sym))), 3)
+        result["flipped"] = bool(np.nanmean(sym) < np.nanmean(direct))
+    return result

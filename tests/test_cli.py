@@ -1,0 +1,87 @@
+"""The command line: contracts, one-line errors and exit codes."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from data_tools.shapes import ridged_sphere
+from scanmatch import io
+from scanmatch.bench import _cut
+from scanmatch.cli import main
+from scanmatch.mesh import Mesh
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pair")
+    v, f = ridged_sphere(3)
+    full = Mesh(v, f)
+    part = _cut(full, v[:, 0] < 0.5)
+    io.write_mesh(root / "full.off", full)
+    io.write_mesh(root / "part.ply", part)
+    return root
+
+
+def _run(args, capsys):
+    code = main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_match_writes_map_corr_and_report(pair, capsys, tmp_path):
+    out, corr, report = tmp_path / "m.map", tmp_path / "m.corr", tmp_path / "r.json"
+    code, stdout, _ = _run(["match", pair / "part.ply", pair / "full.off", "--out", out, "--corr", corr,
+                            "--report", report, "--k", 20, "--no-cache"], capsys)
+    assert code == 0
+    part = io.read_mesh(pair / "part.ply")
+    full = io.read_mesh(pair / "full.off")
+    m = io.read_map(out, n_expected=part.n_vertices, n_target=full.n_vertices)
+    assert m.shape == (part.n_vertices,)
+    rows = np.loadtxt(corr)
+    assert rows.shape == (part.n_vertices, 4) and rows[:, 0].min() >= 1  # 1-based triangles
+    rep = json.loads(report.read_text())
+    for key in ("k", "rank", "iterations", "timings"):
+        assert key in rep
+    for key in ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "total"):
+        assert rep["timings"][key] >= 0
+
+
+def _bad_inputs(pair, tmp_path):
+    nan = tmp_path / "nan.off"
+    nan.write_text("OFF\n3 1 0\n0 0 0\nnan 1 0\n0 1 1\n3 0 1 2\n")
+    empty = tmp_path / "empty.off"
+    empty.write_text("OFF\n0 0 0\n")
+    onebased = tmp_path / "onebased.off"
+    onebased.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 1 2 3\n")
+    garbage = tmp_path / "garbage.ply"
+    garbage.write_text("not a ply file\n")
+    return {"missing": tmp_path / "nope.off", "nan": nan, "empty": empty, "one-based": onebased,
+            "garbage": garbage}
+
+
+@pytest.mark.parametrize("case", ["missing", "nan", "empty", "one-based", "garbage"])
+def test_bad_input_is_one_line_exit_2_and_no_output(pair, capsys, tmp_path, case):
+    bad = _bad_inputs(pair, tmp_path)[case]
+    out = tmp_path / "out.map"
+    code, _, err = _run(["match", bad, pair / "full.off", "--out", out, "--no-cache"], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("scanmatch: error:")
+    assert not out.exists()
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_unknown_option_exit_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["match", "--bogus"])
+    assert exc.value.code == 2
+
+
+def test_console_script_runs_as_a_process(pair, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "scanmatch.cli", "match", str(pair / "nope.off"),
+                           str(pair / "full.off"), "--out", str(tmp_path / "x.map")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "nope.off" in proc.stderr
