@@ -1,24 +1,27 @@
 """A generated, rigged humanoid body: template and ground-truth poses without downloaded data.
 
 The body is an implicit surface: a smooth union of tapered capsules and
-ellipsoids laid around a skeleton (metres, about 1.75 m tall, A-pose).
-Axes follow SMPL/FAUST: **x = the subject's left, y = up, z = forward**
-(the subject faces +z), soles at y = 0.
+ellipsoids laid around a skeleton (metres, 1.745 m tall, A-pose). Axes follow
+SMPL/FAUST: **x = the subject's left, y = up, z = forward** (the subject
+faces +z), soles at y = 0.
 
-Meshing: marching tetrahedra (Freudenthal/Kuhn split of a regular grid,
-so the output is manifold by construction) of the right-hand half x >= 0,
-isotropic remeshing of that half with pymeshlab, then mirroring it. The
-template therefore has *exactly* mirror-symmetric connectivity, which makes
-:func:`symmetry_map` an exact involution on the symmetric part; a small
-deliberate asymmetry (a slightly thicker right, i.e. dominant, arm) is added
-afterwards by projecting the vertices onto the final implicit surface, so
-the body is approximately, not exactly, bilaterally symmetric, like a person.
+Meshing: marching tetrahedra (Kuhn/Freudenthal split of a regular grid, so
+the output is manifold by construction) of the left half x >= 0 of the
+exactly symmetric body, isotropic remeshing of that half with pymeshlab, then
+gluing it to its mirror image along x = 0. The template therefore has exactly
+mirror-symmetric connectivity, which makes :func:`symmetry_map` an
+involution; a small deliberate asymmetry (a 6 % thicker right, i.e.
+dominant, arm) is added last by projecting the vertices onto the final
+implicit surface, so the body is approximately, not exactly, bilaterally
+symmetric, like a person.
 
 Posing: linear blend skinning (LBS) with smooth weights derived from the
 distance to the bones. A posed mesh keeps the rest mesh's vertex count and
-order, so vertex i of any pose corresponds to vertex i of the rest template.
-Pose rotations are rotation vectors (radians) expressed in the *rest* frame
-of the joint; every rest joint frame is aligned with the world axes.
+order, so vertex i of any pose corresponds to vertex i of the rest template:
+ground truth by construction. Pose rotations are given per joint in the
+joint's *rest* frame, which is aligned with the world axes. The named poses
+use moderate, twist-free rotations (no candy-wrapper collapse); some of them
+make limbs touch the body on purpose.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from scanmatch.errors import InputError
-from scanmatch.mesh import Mesh, vertex_adjacency
+from scanmatch.mesh import Mesh, connected_component_labels, vertex_adjacency
 
 __all__ = [
     "Skeleton",
@@ -44,6 +47,7 @@ __all__ = [
     "posed_joints",
     "named_pose",
     "symmetry_map",
+    "skinning_weights",
     "body_sdf",
 ]
 
@@ -240,10 +244,10 @@ def _limb_prims(sign: float, arm_girth: float) -> list[_Prim]:
         _capsule(j["left_elbow"], wrist, 0.039 * g, 0.027 * g, 0.015, "arms"),
         _ellipsoid(j["left_elbow"] + 0.08 * d, [0.085, 0.045 * g, 0.045 * g], 0.02, "arms",
                    axes=hand_axes),  # forearm muscle
-        _ellipsoid(wrist + 0.085 * d, [0.085, 0.045, 0.017], 0.02, "arms", axes=hand_axes),  # hand
-        _capsule(wrist + 0.035 * d + np.array([0, 0, 0.03]),
-                 wrist + 0.09 * d + np.array([0, 0, 0.06]) - 0.012 * palm_normal,
-                 0.013, 0.011, 0.012, "arms"),  # thumb
+        _ellipsoid(wrist + 0.085 * d, [0.088, 0.046, 0.02], 0.02, "arms", axes=hand_axes),  # hand
+        _capsule(wrist + 0.03 * d + np.array([0, 0, 0.03]),
+                 wrist + 0.085 * d + np.array([0, 0, 0.075]) - 0.012 * palm_normal,
+                 0.016, 0.013, 0.012, "arms"),  # thumb
     ]
 
 
@@ -296,13 +300,14 @@ def body_sdf(points: np.ndarray, *, asymmetric: bool = True, seed: int = 0) -> n
         farther away only the sign is meaningful.
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    x, y, z = np.ascontiguousarray(p.T)
     d = np.full(len(p), _FAR)
     for pr in _body_prims(asymmetric, seed):
         # Beyond its fillet a primitive leaves the smooth union unchanged near
         # the surface, so it is evaluated only inside its padded box.
-        margin = pr.blend + _BAND
-        sel = np.all((p >= pr.lo - margin) & (p <= pr.hi + margin), axis=1)
-        idx = np.flatnonzero(sel)
+        lo, hi = pr.lo - (pr.blend + _BAND), pr.hi + (pr.blend + _BAND)
+        idx = np.flatnonzero((x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
+                             & (z >= lo[2]) & (z <= hi[2]))
         if idx.size == 0:
             continue
         q = p[idx]
@@ -420,3 +425,496 @@ def _marching_tetrahedra(values: np.ndarray, origin: np.ndarray,
     flip = np.einsum("ij,ij->i", normal, tri.mean(axis=1) - pos(ref_all)) < 0
     faces[flip] = faces[flip][:, ::-1]
     return verts, faces
+
+
+def _sample_grid(lo: np.ndarray, hi: np.ndarray, h: float, asymmetric: bool, seed: int,
+                 block: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`body_sdf` on the grid ``lo + h * (i, j, k)`` covering [lo, hi].
+
+    Only blocks of ``block**3`` samples near the surface are evaluated
+    exactly; the others get their centre's value, whose sign is right
+    because the SDF is about 1-Lipschitz (a factor 2 of slack is kept).
+
+    Returns:
+        values (nx, ny, nz) float64 and the grid origin (3,) (= ``lo``).
+    """
+    n = np.ceil((hi - lo) / h).astype(int) + 1
+    nb = -(-n // block)
+    n = nb * block
+    centres = lo + h * (np.stack(np.meshgrid(*[np.arange(k) for k in nb], indexing="ij"),
+                                 -1).reshape(-1, 3) * block + (block - 1) / 2)
+    dc = body_sdf(centres, asymmetric=asymmetric, seed=seed)
+    near = np.abs(dc) < 2.0 * (block * h * np.sqrt(3) / 2) + 2 * h
+    vals = np.repeat(np.repeat(np.repeat(dc.reshape(nb), block, 0), block, 1), block, 2)
+    bi = np.stack(np.nonzero(near.reshape(nb)), -1)              # (b, 3) active blocks
+    local = np.stack(np.meshgrid(*[np.arange(block)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    idx = (bi[:, None, :] * block + local[None]).reshape(-1, 3)   # (b * block^3, 3)
+    vals[idx[:, 0], idx[:, 1], idx[:, 2]] = body_sdf(lo + h * idx, asymmetric=asymmetric,
+                                                     seed=seed)
+    return vals, lo
+
+
+# --------------------------------------------------------------------------- #
+# Meshing
+# --------------------------------------------------------------------------- #
+
+_GRID_STEP = 0.008   # marching resolution (m): resolves the 2.4 cm thumb and the ears
+
+
+def _half_body(target_edge: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Isotropic mesh of the symmetric body's half x >= 0, open along x = 0.
+
+    Returns:
+        vertices (n, 3), faces (m, 3) and the (n,) bool mask of the vertices
+        on the cut (their x is exactly 0).
+    """
+    import pymeshlab  # heavy import, only needed when a body is built
+
+    prims = _body_prims(False, seed)
+    lo = np.min([p.lo for p in prims], axis=0) - 3 * _GRID_STEP
+    hi = np.max([p.hi for p in prims], axis=0) + 3 * _GRID_STEP
+    lo[0] = 0.0  # the grid starts on the symmetry plane, so the cut lies exactly on it
+    values, origin = _sample_grid(lo, hi, _GRID_STEP, False, seed)
+    v, f = _marching_tetrahedra(values, origin, _GRID_STEP)
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(v, f))
+    # featuredeg=180: the body has no creases; the cut is kept as a border.
+    # checksurfdist=False: 10x faster, and we project onto the SDF afterwards.
+    ms.meshing_isotropic_explicit_remeshing(iterations=6, targetlen=pymeshlab.PureValue(target_edge),
+                                            featuredeg=180.0, checksurfdist=False)
+    m = ms.current_mesh()
+    v = np.array(m.vertex_matrix(), dtype=np.float64)
+    f = np.array(m.face_matrix(), dtype=np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    on_cut = np.zeros(len(v), dtype=bool)
+    on_cut[uniq[counts == 1].ravel()] = True
+    v[on_cut, 0] = 0.0
+    return v, f, on_cut
+
+
+def _mirror_halves(v: np.ndarray, f: np.ndarray, on_cut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Glue a half mesh (x >= 0) to its mirror image along the cut x = 0.
+
+    Vertex order of the result: the half's other vertices (left, x > 0), then
+    the cut vertices (x = 0), then the mirrored copies in the same order as the
+    first block, so the mirror of vertex i < k is vertex i + k + c.
+    """
+    inner = np.flatnonzero(~on_cut)
+    cut = np.flatnonzero(on_cut)
+    k, c = len(inner), len(cut)
+    left_id = np.empty(len(v), dtype=np.int64)
+    left_id[inner] = np.arange(k)
+    left_id[cut] = k + np.arange(c)
+    right_id = left_id.copy()
+    right_id[inner] += k + c
+    verts = np.vstack([v[inner], v[cut], v[inner] * np.array([-1.0, 1.0, 1.0])])
+    faces = np.vstack([left_id[f], right_id[f][:, ::-1]])  # mirroring flips orientation
+    return verts, faces
+
+
+def _relax(v: np.ndarray, f: np.ndarray, iterations: int, seed: int) -> np.ndarray:
+    """Tangential Laplacian relaxation, each step reprojected onto the symmetric SDF.
+
+    Evens out the triangles along the glued cut, which the remesher kept fixed.
+    Symmetric positions on symmetric connectivity stay symmetric.
+    """
+    adj = vertex_adjacency(len(v), f)
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    for _ in range(iterations):
+        lap = (adj @ v) / deg[:, None] - v
+        n = _sdf_gradient(v, False, seed)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        lap -= (lap * n).sum(axis=1, keepdims=True) * n
+        v = _project_to_surface(v + 0.5 * lap, False, seed, iterations=2)
+    return v
+
+
+def _check_sphere_topology(v: np.ndarray, f: np.ndarray) -> None:
+    """Raise RuntimeError unless (v, f) is one closed, oriented, genus-0 manifold."""
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    undirected, counts = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
+    n_comp, _ = connected_component_labels(len(v), f)
+    ok = (np.all(counts == 2) and len(np.unique(directed, axis=0)) == len(directed)
+          and n_comp == 1 and len(v) - len(undirected) + len(f) == 2)
+    if not ok:  # a bug, not a user error: the primitives must keep the body genus 0
+        raise RuntimeError("humanoid meshing produced a non-spherical surface "
+                           f"(V={len(v)}, E={len(undirected)}, F={len(f)}, components={n_comp})")
+
+
+@functools.lru_cache(maxsize=4)
+def _build_body(target_vertices: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cached rest vertices (n, 3) and faces (m, 3) of body variant ``seed``."""
+    # Isotropic remeshing with edge length L gives ~1.12 vertices per L^2 of
+    # area; the canonical half body has ~0.84 m^2. Girth variants differ, so
+    # the first estimate is corrected once if it misses by more than 3 %.
+    s, _ = _shape_factors(seed)
+    edge = np.sqrt(1.12 * 0.84 * s * s / (target_vertices / 2.0))
+    for _ in range(2):
+        hv, hf, cut = _half_body(edge, seed)
+        n_full = 2 * len(hv) - int(cut.sum())
+        if abs(n_full - target_vertices) <= 0.03 * target_vertices:
+            break
+        edge *= np.sqrt(n_full / target_vertices)
+    v, f = _mirror_halves(hv, hf, cut)
+    _check_sphere_topology(v, f)
+    v = _relax(v, f, 3, seed)
+    v = _project_to_surface(v, True, seed)
+    v.setflags(write=False)
+    f.setflags(write=False)
+    return v, f
+
+
+# --------------------------------------------------------------------------- #
+# Skinning
+# --------------------------------------------------------------------------- #
+
+# Skinning capsule radii (m) at the (parent, child) ends of the bone ending at
+# each joint; the bone moves with its parent joint.
+_BONE_RADII = {
+    "spine": (0.14, 0.13), "chest": (0.13, 0.14), "neck": (0.13, 0.05), "head": (0.05, 0.06),
+    "head_top": (0.09, 0.07), "hip": (0.12, 0.085), "knee": (0.085, 0.05),
+    "ankle": (0.05, 0.033), "toe": (0.04, 0.03), "shoulder": (0.11, 0.05),
+    "elbow": (0.05, 0.039), "wrist": (0.039, 0.027), "hand_tip": (0.03, 0.02),
+}
+_SKIN_FALLOFF = 0.02     # m: weight ~ exp(-(extra distance) / falloff)
+_SKIN_SMOOTHING = 16     # Jacobi averaging steps over the mesh edge graph (~6 cm)
+_MAX_INFLUENCES = 4
+
+
+def skinning_weights(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray,
+                     names: tuple[str, ...] = JOINT_NAMES,
+                     parents: np.ndarray = _PARENTS) -> np.ndarray:
+    """Smooth LBS weights from the distance to the bones.
+
+    Each vertex is influenced by its nearest bone (distance to a tapered
+    capsule around it) and the bones sharing a joint with that one, never by
+    unrelated bones that happen to be close (the other thigh, say); the
+    weights are then averaged over the mesh so they vary smoothly.
+
+    Args:
+        vertices: (n, 3) rest positions, metres. faces: (m, 3) int.
+        joints: (J, 3) rest joint positions.
+
+    Returns:
+        (n, J) float64, rows sum to 1, at most 4 non-zeros per row; the
+        columns of leaf joints are 0.
+    """
+    bones = [j for j in range(len(names)) if parents[j] >= 0]
+    scale = np.linalg.norm(joints[names.index("head_top")] - joints[names.index("pelvis")]) / 0.79
+    dist = np.empty((len(vertices), len(bones)))
+    for col, j in enumerate(bones):
+        key = names[j].split("_", 1)[1] if names[j].startswith(("left_", "right_")) else names[j]
+        ra, rb = (r * scale for r in _BONE_RADII[key])
+        dist[:, col] = _sd_capsule(vertices, joints[parents[j]], joints[j], ra, rb)
+    # Bones sharing a joint: (parent, child) endpoints intersect.
+    ends = [{int(parents[j]), j} for j in bones]
+    touching = np.array([[bool(a & b) for b in ends] for a in ends])
+    nearest = np.argmin(dist, axis=1)
+    extra = dist - dist[np.arange(len(vertices)), nearest][:, None]
+    w_bone = np.where(touching[nearest], np.exp(-extra / (_SKIN_FALLOFF * scale)), 0.0)
+    owner = np.array([parents[j] for j in bones])
+    w = np.zeros((len(vertices), len(names)))
+    for col in range(len(bones)):
+        w[:, owner[col]] += w_bone[:, col]
+    w /= w.sum(axis=1, keepdims=True)
+    adj = vertex_adjacency(len(vertices), faces)
+    avg = sp.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()) @ adj
+    for _ in range(_SKIN_SMOOTHING):
+        w = 0.5 * w + 0.5 * (avg @ w)
+    # Keep the strongest few influences: sparse, and no faint far-away pulls.
+    weakest = np.argsort(w, axis=1)[:, :-_MAX_INFLUENCES]
+    np.put_along_axis(w, weakest, 0.0, axis=1)
+    w[w < 1e-3] = 0.0
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def _rotation_matrices(pose: dict, names: tuple[str, ...], euler_degrees: bool) -> np.ndarray:
+    """(J, 3, 3) local rotations from a pose dict (missing joints: identity)."""
+    rots = np.tile(np.eye(3), (len(names), 1, 1))
+    for key, value in pose.items():
+        if key not in names or key in _LEAVES:
+            valid = ", ".join(n for n in names if n not in _LEAVES)
+            raise InputError(f"pose: unknown joint {key!r}; valid joints: {valid}")
+        a = np.asarray(value, dtype=np.float64)
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"pose[{key!r}]: rotation is not finite")
+        if a.shape == (3, 3):
+            if not np.allclose(a @ a.T, np.eye(3), atol=1e-6) or np.linalg.det(a) < 0:
+                raise InputError(f"pose[{key!r}]: 3x3 value is not a rotation matrix")
+            rots[names.index(key)] = a
+        elif a.shape == (3,):
+            r = Rotation.from_euler("xyz", a, degrees=True) if euler_degrees else Rotation.from_rotvec(a)
+            rots[names.index(key)] = r.as_matrix()
+        else:
+            raise InputError(f"pose[{key!r}]: need a (3,) rotation vector or a 3x3 matrix, "
+                             f"got shape {a.shape}")
+    return rots
+
+
+def _joint_transforms(skeleton: Skeleton, pose: dict, euler_degrees: bool,
+                      translation: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """World transforms x -> M[j] x + t[j] of every joint's rigid part; (J,3,3), (J,3)."""
+    rots = _rotation_matrices(pose, skeleton.names, euler_degrees)
+    c = skeleton.joints
+    M = np.empty_like(rots)
+    t = np.empty_like(c)
+    for j, p in enumerate(skeleton.parents):  # parents precede children
+        local_t = c[j] - rots[j] @ c[j]         # rotate about the joint's rest position
+        if p < 0:
+            M[j], t[j] = rots[j], local_t
+        else:
+            M[j] = M[p] @ rots[j]
+            t[j] = M[p] @ local_t + t[p]
+    if translation is not None:
+        t = t + np.asarray(translation, dtype=np.float64).reshape(1, 3)
+    return M, t
+
+
+def pose_body(mesh: Mesh, skeleton: Skeleton, pose: dict, *, euler_degrees: bool = False,
+              translation: np.ndarray | None = None) -> Mesh:
+    """Deform ``mesh`` (a rest body) by linear blend skinning.
+
+    Args:
+        mesh: the rest mesh from :func:`rest_body` (or any mesh in the same
+            rest frame; weights are then recomputed from its vertices).
+        skeleton: the skeleton returned with it.
+        pose: joint name -> rotation of that joint: a (3,) rotation vector
+            (radians; XYZ Euler angles in degrees if ``euler_degrees``) or a
+            (3, 3) matrix, in the joint's rest frame (= world axes, x left,
+            y up, z forward). Missing joints keep their rest orientation.
+            Rotating a joint moves everything below it (the root is
+            ``pelvis``: rotating it turns the whole body about the hips).
+        translation: optional (3,) global offset, metres.
+
+    Returns:
+        A new Mesh with the same faces and vertex order: vertex i of the
+        result corresponds to vertex i of ``mesh``.
+
+    Raises:
+        InputError: unknown joint or malformed rotation.
+    """
+    w = skeleton.weights
+    if w.shape[0] != mesh.n_vertices:
+        w = skinning_weights(mesh.vertices, mesh.faces, skeleton.joints, skeleton.names,
+                             skeleton.parents)
+    M, t = _joint_transforms(skeleton, pose, euler_degrees, translation)
+    used = np.flatnonzero(w.any(axis=0))
+    moved = np.einsum("jab,nb->jna", M[used], mesh.vertices) + t[used][:, None, :]
+    v = np.einsum("nj,jna->na", w[:, used], moved)
+    return Mesh(v, mesh.faces.copy(), name=f"{mesh.name}_posed")
+
+
+def posed_joints(skeleton: Skeleton, pose: dict, *, euler_degrees: bool = False,
+                 translation: np.ndarray | None = None) -> np.ndarray:
+    """(J, 3) joint positions (m) after applying ``pose`` (see :func:`pose_body`)."""
+    M, t = _joint_transforms(skeleton, pose, euler_degrees, translation)
+    # A joint's own rotation fixes its rest position, so its transform places it.
+    return np.einsum("jab,jb->ja", M, skeleton.joints) + t
+
+
+# --------------------------------------------------------------------------- #
+# Named poses
+# --------------------------------------------------------------------------- #
+
+def _rotvec(axis: np.ndarray, degrees: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=np.float64)
+    return a / np.linalg.norm(a) * np.radians(degrees)
+
+
+def _compose(*rotvecs: np.ndarray) -> np.ndarray:
+    """Rotation vector of applying ``rotvecs[0]`` first, then the next ones."""
+    r = Rotation.identity()
+    for rv in rotvecs:
+        r = Rotation.from_rotvec(rv) * r
+    return r.as_rotvec()
+
+
+def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation (rotation vector) taking direction a onto direction b (no twist)."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-12:
+        return np.zeros(3)
+    return axis / s * np.arctan2(s, c)
+
+
+def _arm_ik(side: str, wrist_target: np.ndarray, pole: np.ndarray,
+            hand_dir: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Shoulder/elbow(/wrist) rotations putting the wrist at ``wrist_target``.
+
+    Two-bone IK in the plane of shoulder, target and ``pole`` (the elbow
+    bends towards the pole); rotations are minimal (twist-free), which is
+    what keeps linear blend skinning free of candy-wrapper collapse.
+    """
+    j = dict(zip(JOINT_NAMES, _REST_JOINTS))
+    s = j[f"{side}_shoulder"]
+    rest_dir = j[f"{side}_elbow"] - s
+    rest_dir /= np.linalg.norm(rest_dir)
+    d = wrist_target - s
+    dist = min(np.linalg.norm(d), 0.999 * (_UPPER_ARM + _FOREARM))
+    u = d / np.linalg.norm(d)
+    # Elbow: law of cosines; offset perpendicular to u towards the pole.
+    cos_a = (_UPPER_ARM ** 2 + dist ** 2 - _FOREARM ** 2) / (2 * _UPPER_ARM * dist)
+    perp = pole - (pole @ u) * u
+    perp /= np.linalg.norm(perp)
+    a = np.arccos(np.clip(cos_a, -1.0, 1.0))
+    elbow = s + _UPPER_ARM * (np.cos(a) * u + np.sin(a) * perp)
+    wrist = s + dist * u
+    r_sh = Rotation.from_rotvec(_align(rest_dir, elbow - s))
+    # The elbow rotation acts in the rest frame, before the shoulder's.
+    r_el = Rotation.from_rotvec(_align(rest_dir, r_sh.inv().apply(wrist - elbow)))
+    out = {f"{side}_shoulder": r_sh.as_rotvec(), f"{side}_elbow": r_el.as_rotvec()}
+    if hand_dir is not None:
+        r_arm = r_sh * r_el
+        out[f"{side}_wrist"] = _align(rest_dir, r_arm.inv().apply(hand_dir))
+    return out
+
+
+def _mirror_rotvec(rv: np.ndarray) -> np.ndarray:
+    """The left/right mirror image (x -> -x) of a rotation vector."""
+    return np.asarray(rv) * np.array([1.0, -1.0, -1.0])
+
+
+def _mirror_pose(pose: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    out = {}
+    for k, v in pose.items():
+        if k.startswith("left_"):
+            k = "right_" + k[5:]
+        elif k.startswith("right_"):
+            k = "left_" + k[6:]
+        out[k] = _mirror_rotvec(v)
+    return out
+
+
+def _symmetric(pose_left: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A left-side pose plus its mirror image on the right."""
+    return {**pose_left, **_mirror_pose({k: v for k, v in pose_left.items()
+                                         if k.startswith("left_")})}
+
+
+_X, _Y, _Z = np.eye(3)
+
+
+def _pose_table() -> dict[str, dict[str, np.ndarray]]:
+    j = dict(zip(JOINT_NAMES, _REST_JOINTS))
+    flex_left = np.cross(_ARM_DIR, _Z)  # elbow flexion axis (forearm towards +z), left arm
+    down = 90.0 - _ARM_DROP_DEG       # shoulder rotation that lets the arm hang vertically
+    poses: dict[str, dict[str, np.ndarray]] = {"rest": {}}
+    poses["t_pose"] = _symmetric({"left_shoulder": _rotvec(_Z, _ARM_DROP_DEG)})
+    poses["walk"] = {
+        "left_hip": _rotvec(_X, -25), "left_knee": _rotvec(_X, 10),
+        "right_hip": _rotvec(_X, 15), "right_knee": _rotvec(_X, 35), "right_ankle": _rotvec(_X, 12),
+        "left_shoulder": _compose(_rotvec(_Z, -down + 18), _rotvec(_X, 14)),
+        "right_shoulder": _compose(_rotvec(_Z, down - 18), _rotvec(_X, -18)),
+        "left_elbow": _rotvec(flex_left, 15),
+        "right_elbow": _mirror_rotvec(_rotvec(flex_left, 25)),
+        "spine": _rotvec(_Y, 4), "chest": _rotvec(_Y, 4), "head": _rotvec(_Y, -6),
+    }
+    # Arms hanging straight down, a little forward: forearms and hands rest
+    # against the hips and thighs (a scanner's reconstruction glues them).
+    poses["arms_down_touching"] = _symmetric({
+        "left_shoulder": _compose(_rotvec(_Z, -down - 1.5), _rotvec(_X, -4)),
+        "left_elbow": _rotvec(flex_left, 4),
+    })
+    # Hands on the hips, elbows out: the palms press on the waist.
+    poses["hands_on_hips"] = _symmetric(_arm_ik(
+        "left", np.array([0.175, 1.02, 0.0]), pole=np.array([1.0, 0.2, -0.5]),
+        hand_dir=np.array([-0.35, -0.45, 0.8])))
+    # Sitting (on an invisible chair) with the hands resting on the thighs.
+    sit = _symmetric({"left_hip": _rotvec(_X, -72), "left_knee": _rotvec(_X, 78)})
+    sit["spine"] = _rotvec(_X, 6)
+    probe = Skeleton(JOINT_NAMES, _PARENTS, _REST_JOINTS, np.zeros((0, len(JOINT_NAMES))))
+    pj = dict(zip(JOINT_NAMES, posed_joints(probe, sit)))
+    on_thigh = pj["left_hip"] + 0.7 * (pj["left_knee"] - pj["left_hip"]) + np.array([0.02, 0.075, 0])
+    # The arms hang from the (leaning) chest: solve their IK in its frame.
+    M, t = _joint_transforms(probe, sit, False, None)
+    ci = JOINT_NAMES.index("chest")
+    arms = _arm_ik("left", M[ci].T @ (on_thigh - t[ci]), pole=M[ci].T @ np.array([0.6, 0.0, -1.0]),
+                   hand_dir=M[ci].T @ np.array([-0.1, -0.35, 1.0]))
+    sit.update(_symmetric(arms))
+    poses["sit"] = sit
+    poses["wave"] = {
+        "right_shoulder": _rotvec(_Z, -70), "right_elbow": _rotvec(_Z, -60),
+        "right_wrist": _rotvec(_Z, 12),
+        "left_shoulder": _rotvec(_Z, -down + 25), "head": _rotvec(_Y, -12),
+    }
+    return poses
+
+
+POSE_NAMES = ("rest", "t_pose", "walk", "arms_down_touching", "hands_on_hips", "sit", "wave")
+
+
+def named_pose(name: str) -> dict[str, np.ndarray]:
+    """A predefined pose for :func:`pose_body`: joint name -> (3,) rotation vector (rad).
+
+    ``rest`` (A-pose), ``t_pose``, ``walk``, ``arms_down_touching`` (hands
+    and forearms against the thighs and hips), ``hands_on_hips`` (palms on
+    the waist), ``sit`` (thighs horizontal, hands on the thighs) and
+    ``wave`` (right hand raised). The touching poses are the hard cases for
+    matching: a scan's reconstruction merges the touching parts.
+    """
+    table = _pose_table()
+    if name not in table:
+        raise InputError(f"unknown pose {name!r}; choose one of: {', '.join(POSE_NAMES)}")
+    return {k: np.array(v, dtype=np.float64) for k, v in table[name].items()}
+
+
+# --------------------------------------------------------------------------- #
+# Public constructors
+# --------------------------------------------------------------------------- #
+
+def rest_body(target_vertices: int = 8000, seed: int = 0) -> tuple[Mesh, Skeleton]:
+    """The generated humanoid template in its rest A-pose, and its skeleton.
+
+    Args:
+        target_vertices: approximate vertex count (within ~3 %); at least 1000.
+        seed: body-shape variant: 0 is the canonical body (1.745 m tall);
+            other seeds scale the height by up to +-6 % and the girth of
+            torso, head, arms and legs independently by -10 %..+12 %. Each
+            variant is meshed independently (no vertex correspondence
+            between variants).
+
+    Returns:
+        mesh: closed, connected, manifold genus-0 triangle mesh, metres,
+            x = left, y = up, z = forward, soles at y = 0. Vertex order:
+            the left half (x > 0), the midline (x = 0), then the mirror
+            images of the left half in the same order.
+        skeleton: joints and LBS weights for :func:`pose_body`.
+
+    Deterministic: the same arguments give the same mesh (results are cached
+    per process; each call returns fresh copies).
+    """
+    if int(target_vertices) != target_vertices or target_vertices < 1000:
+        raise InputError(f"target_vertices must be an integer >= 1000, got {target_vertices!r}")
+    v, f, w = _build_rigged(int(target_vertices), int(seed))
+    s, _ = _shape_factors(int(seed))
+    skeleton = Skeleton(JOINT_NAMES, _PARENTS.copy(), _REST_JOINTS * s, w.copy())
+    return Mesh(v.copy(), f.copy(), name=f"humanoid_s{seed}"), skeleton
+
+
+@functools.lru_cache(maxsize=4)
+def _build_rigged(target_vertices: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    v, f = _build_body(target_vertices, seed)
+    s, _ = _shape_factors(seed)
+    w = skinning_weights(v, f, _REST_JOINTS * s)
+    w.setflags(write=False)
+    return v, f, w
+
+
+def symmetry_map(mesh: Mesh) -> np.ndarray:
+    """Left/right mirror correspondence of a rest-pose body.
+
+    Vertex i maps to the vertex nearest to the mirror image (x -> -x) of
+    vertex i. Meaningful for the rest template (symmetric about x = 0), not
+    for posed meshes.
+
+    Returns:
+        (n,) int64 vertex indices.
+    """
+    v = mesh.vertices
+    _, idx = cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))
+    return idx.astype(np.int64)

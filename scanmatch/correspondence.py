@@ -18,10 +18,10 @@ def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 1024,
                  candidates: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean nearest neighbour of each query row among reference rows.
 
-    Brute force, so the cost is predictable (a KD-tree in 20-50 dimensions
-    is fast on well-aligned embeddings but degrades by 100x on poorly
-    aligned ones): float32 matrix products shortlist ``candidates`` rows,
-    which are then ranked exactly in float64.
+    Brute force, so the cost is predictable: a KD-tree in 20-50 dimensions
+    is faster on well-aligned embeddings but several times slower on poorly
+    aligned ones (measured on SHREC'16). float32 matrix products shortlist
+    ``candidates`` rows per query, which are then ranked exactly in float64.
 
     Args:
         query: (p, d) float.

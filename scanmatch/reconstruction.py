@@ -169,7 +169,7 @@ def _largest_component_faces(n_vertices: int, faces: np.ndarray) -> tuple[np.nda
 def _face_components(n_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
     """Vertex labels of the components of the graph of face edges (isolated vertices alone)."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    adj = sp.coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
+    adj = sp.coo_matrix((np.ones(len(e), dtype=np.float32), (e[:, 0], e[:, 1])),
                         shape=(n_vertices, n_vertices)).tocsr()
     n, labels = connected_components(adj, directed=False)
     return int(n), labels
@@ -188,6 +188,23 @@ def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     c = vertices.mean(axis=0)
     a, b, d = (vertices[faces[:, i]] - c for i in range(3))
     return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
+
+
+def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unique undirected edges of the triangles.
+
+    Returns:
+        ``(edges (E, 2) int64 sorted pairs, inverse (3m,) edge of each
+        half-edge, ordered as faces[:, [0,1]], [1,2], [2,0] stacked,
+        counts (E,) faces per edge)``. Integer keys instead of
+        ``np.unique(axis=0)``, which is ~10x slower.
+    """
+    a = faces.T.ravel()
+    b = faces[:, [1, 2, 0]].T.ravel()
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    base = np.int64(max(int(hi.max()) + 1, 1)) if len(hi) else np.int64(1)
+    keys, inverse, counts = np.unique(lo * base + hi, return_inverse=True, return_counts=True)
+    return np.stack([keys // base, keys % base], axis=1), inverse.ravel(), counts
 
 
 # --------------------------------------------------------------------------- #
@@ -417,14 +434,21 @@ def _orientation_signs(points: np.ndarray, normals: np.ndarray, spacing: float, 
     roots = np.unique(comp, return_index=True)[1]
     link = sp.coo_matrix((np.ones(n_comp), (np.full(n_comp, nq), roots)), shape=(nq + 1, nq + 1))
     forest = sp.bmat([[mst, None], [None, sp.csr_matrix((1, 1))]]).tocsr() + link.tocsr()
-    order, pred = breadth_first_order(forest, nq, directed=False, return_predecessors=True)
-    flip = np.einsum("ij,ij->i", m, m[np.where(pred[:nq] >= 0, pred[:nq], 0) % nq]) < 0
-    sign = np.ones(nq + 1)
-    for v in order[1:]:  # parents precede children in BFS order
-        p = pred[v]
-        if p != nq:
-            sign[v] = -sign[p] if flip[v] else sign[p]
-    m *= sign[:nq, None]
+    _, pred = breadth_first_order(forest, nq, directed=False, return_predecessors=True)
+    parent = pred[:nq].astype(np.int64)
+    is_root = parent == nq
+    parent[is_root] = np.flatnonzero(is_root)  # tree roots are their own parents
+    sign = np.where(np.einsum("ij,ij->i", m, m[parent]) < 0, -1.0, 1.0)
+    sign[is_root] = 1.0
+    # sign(v) = product of the edge signs on v's path to its root, by pointer
+    # jumping: log2(depth) vectorised steps instead of a Python loop.
+    while True:
+        grand = parent[parent]
+        sign = sign * sign[parent]
+        if np.array_equal(grand, parent):
+            break
+        parent = grand
+    m *= sign[:, None]
     centre = points.mean(axis=0)
     flux = np.bincount(comp, weights=np.einsum("ij,ij->i", q - centre, m), minlength=n_comp)
     m *= np.where(flux < 0, -1.0, 1.0)[comp][:, None]
@@ -442,7 +466,7 @@ def _orientation_signs(points: np.ndarray, normals: np.ndarray, spacing: float, 
 
 def estimate_normals(points: np.ndarray, *, normals: np.ndarray | None = None, k: int = 20,
                      radius_factor: float = 8.0, orient: str = "outward",
-                     coarse_target: int = 20_000, graph_k: int = 10) -> tuple[np.ndarray, dict]:
+                     coarse_target: int = 250_000, graph_k: int = 8) -> tuple[np.ndarray, dict]:
     """Unit normals with a consistent outward orientation.
 
     Directions: Open3D PCA over a hybrid search (at most ``k`` neighbours
@@ -635,24 +659,28 @@ def _non_manifold_vertex_count(n_vertices: int, faces: np.ndarray) -> int:
     m = len(faces)
     if m == 0:
         return 0
-    wedge = np.arange(3 * m).reshape(m, 3)  # wedge of (face, corner)
-    # Half-edges (a -> b) of face f, with the wedges of a and b in f.
-    a = faces.ravel()
-    b = faces[:, [1, 2, 0]].ravel()
-    wa = wedge.ravel()
-    wb = wedge[:, [1, 2, 0]].ravel()
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    # Half-edge h = c * m + f runs from corner c to corner c+1 of face f; its
+    # wedges are (f, c) and (f, c+1), numbered corner * m + face.
+    _, inverse, _ = _edges(faces)
+    a = faces.T.ravel()
+    b = faces[:, [1, 2, 0]].T.ravel()
+    h = np.arange(3 * m)
+    wa = h
+    wb = ((h // m + 1) % 3) * m + h % m
+    # Orient every half-edge's wedge pair by vertex so copies of an edge line up.
     w_lo = np.where(a < b, wa, wb)
     w_hi = np.where(a < b, wb, wa)
-    order = np.lexsort((hi, lo))
-    lo, hi, w_lo, w_hi = lo[order], hi[order], w_lo[order], w_hi[order]
-    same = (lo[1:] == lo[:-1]) & (hi[1:] == hi[:-1])  # consecutive copies of one edge
+    order = np.argsort(inverse, kind="stable")
+    e_sorted = inverse[order]
+    w_lo, w_hi = w_lo[order], w_hi[order]
+    same = e_sorted[1:] == e_sorted[:-1]  # consecutive copies of one edge
     src = np.concatenate([w_lo[:-1][same], w_hi[:-1][same]])
     dst = np.concatenate([w_lo[1:][same], w_hi[1:][same]])
-    g = sp.coo_matrix((np.ones(len(src), dtype=np.int8), (src, dst)), shape=(3 * m, 3 * m))
+    g = sp.coo_matrix((np.ones(len(src), dtype=np.float32), (src, dst)), shape=(3 * m, 3 * m))
     _, wl = connected_components(g.tocsr(), directed=False)
-    pairs = np.unique(np.stack([faces.ravel(), wl]), axis=1)  # (vertex, wedge group)
-    return int((np.bincount(pairs[0], minlength=n_vertices) > 1).sum())
+    vert = faces.T.ravel()  # vertex of wedge corner * m + face
+    pairs = np.unique(vert * np.int64(3 * m) + wl)  # distinct (vertex, wedge group)
+    return int((np.bincount(pairs // (3 * m), minlength=n_vertices) > 1).sum())
 
 
 def topology_report(mesh: Mesh) -> dict:
@@ -687,12 +715,9 @@ def topology_report(mesh: Mesh) -> dict:
                 "closed": True, "consistently_oriented": True}
     used = np.zeros(nv, dtype=bool)
     used[f.ravel()] = True
-    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    undirected = np.sort(directed, axis=1)
-    edges, inverse, counts = np.unique(undirected, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
+    edges, inverse, counts = _edges(f)
     # Consistent orientation: each interior edge is traversed once each way.
-    forward = directed[:, 0] < directed[:, 1]
+    forward = f.T.ravel() < f[:, [1, 2, 0]].T.ravel()
     n_forward = np.bincount(inverse, weights=forward, minlength=len(edges))
     interior = counts == 2
     oriented = bool((n_forward[interior] == 1).all())
@@ -765,28 +790,78 @@ def _meshset(vertices: np.ndarray, faces: np.ndarray):
     return ms
 
 
-def _clean_meshset(ms) -> None:
-    """Duplicates, null faces, unreferenced vertices, then non-manifold repair until stable."""
+def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """Faces without repeats: one copy of same-orientation repeats, none of opposite ones.
+
+    Poisson emits zero-thickness membranes as pairs of oppositely oriented
+    copies of the same triangles (where normals of two facing sheets
+    disagree); keeping one copy, as pymeshlab's duplicate removal does,
+    leaves a surface that cannot be oriented. Removing both opens a hole
+    instead, which the hole filler may close.
+
+    Returns:
+        (kept faces, number of faces dropped).
+    """
+    if len(faces) == 0:
+        return faces, 0
+    srt = np.sort(faces, axis=1)
+    base = np.int64(int(faces.max()) + 1)
+    key = (srt[:, 0] * base + srt[:, 1]) * base + srt[:, 2] if base < 2 ** 21 else None
+    if key is None:
+        _, inv = np.unique(srt, axis=0, return_inverse=True)
+    else:
+        _, inv = np.unique(key, return_inverse=True)
+    inv = inv.ravel()
+    # Orientation parity: rotate each face so its smallest index comes first.
+    r = np.argmin(faces, axis=1)
+    rot = faces[np.arange(len(faces))[:, None], (r[:, None] + np.arange(3)) % 3]
+    parity = (rot[:, 1] < rot[:, 2]).astype(np.int64)
+    n_groups = int(inv.max()) + 1
+    count = np.bincount(inv, minlength=n_groups)
+    ones = np.bincount(inv, weights=parity, minlength=n_groups)
+    mixed = (ones > 0) & (ones < count)
+    first = np.zeros(len(faces), dtype=bool)
+    first[np.unique(inv, return_index=True)[1]] = True
+    keep = first & ~mixed[inv]
+    return faces[keep], int(len(faces) - keep.sum())
+
+
+def _clean_meshset(ms) -> int:
+    """Duplicates, null faces, unreferenced vertices, then non-manifold repair until stable.
+
+    Returns the number of duplicate faces dropped.
+    """
     ms.meshing_remove_duplicate_vertices()
-    ms.meshing_remove_duplicate_faces()
+    v, f = _ms_arrays(ms)
+    f2, dropped = _drop_duplicate_faces(f)
+    if dropped:
+        _replace_mesh(ms, v, f2)
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
     for _ in range(4):
         _, f = _ms_arrays(ms)
         if len(f) == 0:
-            return
+            break
         if _nm_edges(f) == 0 and _non_manifold_vertex_count(ms.current_mesh().vertex_number(), f) == 0:
-            return
+            break
         ms.meshing_repair_non_manifold_edges(method="Remove Faces")
         ms.meshing_repair_non_manifold_vertices(vertdispratio=0.0)
         ms.meshing_remove_null_faces()
         ms.meshing_remove_unreferenced_vertices()
+    return dropped
+
+
+def _replace_mesh(ms, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Swap the current mesh of ``ms`` for the given arrays."""
+    import pymeshlab
+
+    ms.clear()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.ascontiguousarray(vertices, dtype=np.float64),
+                               face_matrix=np.ascontiguousarray(faces, dtype=np.int32)))
 
 
 def _nm_edges(faces: np.ndarray) -> int:
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
-    return int((counts > 2).sum())
+    return int((_edges(faces)[2] > 2).sum())
 
 
 def _keep_largest(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -899,10 +974,9 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
         if method_used == "isotropic":
             work.meshing_isotropic_explicit_remeshing(
                 iterations=int(iterations), adaptive=False, targetlen=pymeshlab.PureValue(edge),
-                featuredeg=60.0, checksurfdist=True, maxsurfdist=pymeshlab.PureValue(edge))
+                featuredeg=60.0, checksurfdist=False)  # the distance check is 8x slower
         else:
-            chi = len(v) - len(np.unique(np.sort(np.concatenate(
-                [f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)) + len(f)
+            chi = len(v) - len(_edges(f)[0]) + len(f)
             work.meshing_decimation_quadric_edge_collapse(
                 targetfacenum=int(max(4, round(len(f) * N / len(v)) if not attempts
                                       else 2 * N - 2 * chi)),
