@@ -594,8 +594,9 @@ def skinning_weights(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray
     weights are then averaged over the mesh so they vary smoothly.
 
     Args:
-        vertices: (n, 3) rest positions, metres. faces: (m, 3) int.
-        joints: (J, 3) rest joint positions.
+        vertices: (n, 3) rest positions, metres. faces: (m, 3) int (may be
+            empty: then no smoothing).
+        joints: (J, 3) rest joint positions; names/parents: the hierarchy.
 
     Returns:
         (n, J) float64, rows sum to 1, at most 4 non-zeros per row; the
@@ -620,7 +621,9 @@ def skinning_weights(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray
         w[:, owner[col]] += w_bone[:, col]
     w /= w.sum(axis=1, keepdims=True)
     adj = vertex_adjacency(len(vertices), faces)
-    avg = sp.diags(1.0 / np.asarray(adj.sum(axis=1)).ravel()) @ adj
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    # Neighbour average; an isolated vertex (e.g. of a point cloud) keeps its own weights.
+    avg = sp.diags(1.0 / np.maximum(deg, 1.0)) @ adj + sp.diags((deg == 0).astype(float))
     for _ in range(_SKIN_SMOOTHING):
         w = 0.5 * w + 0.5 * (avg @ w)
     # Keep the strongest few influences: sparse, and no faint far-away pulls.
@@ -681,7 +684,8 @@ def pose_body(mesh: Mesh, skeleton: Skeleton, pose: dict, *, euler_degrees: bool
             rest frame; weights are then recomputed from its vertices).
         skeleton: the skeleton returned with it.
         pose: joint name -> rotation of that joint: a (3,) rotation vector
-            (radians; XYZ Euler angles in degrees if ``euler_degrees``) or a
+            (radians; extrinsic x-y-z Euler angles in degrees if
+            ``euler_degrees``) or a
             (3, 3) matrix, in the joint's rest frame (= world axes, x left,
             y up, z forward). Missing joints keep their rest orientation.
             Rotating a joint moves everything below it (the root is
@@ -799,8 +803,9 @@ def _symmetric(pose_left: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 _X, _Y, _Z = np.eye(3)
 
 
+@functools.lru_cache(maxsize=1)
 def _pose_table() -> dict[str, dict[str, np.ndarray]]:
-    j = dict(zip(JOINT_NAMES, _REST_JOINTS))
+    """All named poses (rotation vectors); the walk has the left leg forward."""
     flex_left = np.cross(_ARM_DIR, _Z)  # elbow flexion axis (forearm towards +z), left arm
     down = 90.0 - _ARM_DROP_DEG       # shoulder rotation that lets the arm hang vertically
     poses: dict[str, dict[str, np.ndarray]] = {"rest": {}}
@@ -824,7 +829,8 @@ def _pose_table() -> dict[str, dict[str, np.ndarray]]:
     poses["hands_on_hips"] = _symmetric(_arm_ik(
         "left", np.array([0.175, 1.02, 0.0]), pole=np.array([1.0, 0.2, -0.5]),
         hand_dir=np.array([-0.35, -0.45, 0.8])))
-    # Sitting (on an invisible chair) with the hands resting on the thighs.
+    # Sitting on an invisible stool (thighs 72 degrees up) with the hands resting
+    # on the thighs.
     sit = _symmetric({"left_hip": _rotvec(_X, -72), "left_knee": _rotvec(_X, 78)})
     sit["spine"] = _rotvec(_X, 6)
     probe = Skeleton(JOINT_NAMES, _PARENTS, _REST_JOINTS, np.zeros((0, len(JOINT_NAMES))))
@@ -853,7 +859,7 @@ def named_pose(name: str) -> dict[str, np.ndarray]:
 
     ``rest`` (A-pose), ``t_pose``, ``walk``, ``arms_down_touching`` (hands
     and forearms against the thighs and hips), ``hands_on_hips`` (palms on
-    the waist), ``sit`` (thighs horizontal, hands on the thighs) and
+    the waist), ``sit`` (thighs nearly horizontal, hands on the thighs) and
     ``wave`` (right hand raised). The touching poses are the hard cases for
     matching: a scan's reconstruction merges the touching parts.
     """

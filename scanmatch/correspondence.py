@@ -245,3 +245,21 @@ def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_
     flipped = orientation_score(part_vertices, part_faces, full_vertices, full_faces, mirrored)
     info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept)}
     return (mirrored if flipped > kept else match), info
+
+
+def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray) -> float:
+    """Mean |d_M(s, x) - d_N(pi(s), pi(x))| over sources s and all part vertices x.
+
+    The classic isometry test, restricted to a few sources so it is cheap:
+    a map with a swapped or folded limb stretches some distances a lot,
+    the right map keeps them. Same length unit in, same unit out.
+
+    Args:
+        part_distances: (s, p) float geodesics on the part from s sources.
+        full_distances: (s, n) float geodesics on the full shape from the
+            sources' images ``match[sources]``.
+        match: (p,) int the map.
+    """
+    diff = np.abs(part_distances - full_distances[:, match])
+    finite = np.isfinite(diff)  # disconnected pieces have infinite distances
+    return float(diff[finite].mean()) if finite.any() else float("inf")

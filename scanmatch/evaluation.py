@@ -87,6 +87,18 @@ def _heat_solver(vertices: np.ndarray, faces: np.ndarray, allow_disconnected: bo
     return solver, (labels if n_comp > 1 else None)
 
 
+def heat_distance_solver(vertices: np.ndarray, faces: np.ndarray):
+    """A prefactored heat-method solver: ``solver.compute_distance(source) -> (n,)``.
+
+    Plain cotangent operators (no intrinsic Delaunay), for repeated cheap
+    queries on a valid, connected mesh, e.g. ranking candidate maps.
+    """
+    import potpourri3d as pp3d
+
+    return pp3d.MeshHeatMethodDistanceSolver(np.asarray(vertices, dtype=np.float64),
+                                             np.asarray(faces, dtype=np.int64), t_coef=1.0, use_robust=False)
+
+
 def geodesic_from_sources(vertices: np.ndarray, faces: np.ndarray, sources: np.ndarray, *,
                           allow_disconnected: bool = False) -> np.ndarray:
     """Heat-method geodesic distances from a few source vertices.

@@ -34,15 +34,17 @@ class MatchOptions:
     rank_cap: float = 0.9            # r <= rank_cap * k: the area ratio may exceed 1
     shot_radius: float | None = None  # relative to sqrt(full area); None = area+resolution rule
     mu: float = 1.0
-    max_iter: int = 300
-    inner_iter: int = 8
-    starts: int = 1
+    max_iter: int = 150
+    inner_iter: int = 4
+    starts: int = 3                  # solver seeds
+    coarse_ks: tuple = (30,)         # also start from these coarse basis sizes
+    select_rounds: int = 2           # refinement rounds before choosing among candidates
+    select_sources: int = 24         # geodesic sources of the distortion test
     refine_rounds: int = 5
     refine_fraction: float = 0.1
     refine_keep: float = 0.9
-    refine_iter: int = 100
+    refine_iter: int = 60
     icp_rounds: int = 0
-    select: str = "orientation"     # how to pick among starts: "orientation" | "objective"
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
     seed: int = 0
     cache: bool = True
@@ -126,6 +128,7 @@ class PreparedShape:
     basis: Eigenbasis
     area: float
     descriptors: np.ndarray
+    geodesic_solver: object = None  # built on first use (candidate selection)
 
 
 def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
@@ -219,58 +222,102 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter)
         samples = corr.farthest_point_sampling(partial.mesh.vertices,
                                                max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
+        # Candidates: several seeds, each solved at the full k and from a coarse
+        # basis; a few refinement rounds each, then the least distorting map
+        # (geodesic isometry test, no ground truth) finishes the refinement.
+        plans = [(seed, coarse) for seed in range(opts.seed, opts.seed + opts.starts)
+                 for coarse in dict.fromkeys([None, *opts.coarse_ks])]
+        select_rounds = min(opts.select_rounds, opts.refine_rounds) if len(plans) > 1 else opts.refine_rounds
         candidates = []
-        for start in range(opts.starts):
+        for seed, coarse in plans:
+            k0 = min(coarse or opts.k, opts.k)
+            phi0, psi0 = _truncate(phi, k0), _truncate(psi, k0)
+            evals0 = psi0.evals / psi0.evals[-1]
+            r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
             t0 = time.perf_counter()
-            res = solve_partial(evals, A, B, r, options=solver_opts, seed=opts.seed + start)
+            res = solve_partial(evals0, A[:k0], B[:k0], r0, options=solver_opts, seed=seed)
             timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
-            Q, refine_iterations = _refine(phi, psi, evals, res.Q, r, samples, opts)
+            Q, n_iter = res.Q, 0
+            if k0 < opts.k:
+                # Coarse to fine: the coarse map initialises the full basis (Procrustes).
+                Q, n_iter = _refine(phi0, psi0, evals0, Q, r0, samples, opts, select_rounds)
+                sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
+                Q = corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r], np.ones(len(samples)))
+            else:
+                Q, n_iter = _refine(phi, psi, evals, Q, r, samples, opts, select_rounds)
             timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
-            candidates.append((res, Q, refine_iterations))
+            candidates.append([res, Q, n_iter])
         t0 = time.perf_counter()
-        scores = []
-        for res, Q, _ in candidates:
-            match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
-            if len(candidates) == 1:
-                scores.append(0.0)
-            elif opts.select == "objective":
-                scores.append(-res.objective)
-            else:  # orientation: mirrored or partly flipped maps score low
-                scores.append(corr.orientation_score(partial.mesh.vertices, partial.mesh.faces,
-                                                     full.mesh.vertices, full.mesh.faces, match))
-            if scores[-1] == max(scores):
-                best_match, best = match, (res, Q, _)
-        timings["map"] = time.perf_counter() - t0
+        if len(candidates) > 1:
+            part_d, src = _part_geodesics(partial, opts.select_sources)
+            full_solver = _geodesic_solver(full)
+            test_rows = np.arange(0, partial.mesh.n_vertices, 3)
+            scores = []
+            for res, Q, _ in candidates:
+                # The distortion test needs the map on the sources and on a dense subset.
+                src_match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=src)
+                test_match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=test_rows)
+                full_d = np.array([full_solver.compute_distance(int(j)) for j in src_match])
+                scores.append(corr.geodesic_distortion(part_d[:, test_rows], full_d, test_match))
+            best = candidates[int(np.argmin(scores))]
+        else:
+            best = candidates[0]
+        timings["select"] = time.perf_counter() - t0
         res, Q, refine_iterations = best
-        match = best_match
+        t0 = time.perf_counter()
+        Q, more = _refine(phi, psi, evals, Q, r, samples, opts, opts.refine_rounds - select_rounds)
+        refine_iterations += more
+        if opts.icp_rounds:
+            ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
+            Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
+        timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
+        timings["map"] = time.perf_counter() - t0
         iterations = sum(c[0].iterations for c in candidates)
-        refine_iterations = sum(c[2] for c in candidates)
+        refine_iterations += sum(c[2] for c in candidates if c is not best)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
                        refine_iterations=refine_iterations, objective=res.objective, timings=timings)
 
 
+def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
+    """The first k eigenpairs of a basis."""
+    return Eigenbasis(basis.evals[:k], basis.evecs[:, :k], basis.mass)
+
+
 def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, r: int,
-            samples: np.ndarray, opts: MatchOptions) -> tuple[np.ndarray, int]:
+            samples: np.ndarray, opts: MatchOptions, rounds: int) -> tuple[np.ndarray, int]:
     """The paper's refinement: matched samples -> heat kernels -> re-solve, warm-started."""
     iterations = 0
-    if opts.refine_rounds:
-        t_heat = opts.heat_time / psi.evals[-1]
-        refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
-        for _ in range(opts.refine_rounds):
-            # Only the samples' matches feed the next round: map just those.
-            sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=samples)
-            anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
-            A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
-            B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)
-            res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)
-            iterations += res.iterations
-            Q = res.Q
-    if opts.icp_rounds:
-        ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
-        Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
+    t_heat = opts.heat_time / psi.evals[-1]
+    refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+    for _ in range(rounds):
+        # Only the samples' matches feed the next round: map just those.
+        sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=samples)
+        anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
+        A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
+        B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)
+        res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)
+        iterations += res.iterations
+        Q = res.Q
     return Q, iterations
+
+
+def _geodesic_solver(shape: PreparedShape):
+    if shape.geodesic_solver is None:
+        from .evaluation import heat_distance_solver
+
+        shape.geodesic_solver = heat_distance_solver(shape.mesh.vertices, shape.mesh.faces)
+    return shape.geodesic_solver
+
+
+def _part_geodesics(shape: PreparedShape, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesics on the part from ``count`` well-spread sources: (count, p), sources."""
+    sources = corr.farthest_point_sampling(shape.mesh.vertices, count)
+    solver = _geodesic_solver(shape)
+    return np.array([solver.compute_distance(int(s)) for s in sources]), sources
 
 
 def options_dict(opts: MatchOptions) -> dict:

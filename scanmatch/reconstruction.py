@@ -8,10 +8,10 @@ JSON-friendly figures for the run report:
    optional voxel downsampling, keep the largest DBSCAN cluster. Returns
    indices into the *input* points (and, per input point, the kept point it
    was merged into) so that every raw point can later get a match or -1.
-2. :func:`estimate_normals`: PCA normals and a fast, consistent outward
-   orientation (minimum-spanning-tree propagation on a voxel subset whose
-   cost penalises jumps between facing surfaces, then a per-component sign
-   from the divergence theorem).
+2. :func:`estimate_normals`: PCA (or scanner) normals and a fast,
+   consistent outward orientation (vectorised minimum-spanning-tree sign
+   propagation whose cost penalises jumps between facing surfaces, then a
+   per-component sign from the divergence theorem).
 3. :func:`reconstruct_mesh`: screened Poisson (trimmed by density and by
    distance to the samples, since Poisson balloons over unseen soles and
    holes) or ball pivoting; keeps the largest component.
@@ -241,6 +241,7 @@ def scale_estimate(points: np.ndarray) -> float:
 # --------------------------------------------------------------------------- #
 
 def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
+                 voxel_factor: float = 0.0,
                  voxel: float | None = None,
                  nb_neighbors: int = 20,
                  std_ratio: float = 2.0,
@@ -248,43 +249,55 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
                  dbscan_factor: float = 4.0,
                  min_cluster_fraction: float = 0.01,
                  keep_largest: bool = True,
-                 min_points: int = 1000) -> tuple[np.ndarray, np.ndarray, dict]:
+                 reattach_factor: float = 4.0,
+                 min_points: int = 1000) -> tuple[dict[str, np.ndarray], dict]:
     """Remove invalid rows, outliers and stray clusters; optionally downsample.
 
     Steps, in order: non-finite rows; Open3D statistical outlier removal
     (mean distance to ``nb_neighbors`` neighbours above the global mean by
     more than ``std_ratio`` standard deviations); Open3D radius outlier
     removal (too few neighbours within ``radius_factor`` spacings); optional
-    voxel downsampling (voxel edge ``voxel`` spacings; the member nearest the
-    voxel centroid represents it); Open3D DBSCAN (eps ``dbscan_factor``
+    voxel downsampling (voxel edge ``voxel_factor`` spacings; the member
+    nearest the voxel centroid represents it); Open3D DBSCAN (eps ``dbscan_factor``
     spacings of the remaining points) keeping the largest cluster, or every
     cluster holding at least ``min_cluster_fraction`` of the points when
-    ``keep_largest`` is False.
+    ``keep_largest`` is False. Finally, points the outlier filters removed
+    but that lie within ``reattach_factor`` spacings of a kept point are
+    *reattached*: they stay out of ``kept_index`` (reconstruction never sees
+    them) but inherit that kept point's match, since the statistical test
+    always removes a few percent of genuine surface samples too.
 
     Args:
         points: (n, 3) float raw scan, any units; NaN/inf rows allowed.
         normals: optional (n, 3) scanner normals. Only their shape is checked:
             the result is an index the caller applies to them as well.
-        voxel: voxel edge in spacings (e.g. 2.0 keeps about a quarter of the
-            points); None or 0 keeps every surviving point.
+        voxel_factor: voxel edge in spacings (on a randomly sampled surface
+            3.0 keeps about 45% of the points, 4.0 30%, 6.0 15%); 0 keeps every
+            surviving point.
+        voxel: alias of ``voxel_factor`` (wins when given).
         nb_neighbors, std_ratio: statistical outlier removal parameters.
         radius_factor: radius of the radius outlier test, in spacings.
         dbscan_factor: DBSCAN eps, in spacings.
         min_cluster_fraction: smallest cluster kept when ``keep_largest`` is False.
         keep_largest: keep only the largest DBSCAN cluster (a scan of one body).
+        reattach_factor: reattachment distance in spacings (0 disables); the
+            default equals the DBSCAN eps: "connected to the kept surface".
         min_points: fewer kept points than this is an error.
 
     Returns:
-        ``(kept_index, merged_into, figures)``:
+        ``(kept, figures)``; ``kept`` holds two arrays:
 
-        - ``kept_index`` (q,) int64: ascending rows of the input ``points``
-          that are kept (voxel representatives when downsampling).
-        - ``merged_into`` (n,) int64: for every input row, the position in
-          ``kept_index`` of the kept point it is represented by (itself, or
-          its voxel's representative), -1 if it was discarded (non-finite,
-          outlier, other cluster). A per-kept-point map ``m`` (q,) extends to
-          all input points as ``np.where(merged_into >= 0, m[merged_into], -1)``.
-        - ``figures``: counts per step, spacing, seconds.
+        - ``kept["kept_index"]`` (q,) int64: ascending rows of the input
+          ``points`` that are kept (voxel representatives when downsampling).
+        - ``kept["merged_into"]`` (n,) int64: for every input row, the
+          position in ``kept_index`` of the kept point it is represented by
+          (itself, its voxel's representative, or the nearest kept point
+          when reattached), -1 if it was discarded (non-finite, outlier far
+          from the surface, other cluster). A per-kept-point map ``m``
+          (q,) extends to all input points as
+          ``np.where(merged_into >= 0, m[merged_into], -1)``.
+
+        ``figures``: counts per step, spacing, seconds.
 
     Raises:
         InputError: (``clean: ...``) empty input, all rows non-finite, every
@@ -333,8 +346,10 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
             f"{radius_factor:g} spacings")
 
     # Voxel downsampling: kept = representatives, group = which one each survivor maps to.
-    if voxel:
-        rep, group = _voxel_groups(pts[rows], float(voxel) * spacing)
+    if voxel is not None:
+        voxel_factor = voxel
+    if voxel_factor and voxel_factor > 0:
+        rep, group = _voxel_groups(pts[rows], float(voxel_factor) * spacing)
         kept = rows[rep]
         cluster_spacing = _spacing(pts[kept]) or spacing
     else:
@@ -363,6 +378,15 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
 
     merged_into = np.full(n, -1, dtype=np.int64)
     merged_into[rows] = new_pos[group]
+    reattached = 0
+    if reattach_factor > 0 and len(kept):
+        lost = np.flatnonzero(np.isfinite(pts).all(axis=1) & (merged_into < 0))
+        if len(lost):
+            dist, near = cKDTree(pts[kept]).query(pts[lost],
+                                                  distance_upper_bound=float(reattach_factor * spacing))
+            close = np.isfinite(dist)
+            merged_into[lost[close]] = near[close]
+            reattached = int(close.sum())
     if len(kept) < min_points:
         raise InputError(f"clean: only {len(kept)} points left after cleaning (need at least "
                          f"{min_points}); the scan is too sparse or mostly outliers")
@@ -375,11 +399,12 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
         "clusters_found": int(len(sizes)),
         "cluster_removed": cluster_removed,
         "points_kept": int(len(kept)),
+        "reattached": reattached,
         "input_points_discarded": int((merged_into < 0).sum()),
         "spacing": spacing,
         "seconds": round(time.perf_counter() - t0, 3),
     }
-    return kept.astype(np.int64), merged_into, figures
+    return {"kept_index": kept.astype(np.int64), "merged_into": merged_into}, figures
 
 
 # --------------------------------------------------------------------------- #
@@ -390,17 +415,26 @@ def _orientation_signs(points: np.ndarray, normals: np.ndarray, spacing: float, 
                        coarse_target: int, graph_k: int) -> tuple[np.ndarray, int, int]:
     """Signs (n,) of ``normals`` making them consistently outward.
 
-    Hoppe-style propagation along a minimum spanning tree of a kNN graph, on
-    a voxel subset of about ``coarse_target`` points (fast, and smoother than
-    the raw samples). The edge cost ``1 - |n_i.n_j| + |n_i.e| + |n_j.e|``
-    (``e`` the unit edge direction) is low along one smooth surface and high
-    between two facing surfaces (an arm close to the torso), whose normals
-    are parallel too but whose edge runs along them: so the tree does not
-    jump across gaps, where propagation would flip a whole part inward. Each
-    tree component then gets the global sign that makes the flux
+    Hoppe-style propagation along a minimum spanning tree of the kNN graph
+    (Open3D's consistent-tangent-plane does the same but takes ~11 s for
+    110k points; this is vectorised: ~1.5 s for 200k). The edge cost
+    ``1 - |n_i.n_j| + |n_i.e| + |n_j.e|`` (``e`` the unit edge direction) is
+    low along one smooth surface and higher between two facing surfaces (an
+    arm close to the torso): their normals are parallel too, but the edge
+    between them runs along the normals, so the tree prefers to stay on one
+    sheet. Each tree component then gets the global sign that makes the flux
     ``sum (p - c).n`` positive (divergence theorem: 3 x volume for outward
-    normals of a closed surface, whatever its shape). Every point finally
-    takes the sign of the subset normal nearest to its own tangent plane.
+    normals of a closed surface, whatever its shape).
+
+    Clouds above ``coarse_target`` points are oriented on a voxel subset of
+    about that size, and every point takes the sign of the subset normal
+    nearest to its own tangent plane (not merely the nearest, which may lie
+    on a facing sheet).
+
+    Limit: where two sheets are closer than about two spacings plus the
+    noise, no local cue tells them apart; measured on FAUST-like bodies,
+    0.1-1% of the normals come out flipped, all in such near-contact zones,
+    which Poisson then glues (extra genus, seen in :func:`topology_report`).
 
     Returns:
         (signs (n,) float +-1, subset size, tree components).
@@ -464,7 +498,7 @@ def _orientation_signs(points: np.ndarray, normals: np.ndarray, spacing: float, 
     return np.sign(np.einsum("ij,ij->i", m[best], normals)), nq, n_comp
 
 
-def estimate_normals(points: np.ndarray, *, normals: np.ndarray | None = None, k: int = 20,
+def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *, k: int = 20,
                      radius_factor: float = 8.0, orient: str = "outward",
                      coarse_target: int = 250_000, graph_k: int = 8) -> tuple[np.ndarray, dict]:
     """Unit normals with a consistent outward orientation.
@@ -472,17 +506,19 @@ def estimate_normals(points: np.ndarray, *, normals: np.ndarray | None = None, k
     Directions: Open3D PCA over a hybrid search (at most ``k`` neighbours
     within ``radius_factor`` spacings), or the given scanner ``normals``
     (normalised; rows that are zero or non-finite are re-estimated).
-    Orientation ``'outward'``: see :func:`_orientation_signs` (about a second
-    for 200k points, where Open3D's consistent-tangent-plane takes ~11 s);
-    ``'none'`` keeps the PCA / scanner signs.
+    Orientation ``'outward'``: minimum-spanning-tree sign propagation and a
+    divergence-theorem global sign per connected piece (see
+    :func:`_orientation_signs`; ~2.4 s in all for 200k points on 2 cores);
+    ``'keep'`` (or ``'none'``) keeps the PCA / scanner signs.
 
     Args:
         points: (q, 3) float, finite (cleaned points).
         normals: optional (q, 3) scanner normals, any length.
         k: neighbours for PCA.
         radius_factor: search radius cap, in spacings.
-        orient: ``'outward'`` or ``'none'``.
-        coarse_target: size of the subset the orientation tree is built on.
+        orient: ``'outward'``, or ``'keep'`` / ``'none'``.
+        coarse_target: larger clouds are oriented on a voxel subset of about
+            this size (faster, slightly less accurate).
         graph_k: neighbours per node of the orientation graph.
 
     Returns:
@@ -501,8 +537,8 @@ def estimate_normals(points: np.ndarray, *, normals: np.ndarray | None = None, k
         raise InputError(f"normals: need at least 10 points, got {len(pts)}")
     if not np.isfinite(pts).all():
         raise InputError("normals: points contain NaN or infinite coordinates (run clean_points first)")
-    if orient not in ("outward", "none"):
-        raise InputError(f"normals: orient must be 'outward' or 'none', got {orient!r}")
+    if orient not in ("outward", "keep", "none"):
+        raise InputError(f"normals: orient must be 'outward' or 'keep', got {orient!r}")
     spacing = _spacing(pts)
     if not spacing > 0:
         raise InputError("normals: all points coincide (zero spacing)")
@@ -550,15 +586,18 @@ def estimate_normals(points: np.ndarray, *, normals: np.ndarray | None = None, k
 # --------------------------------------------------------------------------- #
 
 def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "poisson",
-                     depth: int = 8, density_quantile: float = 0.02, max_distance: float = 3.0,
+                     depth: int = 8, density_quantile: float = 0.02, density_margin: float = 0.5,
+                     max_distance: float = 3.0,
                      scale: float = 1.1, radii: tuple[float, ...] = (1.5, 3.0, 6.0),
                      name: str = "reconstruction") -> tuple[Mesh, dict]:
     """Triangle mesh through oriented points, trimmed to where there is data.
 
     ``'poisson'``: Open3D screened Poisson at octree ``depth``. Poisson
     closes every hole with a smooth balloon (unseen soles, armpits), so
-    faces are removed when all three vertices have a density below the
-    ``density_quantile`` quantile, or when the face centroid is farther than
+    faces are removed when all three vertices have a density below both the
+    ``density_quantile`` quantile and the median density minus
+    ``density_margin`` (Open3D's densities are log2-like, so the margin is a
+    ratio of sample densities), or when the face centroid is farther than
     ``max_distance`` units from every sample (unit: the larger of the point
     spacing and the octree cell, ``scale * extent / 2**depth``).
     ``'ball_pivoting'``: Open3D BPA with ball radii ``radii`` spacings.
@@ -570,6 +609,8 @@ def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "
         method: ``'poisson'`` or ``'ball_pivoting'``.
         depth: Poisson octree depth (8: ~50k vertices for a body).
         density_quantile: Poisson density trimming quantile (0 disables).
+        density_margin: how far below the median density (log2 units) a
+            vertex must also be to be trimmed.
         max_distance: distance trimming threshold in units (0 disables).
         scale: Poisson bounding cube / sample bounding box ratio.
         radii: ball pivoting radii, in spacings.
@@ -591,11 +632,17 @@ def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "
         raise InputError(f"reconstruct: need at least 10 points, got {len(pts)}")
     if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
         raise InputError("reconstruct: points or normals contain NaN or infinite values")
+    length = np.linalg.norm(nrm, axis=1)
+    ok = length > 1e-12  # Poisson rejects (and prints about) zero normals
+    if ok.sum() < 10:
+        raise InputError(f"reconstruct: only {int(ok.sum())} points have a non-zero normal")
+    pts, nrm = pts[ok], nrm[ok] / length[ok, None]
     spacing = _spacing(pts)
     if not spacing > 0:
         raise InputError("reconstruct: all points coincide (zero spacing)")
     pcd = _cloud(pts, nrm)
-    figures: dict[str, Any] = {"method": method, "points": int(len(pts))}
+    figures: dict[str, Any] = {"method": method, "points": int(len(pts)),
+                               "zero_normals_dropped": int((~ok).sum())}
     if method == "poisson":
         o3_mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pcd, depth=int(depth), scale=float(scale), linear_fit=False, n_threads=-1)
@@ -607,9 +654,12 @@ def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "
         figures["raw_vertices"], figures["raw_faces"] = int(len(v)), int(len(f))
         drop = np.zeros(len(f), dtype=bool)
         if density_quantile > 0:
-            low = dens < np.quantile(dens, density_quantile)
-            # All three corners low: a lone low vertex on a uniform scan makes no pinhole.
-            drop |= low[f].all(axis=1)
+            # Densities are log2-like sample densities (unit-free). Below the
+            # quantile *and* clearly below the typical level: a uniformly
+            # sampled scan has a lowest 2% too, and cutting it punches pinholes.
+            limit = min(np.quantile(dens, density_quantile), np.median(dens) - density_margin)
+            low = dens < limit
+            drop |= low[f].all(axis=1)  # all three corners: a lone low vertex makes no hole
         figures["faces_trimmed_density"] = int(drop.sum())
         if max_distance > 0:
             cell = scale * float((pts.max(axis=0) - pts.min(axis=0)).max()) / 2 ** depth
@@ -782,6 +832,7 @@ def _ms_arrays(ms) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _meshset(vertices: np.ndarray, faces: np.ndarray):
+    # Imported here: loading pymeshlab's plugins takes ~0.2 s and only this stage needs it.
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
@@ -877,8 +928,9 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
                       tolerance: float = 0.15, iterations: int = 5) -> tuple[Mesh, dict]:
     """Clean a reconstructed mesh and remesh it to about ``target_vertices``.
 
-    pymeshlab, in order: remove duplicate vertices/faces, zero-area faces and
-    unreferenced vertices; repair non-manifold edges (removing faces) and
+    pymeshlab, in order: merge duplicate vertices; drop repeated faces (both
+    copies when oppositely oriented: a Poisson membrane); remove zero-area
+    faces and unreferenced vertices; repair non-manifold edges (removing faces) and
     vertices (splitting them); remove components with fewer than
     ``min_component_fraction`` of the faces; close holes; orient faces
     coherently and outward; then isotropic explicit remeshing with target
@@ -902,9 +954,10 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
         iterations: isotropic remeshing iterations per attempt.
 
     Returns:
-        ``(mesh, figures)``: a single connected, manifold, consistently
-        oriented mesh with no unreferenced vertices and
-        ``|n - N| <= tolerance * N``. Figures: counts before/after, holes
+        ``(mesh, figures)``: a single connected manifold mesh with no
+        unreferenced vertices, faces oriented coherently and outward where
+        the surface is orientable (``topology_after['consistently_oriented']``),
+        and ``|n - N| <= tolerance * N``. Figures: counts before/after, holes
         closed, components removed, edge length, attempts, topology after.
 
     Raises:
@@ -953,7 +1006,10 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
         _clean_meshset(ms)
     v, f = _ms_arrays(ms)
     holes_after_fill = topology_report(Mesh(v, f))["boundary_loops"]
-    ms.meshing_re_orient_faces_coherently()
+    try:
+        ms.meshing_re_orient_faces_coherently()
+    except pymeshlab.PyMeshLabException:
+        pass  # non-orientable leftovers: topology_after reports it
     v, f = _ms_arrays(ms)
     if _signed_volume(v, f) < 0:
         ms.meshing_invert_face_orientation(forceflip=True)
@@ -964,11 +1020,13 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
 
     N = int(target_vertices)
     edge = math.sqrt(2.0 * area / (math.sqrt(3.0) * N))
-    attempts: list[tuple[int, float]] = []
-    best: tuple[np.ndarray, np.ndarray] | None = None
+    attempts: list[int] = []
+    best: tuple[np.ndarray, np.ndarray, int] | None = None
     method_used = method
     if method == "decimate" and len(v) < N * (1 + tolerance / 2):
         method_used = "isotropic"  # collapse cannot add vertices
+    face_target = len(f) * N / len(v)  # collapses keep the faces-per-vertex ratio
+    best_edge = edge
     for _attempt in range(4):
         work = _meshset(v, f)
         if method_used == "isotropic":
@@ -976,25 +1034,24 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
                 iterations=int(iterations), adaptive=False, targetlen=pymeshlab.PureValue(edge),
                 featuredeg=60.0, checksurfdist=False)  # the distance check is 8x slower
         else:
-            chi = len(v) - len(_edges(f)[0]) + len(f)
             work.meshing_decimation_quadric_edge_collapse(
-                targetfacenum=int(max(4, round(len(f) * N / len(v)) if not attempts
-                                      else 2 * N - 2 * chi)),
-                qualitythr=0.3, preservenormal=True, preservetopology=True,
-                optimalplacement=True, planarquadric=True, autoclean=True)
+                targetfacenum=int(max(4, face_target)), qualitythr=0.3, preservenormal=True,
+                preservetopology=True, optimalplacement=True, planarquadric=True, autoclean=True)
         _clean_meshset(work)
         rv, rf = _ms_arrays(work)
-        rv, rf, _ = _keep_largest(rv, rf)
-        attempts.append((int(len(rv)), edge))
+        rv, rf, dropped = _keep_largest(rv, rf)
+        attempts.append(int(len(rv)))
         if best is None or abs(len(rv) - N) < abs(len(best[0]) - N):
-            best = (rv, rf)
+            best, best_edge = (rv, rf, dropped), edge
         if abs(len(rv) - N) <= 0.05 * N or len(rv) == 0:
             break
-        if method_used == "isotropic":
-            edge *= math.sqrt(len(rv) / N)
+        if len(attempts) > 1 and attempts[-1] == attempts[-2]:
+            break  # the filter does not respond to the correction
+        # Re-aim from the count reached: vertices ~ 1 / edge^2 ~ faces.
+        edge *= math.sqrt(len(rv) / N)
+        face_target *= N / len(rv)
     assert best is not None
-    rv, rf = best
-    rv, rf, comps_removed = _keep_largest(rv, rf)
+    rv, rf, comps_removed = best
     if _signed_volume(rv, rf) < 0:
         rf = rf[:, [0, 2, 1]]
     out = Mesh(vertices=rv, faces=rf, name=mesh.name)
@@ -1019,8 +1076,8 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
         "holes_closed": int(max(0, holes_before - holes_after_fill)),
         "close_holes_max_edges": int(max_edges),
         "components_removed": int(small_removed + comps_removed),
-        "target_edge_length": float(attempts[-1][1]),
-        "attempts": [a[0] for a in attempts],
+        "target_edge_length": float(best_edge) if method_used == "isotropic" else None,
+        "attempts": attempts,
         "vertices_after": int(len(rv)),
         "faces_after": int(len(rf)),
         "topology_after": topo,

@@ -343,11 +343,10 @@ def test_scan_is_scale_invariant(body):
     m = virtual_scan(mesh.vertices, mesh.faces, resolution=(60, 90), seed=5)
     mm = virtual_scan(mesh.vertices * 1000.0, mesh.faces, resolution=(60, 90), seed=5)
     assert mm.noise_sigma == pytest.approx(1000 * m.noise_sigma)
-    assert mm.n_points == pytest.approx(m.n_points, rel=0.01)
-    if mm.n_points == m.n_points:
-        same = (m.face == mm.face) & (m.face >= 0)
-        assert same.mean() > 0.9
-        assert np.abs(mm.points[same] - 1000 * m.points[same]).max() < 1.0  # mm
+    assert mm.n_points == m.n_points                  # float32 ray casting is scale-free here
+    same = (m.face == mm.face) & (m.face >= 0)
+    assert same.mean() > 0.95
+    assert np.abs(mm.points[same] - 1000 * m.points[same]).max() < 0.1  # mm
 
 
 def test_cameras_inside_the_bounding_box_or_the_mesh():

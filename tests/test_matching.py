@@ -11,7 +11,7 @@ from scanmatch.errors import InputError
 from scanmatch.matching import MatchOptions, match_partial
 from scanmatch.mesh import Mesh, surface_area
 
-FAST = dict(k=30, cache=False, max_iter=200, refine_rounds=3)
+FAST = dict(k=30, cache=False, refine_rounds=3, starts=2)
 
 
 @pytest.fixture(scope="module")
