@@ -256,3 +256,56 @@ def _cut(mesh: Mesh, keep_vertex: np.ndarray) -> Mesh:
     remap[used] = np.arange(len(used))
     return Mesh(mesh.vertices[used], remap[faces], name=f"{mesh.name}-cut")
 
+
+
+def run_faust_scans(data: str | None, out: str, pairs: int = 10, seed: int = 0,
+                    overrides: list[str] | None = None) -> int:
+    """Virtual scans of FAUST pose B through the whole pipeline against pose A.
+
+    Scores ``scan_to_template.map`` against the direct ground truth (a
+    left/right flip counts as an error), and also reports the symmetric and
+    point-wise-best scores and how many pairs came out flipped.
+    """
+    from data_tools.faust_scans import default_pairs, make_pair
+
+    from .config import load_pipeline
+    from .pipeline import run_pipeline
+
+    if not data:
+        raise InputError("--data is required for faust-scans (the faust_r folder)")
+    data_dir, out_dir = Path(data), Path(out)
+    pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "scan_to_template.yaml"
+    rows = []
+    for template_id, scan_id in default_pairs(pairs):
+        name = f"{scan_id:03d}_to_{template_id:03d}"
+        paths = make_pair(data_dir, template_id, scan_id, out_dir / "inputs" / name, seed=seed)
+        config = load_pipeline(pipeline, [f"inputs.scan={paths['scan']}", f"inputs.template={paths['template']}",
+                                          f"inputs.template_symmetry={paths['symmetry']}",
+                                          f"inputs.scan_ground_truth={paths['gt']}", *(overrides or [])])
+        (_, report, error), = run_pipeline(config, out_dir / "runs" / name, show_progress=False)
+        if error:
+            raise InputError(f"{name}: {error}")
+        ev_ = report["evaluation"]
+        row = {"pair": name, "scan_points": report["stages"]["load"]["points"], "seconds": report["seconds"],
+               "direct": ev_["error_direct_x100"], "symmetric": ev_["error_symmetric_x100"],
+               "pointwise_best": ev_["error_pointwise_best_x100"], "flipped": ev_["flipped"],
+               "genus": report["stages"]["remesh"]["topology"].get("genus"),
+               **{f"t_{s}": report["stages"][s]["seconds"] for s in report["stages"]}}
+        rows.append(row)
+        print(f"{name}: direct {row['direct']:.2f}  symmetric {row['symmetric']:.2f}  point-wise best "
+              f"{row['pointwise_best']:.2f}  flipped {row['flipped']}  {row['seconds']:.1f} s", flush=True)
+    with io.atomic_write(out_dir / "per_pair.csv", "w") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    summary = {"pairs": len(rows),
+               "mean_direct_x100": round(float(np.mean([r["direct"] for r in rows])), 2),
+               "mean_symmetric_x100": round(float(np.mean([r["symmetric"] for r in rows])), 2),
+               "mean_pointwise_best_x100": round(float(np.mean([r["pointwise_best"] for r in rows])), 2),
+               "flipped_pairs": int(sum(r["flipped"] for r in rows)),
+               "median_seconds": round(statistics.median(r["seconds"] for r in rows), 2),
+               "median_stage_seconds": {k[2:]: round(statistics.median(r[k] for r in rows), 2)
+                                        for k in rows[0] if k.startswith("t_")}}
+    io.write_json(out_dir / "summary.json", summary)
+    print(json.dumps(summary, indent=1))
+    return 0

@@ -83,6 +83,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                                          sets=args.sets, limit=args.limit, seed=args.pose_seed)
     if args.suite == "scaling":
         return bench.run_scaling(args.out, data=args.data, repeats=args.repeats)
+    if args.suite == "faust-scans":
+        return bench.run_faust_scans(args.data, args.out, pairs=args.pairs, seed=args.pose_seed,
+                                     overrides=args.set)
     if args.suite == "speed":
         return bench.run_speed(args.data, args.out, repeats=args.repeats)
     raise AssertionError(args.suite)
@@ -140,13 +143,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_match)
 
     b = sub.add_parser("bench", help="benchmarks on real data")
-    b.add_argument("suite", choices=["shrec16-partial", "scaling", "speed"])
+    b.add_argument("suite", choices=["shrec16-partial", "faust-scans", "scaling", "speed"])
     b.add_argument("--data", help="dataset folder (shrec16-partial: holds cuts/, holes/, null/)")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None, help="at most this many shapes per set (quick runs)")
     b.add_argument("--pose-seed", type=int, default=0, help="seed of the rigid motion applied to partial shapes")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
+    b.add_argument("--pairs", type=int, default=10, help="faust-scans: number of FAUST pairs")
+    b.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
+                   help="faust-scans: pipeline overrides (as in `scanmatch run`)")
     _add_match_options(b)
     b.set_defaults(func=_cmd_bench)
 

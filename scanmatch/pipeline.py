@@ -142,9 +142,14 @@ def _stage_load(scan_path: Path) -> tuple[dict, dict]:
 
 
 def _stage_clean(up: dict, params: dict) -> tuple[dict, dict]:
-    from .reconstruction import clean_points
+    from .reconstruction import clean_points, surface_variation
 
     kept, figures = clean_points(up["points"], up.get("normals"), **params)
+    variation = surface_variation(up["points"][kept["kept_index"]])
+    figures["surface_variation"] = round(variation, 4)
+    if variation > 0.08:  # a surface scores ~0.01, points filling a volume ~0.3
+        raise InputError(f"the kept points do not lie on a surface (median local surface variation "
+                         f"{variation:.2f}, expected < 0.08): is the input all outliers?")
     arrays = {"kept_index": kept["kept_index"], "merged_into": kept["merged_into"]}
     return arrays, figures
 

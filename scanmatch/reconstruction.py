@@ -1126,3 +1126,24 @@ def point_to_vertex(points: np.ndarray, mesh_vertices: np.ndarray) -> tuple[np.n
         d, i = cKDTree(mv).query(pts[ok])
         index[ok], dist[ok] = i, d
     return index, dist
+
+
+def surface_variation(points: np.ndarray, k: int = 20, sample: int = 2000, seed: int = 0) -> float:
+    """Median local surface variation ``l0 / (l0 + l1 + l2)`` of k-neighbourhoods.
+
+    ~0 for points on a surface, ~1/3 for points filling a volume: a cheap
+    test that the input is a scan at all (and not, say, all outliers).
+
+    Args:
+        points: (n, 3) float, finite.
+        k: neighbourhood size.
+        sample: neighbourhoods evaluated (a random subset, seeded).
+    """
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    centers = points[rng.choice(len(points), size=min(sample, len(points)), replace=False)]
+    _, nbr = cKDTree(points).query(centers, k=min(k, len(points)))
+    local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)
+    evals = np.linalg.eigvalsh(np.einsum("sni,snj->sij", local, local))
+    return float(np.median(evals[:, 0] / np.maximum(evals.sum(axis=1), 1e-300)))

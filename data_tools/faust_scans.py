@@ -1,0 +1,98 @@
+"""Virtual scans of FAUST shapes with ground truth on a template of the same person.
+
+FAUST_r (``../shared/data/faust_r``) holds 10 people x 10 poses
+(``tr_reg_XYZ``: person = index // 10, pose = index % 10),
+meshed independently; ``corres/*.vts`` rows correspond across shapes and
+``*.sym.vts`` give the left/right mirrored rows. This tool scans pose B with
+the virtual scanner and expresses each scan point's ground truth on the
+template (pose A of the same person), so ``scanmatch run`` can score itself.
+
+    python -m data_tools.faust_scans --data ../shared/data/faust_r --out out/faust_inputs
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from scanmatch import io
+from scanmatch.errors import InputError
+
+
+def default_pairs(count: int = 10) -> list[tuple[int, int]]:
+    """(template, scan) shape indices: pose 0 of each person against another of their poses."""
+    return [(10 * p, 10 * p + 1 + (3 * p) % 9) for p in range(count)]
+
+
+def _vertex_correspondence(src_vertices: np.ndarray, src_vts: np.ndarray, dst_vts: np.ndarray) -> np.ndarray:
+    """(n_src,) int: each source vertex -> destination vertex through the nearest ``.vts`` row."""
+    _, row = cKDTree(src_vertices[src_vts]).query(src_vertices)
+    return dst_vts[row]
+
+
+def symmetry_from_vts(vertices: np.ndarray, vts: np.ndarray, sym_vts: np.ndarray) -> np.ndarray:
+    """(n,) int left/right self-map of a FAUST_r shape from its ``.vts`` and ``.sym.vts``."""
+    return _vertex_correspondence(vertices, vts, sym_vts)
+
+
+def make_pair(data: Path, template_id: int, scan_id: int, out: Path, seed: int = 0) -> dict[str, Path]:
+    """Write template.ply, template_symmetry.map, scan.ply and scan.gt.txt into ``out``."""
+    from data_tools.virtual_scan import virtual_scan, write_scan
+
+    a, b = f"tr_reg_{template_id:03d}", f"tr_reg_{scan_id:03d}"
+    for name in (a, b):
+        if not (data / "off" / f"{name}.off").exists():
+            raise InputError(f"{data}/off/{name}.off not found (FAUST_r layout: off/, corres/)")
+    template = io.read_mesh(data / "off" / f"{a}.off")
+    body = io.read_mesh(data / "off" / f"{b}.off")
+    vts_a = io.read_vts(data / "corres" / f"{a}.vts", n_target=template.n_vertices)
+    vts_b = io.read_vts(data / "corres" / f"{b}.vts", n_target=body.n_vertices)
+    sym_a = io.read_vts(data / "corres" / f"{a}.sym.vts", n_target=template.n_vertices)
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_mesh(out / "template.ply", template)
+    io.write_map(out / "template_symmetry.map", symmetry_from_vts(template.vertices, vts_a, sym_a))
+    scan = virtual_scan(body.vertices, body.faces, seed=seed)
+    # Ground truth on the template: the hit's nearest body vertex, through the .vts rows.
+    body_to_template = _vertex_correspondence(body.vertices, vts_b, vts_a)
+    inlier = scan.face >= 0
+    corner = np.argmax(np.nan_to_num(scan.bary, nan=-1.0), axis=1)
+    body_vertex = body.faces[np.maximum(scan.face, 0), corner]
+    target = body_to_template[body_vertex]
+    # One incident template face per target vertex, with weight 1 on that vertex.
+    face_of = np.full(template.n_vertices, -1, dtype=np.int64)
+    face_of[template.faces.ravel()] = np.repeat(np.arange(template.n_faces), 3)
+    gt_face = np.where(inlier, face_of[target], -1)
+    gt_bary = np.full((scan.n_points, 3), np.nan)
+    slot = np.argmax(template.faces[np.maximum(gt_face, 0)] == target[:, None], axis=1)
+    gt_bary[inlier] = 0.0
+    gt_bary[np.flatnonzero(inlier), slot[inlier]] = 1.0
+    scan_on_template = dataclasses.replace(scan, face=gt_face, bary=gt_bary)
+    ply, gt = write_scan(out / "scan", scan_on_template)
+    return {"template": out / "template.ply", "symmetry": out / "template_symmetry.map", "scan": ply, "gt": gt}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m data_tools.faust_scans", description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="../shared/data/faust_r")
+    parser.add_argument("--out", default="out/faust_inputs")
+    parser.add_argument("--pairs", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    try:
+        for template_id, scan_id in default_pairs(args.pairs):
+            folder = Path(args.out) / f"{scan_id:03d}_to_{template_id:03d}"
+            make_pair(Path(args.data), template_id, scan_id, folder, seed=args.seed)
+            print(folder)
+    except InputError as exc:
+        print(f"faust_scans: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,44 @@
+# The scan pipeline on a real FAUST body: a virtual scan of pose B matched to
+# pose A of the same person, scored against the FAUST ground truth.
+# Inputs:  python -m data_tools.faust_scans --data ../shared/data/faust_r --out out/faust_inputs
+# Run:     scanmatch run pipelines/faust_scan_to_template.yaml --out out/faust_run
+name: faust_scan_to_template
+
+inputs:
+  scan: out/faust_inputs/001_to_000/scan.ply           # made by: python -m data_tools.faust_scans
+  template: out/faust_inputs/001_to_000/template.ply
+  template_symmetry: out/faust_inputs/001_to_000/template_symmetry.map
+  scan_ground_truth: out/faust_inputs/001_to_000/scan.gt.txt
+
+clean:                    # lengths are in multiples of the scan's point spacing (unit-free)
+  nb_neighbors: 20        # statistical outlier removal
+  std_ratio: 2.0
+  radius_factor: 4.0      # radius outlier removal
+  voxel_factor: 0.0       # 0 = keep every point
+  keep_largest: true      # drop floating clusters
+
+normals:
+  k: 30
+  orient: outward
+
+reconstruct:
+  method: poisson         # or ball_pivoting
+  depth: 8
+  density_quantile: 0.02  # trim the least supported Poisson vertices
+
+remesh:
+  target_vertices: 8000
+  method: isotropic       # or decimate
+
+match:
+  k: 50
+  refine_rounds: 5
+  starts: 1
+  orientation: auto       # mirror test against inputs.template_symmetry when given
+
+export:
+  colored_ply: true       # mesh_colored.ply + template_colored.ply: same colour = same point
+  corr: false
+
+run:
+  jobs: 0                 # batch workers (0 = one per core)

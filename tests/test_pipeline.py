@@ -1,0 +1,117 @@
+"""The YAML pipeline end to end on a small generated scan: contract, cache, errors."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scanmatch import io
+from scanmatch.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+PIPELINE = REPO / "pipelines" / "scan_to_template.yaml"
+SMALL = ["remesh.target_vertices=2500", "match.k=30", "match.starts=1", "match.refine_rounds=2"]
+
+
+@pytest.fixture(scope="module")
+def scan_inputs(tmp_path_factory):
+    from data_tools.humanoid import named_pose, pose_body, rest_body, symmetry_map
+    from data_tools.virtual_scan import virtual_scan, write_scan
+
+    root = tmp_path_factory.mktemp("inputs")
+    template, skeleton = rest_body(target_vertices=3000)
+    posed = pose_body(template, skeleton, named_pose("walk"))
+    io.write_mesh(root / "template.ply", template)
+    io.write_map(root / "symmetry.map", symmetry_map(template))
+    scan = virtual_scan(posed.vertices, posed.faces, resolution=(120, 180), seed=1)
+    ply, gt = write_scan(root / "scan", scan)
+    return {"scan": ply, "gt": gt, "template": root / "template.ply", "symmetry": root / "symmetry.map",
+            "n_points": scan.n_points, "outliers": int(scan.is_outlier.sum()), "n_template": template.n_vertices}
+
+
+def _run(scan_inputs, out, *extra):
+    sets = [f"inputs.scan={scan_inputs['scan']}", f"inputs.template={scan_inputs['template']}",
+            f"inputs.template_symmetry={scan_inputs['symmetry']}",
+            f"inputs.scan_ground_truth={scan_inputs['gt']}", *SMALL]
+    args = ["run", str(PIPELINE), "--out", str(out)]
+    for s in sets:
+        args += ["--set", s]
+    return main(args + list(extra))
+
+
+@pytest.fixture(scope="module")
+def finished_run(scan_inputs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert _run(scan_inputs, out) == 0
+    return out
+
+
+def test_output_contract(finished_run, scan_inputs):
+    out = finished_run
+    mesh = io.read_mesh(out / "mesh.ply")
+    mesh_map = io.read_map(out / "mesh_to_template.map", n_expected=mesh.n_vertices,
+                           n_target=scan_inputs["n_template"])
+    assert mesh_map.min() >= 0
+    scan_map = io.read_map(out / "scan_to_template.map", n_expected=scan_inputs["n_points"],
+                           n_target=scan_inputs["n_template"])
+    discarded = int((scan_map < 0).sum())
+    assert 0 < discarded < 0.1 * len(scan_map)  # outliers are -1, the body is matched
+    colored = io.read_mesh(out / "mesh_colored.ply")
+    assert colored.n_vertices == mesh.n_vertices and "colors" in colored.extras
+    report = json.loads((out / "report.json").read_text())
+    for stage in ("load", "clean", "normals", "reconstruct", "remesh", "match", "export"):
+        assert report["stages"][stage]["seconds"] >= 0
+    assert report["stages"]["match"]["rank"] > 0
+    assert "genus" in report["stages"]["remesh"]["topology"]
+    assert report["evaluation"]["error_direct_x100"] < 40  # a real map, not noise (~50+)
+    assert (out / "run.log").read_text().count("done") >= 6
+    assert not list(out.rglob("*.tmp*"))
+
+
+def test_rerun_uses_cache_and_force_recomputes(finished_run, scan_inputs):
+    before = (finished_run / "mesh_to_template.map").read_text()
+    assert _run(scan_inputs, finished_run) == 0
+    report = json.loads((finished_run / "report.json").read_text())
+    assert all(report["stages"][s]["cached"] for s in ("load", "clean", "normals", "reconstruct", "remesh", "match"))
+    assert (finished_run / "mesh_to_template.map").read_text() == before
+    assert _run(scan_inputs, finished_run, "--force", "match") == 0
+    report = json.loads((finished_run / "report.json").read_text())
+    assert report["stages"]["remesh"]["cached"] and not report["stages"]["match"]["cached"]
+
+
+def test_killed_run_resumes_from_finished_stages(finished_run, scan_inputs, tmp_path):
+    # A run killed after 'remesh' left only the finished stages' files behind.
+    out = tmp_path / "resumed"
+    (out / ".stages").mkdir(parents=True)
+    for f in (finished_run / ".stages").glob("*.npz"):
+        if not f.name.startswith("match-"):
+            (out / ".stages" / f.name).write_bytes(f.read_bytes())
+    assert _run(scan_inputs, out) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["stages"]["remesh"]["cached"] and not report["stages"]["match"]["cached"]
+
+
+def test_dry_run_and_errors(scan_inputs, tmp_path, capsys):
+    assert _run(scan_inputs, tmp_path / "dry", "--dry-run") == 0
+    assert not (tmp_path / "dry" / "report.json").exists()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("match:\n  k: [\n")
+    assert main(["run", str(bad)]) == 2
+    assert main(["run", str(PIPELINE), "--set", "match.nosuch=1"]) == 2
+    assert main(["run", str(PIPELINE), "--set", "inputs.scan=/no/such.ply", "--set",
+                 f"inputs.template={scan_inputs['template']}"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'match.nosuch'" in err and "/no/such.ply" in err
+    assert "Traceback" not in err
+
+
+def test_all_outlier_scan_fails_naming_the_stage(scan_inputs, tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    junk = io.Mesh(rng.uniform(-1, 1, (3000, 3)), np.zeros((0, 3), int))
+    io.write_mesh(tmp_path / "junk.ply", junk)
+    code = main(["run", str(PIPELINE), "--out", str(tmp_path / "o"), "--set", f"inputs.scan={tmp_path / 'junk.ply'}",
+                 "--set", f"inputs.template={scan_inputs['template']}", *sum([["--set", s] for s in SMALL], [])])
+    err = capsys.readouterr().err
+    assert code == 2 and "stage" in err
+    assert not (tmp_path / "o" / "mesh_to_template.map").exists()
