@@ -33,7 +33,7 @@ remesh:
 match:
   k: 50
   refine_rounds: 5
-  starts: 1
+  starts: 3               # solver seeds (x2: full and coarse basis); the least distorting map wins
   orientation: auto       # mirror test against inputs.template_symmetry when given
 
 export:

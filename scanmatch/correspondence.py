@@ -187,9 +187,10 @@ def spectral_icp(phi_partial: np.ndarray, mass_partial: np.ndarray, psi_full: np
     return Q, match, residual
 
 
-def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
-                      full_faces: np.ndarray, match: np.ndarray, samples: int = 400, seed: int = 0) -> float:
-    """How orientation-preserving a map is, in [-1, 1] (needs no ground truth).
+def orientation_signs(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
+                      full_faces: np.ndarray, match: np.ndarray, samples: int = 400,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Per test triangle, +1 if the map keeps its winding, -1 if it mirrors it.
 
     Intrinsic quantities cannot tell a body from its mirror image: a
     left/right flip is as good as the true map for the spectral energy.
@@ -197,58 +198,86 @@ def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_ve
     counter-clockwise around the part's outward normal, are pushed through
     the map; on an orientation-preserving map their images wind
     counter-clockwise around the full shape's normal as well, on a mirrored
-    one clockwise. Returns the mean sign over the triangles.
+    one clockwise.
 
     Args:
         part_vertices: (p, 3) float; part_faces: (f, 3) int, outward wound.
         full_vertices: (n, 3) float; full_faces: (g, 3) int, outward wound.
         match: (p,) int full vertex per part vertex.
-        samples: number of test triangles.
+        samples: about this many test triangles per 1/4 of the part's vertices.
+
+    Returns:
+        corner (t,) int part vertex of each test triangle, sign (t,) float in {-1, 0, 1}.
     """
     from .mesh import vertex_normals
 
     part_n = vertex_normals(part_vertices, part_faces)
     full_n = vertex_normals(full_vertices, full_faces)
     centers = farthest_point_sampling(part_vertices, min(samples * 4, len(part_vertices)))
-    tree = cKDTree(part_vertices[centers])
-    _, nbr = tree.query(part_vertices[centers], k=min(7, len(centers)))
+    _, nbr = cKDTree(part_vertices[centers]).query(part_vertices[centers], k=min(7, len(centers)))
     rng = np.random.default_rng(seed)
-    a = centers
     pick = rng.integers(1, nbr.shape[1], size=(len(centers), 2))
+    a = centers
     b, c = centers[nbr[np.arange(len(a)), pick[:, 0]]], centers[nbr[np.arange(len(a)), pick[:, 1]]]
     keep = b != c
     a, b, c = a[keep], b[keep], c[keep]
-    pv = part_vertices
+    pv, fv = part_vertices, full_vertices
     wind = np.einsum("ij,ij->i", np.cross(pv[b] - pv[a], pv[c] - pv[a]), part_n[a])
     b, c = np.where(wind > 0, b, c), np.where(wind > 0, c, b)
-    fv = full_vertices
     ma, mb, mc = match[a], match[b], match[c]
     image = np.einsum("ij,ij->i", np.cross(fv[mb] - fv[ma], fv[mc] - fv[ma]), full_n[ma] + full_n[mb] + full_n[mc])
-    valid = (np.abs(wind) > 0) & (ma != mb) & (mb != mc) & (ma != mc)
-    if not valid.any():
-        return 0.0
-    return float(np.sign(image[valid]).mean())
+    valid = (wind != 0) & (ma != mb) & (mb != mc) & (ma != mc)
+    return a, np.where(valid, np.sign(image), 0.0)
+
+
+def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
+                      full_faces: np.ndarray, match: np.ndarray, samples: int = 400, seed: int = 0) -> float:
+    """How orientation-preserving a map is, in [-1, 1] (the mean of :func:`orientation_signs`)."""
+    _, signs = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, match, samples, seed)
+    return float(signs.mean()) if len(signs) else 0.0
 
 
 def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
-                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray) -> tuple[np.ndarray, dict]:
-    """Keep ``match`` or its mirror ``symmetry[match]``, whichever preserves orientation.
+                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray,
+                        patches: int = 24) -> tuple[np.ndarray, dict]:
+    """Undo mirror flips, globally and per body region, with the full shape's symmetry.
+
+    A left/right flip of the whole map, or of one limb (a left leg laid on
+    the right one), reverses orientation there. The part is split into
+    ``patches`` regions around farthest-point seeds; in each region the map
+    or its mirror ``symmetry[match]`` is kept, whichever preserves
+    orientation (the global choice is made first, so regions only fix
+    local swaps).
 
     Args:
         symmetry: (n,) int the full shape's left/right self-map.
 
     Returns:
-        The chosen (p,) map and figures (both scores, whether it flipped).
+        The corrected (p,) map and figures for the report.
     """
     mirrored = symmetry[match]
     kept = orientation_score(part_vertices, part_faces, full_vertices, full_faces, match)
     flipped = orientation_score(part_vertices, part_faces, full_vertices, full_faces, mirrored)
-    info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept)}
-    return (mirrored if flipped > kept else match), info
+    base, other = (mirrored, match) if flipped > kept else (match, mirrored)
+    seeds = farthest_point_sampling(part_vertices, min(patches, len(part_vertices)))
+    _, region = cKDTree(part_vertices[seeds]).query(part_vertices)
+    corner, sign_base = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, base, samples=1500)
+    corner_o, sign_other = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, other, samples=1500)
+    result = base.copy()
+    swapped = 0
+    for patch in range(len(seeds)):
+        in_base = region[corner] == patch
+        in_other = region[corner_o] == patch
+        if in_base.sum() >= 5 and sign_other[in_other].mean() > sign_base[in_base].mean() + 0.5:
+            result[region == patch] = other[region == patch]
+            swapped += 1
+    info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept),
+            "regions_swapped": swapped, "regions": len(seeds)}
+    return result, info
 
 
 def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray) -> float:
-    """Mean |d_M(s, x) - d_N(pi(s), pi(x))| over sources s and all part vertices x.
+    """Mean |d_M(s, x) - d_N(pi(s), pi(x))| over sources s and part vertices x.
 
     The classic isometry test, restricted to a few sources so it is cheap:
     a map with a swapped or folded limb stretches some distances a lot,
@@ -257,8 +286,8 @@ def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, 
     Args:
         part_distances: (s, p) float geodesics on the part from s sources.
         full_distances: (s, n) float geodesics on the full shape from the
-            sources' images ``match[sources]``.
-        match: (p,) int the map.
+            sources' images.
+        match: (p,) int the map (of the same p part vertices).
     """
     diff = np.abs(part_distances - full_distances[:, match])
     finite = np.isfinite(diff)  # disconnected pieces have infinite distances

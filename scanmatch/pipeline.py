@@ -120,8 +120,25 @@ def _json_default(obj):
     raise TypeError(type(obj).__name__)
 
 
+_CODE_VERSION: str | None = None
+
+
+def code_version() -> str:
+    """Package version plus a hash of the package's source: edited code invalidates the cache."""
+    global _CODE_VERSION
+    if _CODE_VERSION is None:
+        h = hashlib.sha1(__version__.encode())
+        roots = [Path(__file__).resolve().parent, Path(__file__).resolve().parents[1] / "data_tools"]
+        for root in roots:
+            for src in sorted(root.glob("*.py")):
+                h.update(src.name.encode())
+                h.update(src.read_bytes())
+        _CODE_VERSION = f"{__version__}+{h.hexdigest()[:12]}"
+    return _CODE_VERSION
+
+
 def _stage_key(stage: str, params: dict, upstream: str) -> str:
-    text = json.dumps({"stage": stage, "params": params, "upstream": upstream, "version": __version__},
+    text = json.dumps({"stage": stage, "params": params, "upstream": upstream, "version": code_version()},
                       sort_keys=True, default=str)
     return hashlib.sha1(text.encode()).hexdigest()
 
@@ -147,9 +164,9 @@ def _stage_clean(up: dict, params: dict) -> tuple[dict, dict]:
     kept, figures = clean_points(up["points"], up.get("normals"), **params)
     variation = surface_variation(up["points"][kept["kept_index"]])
     figures["surface_variation"] = round(variation, 4)
-    if variation > 0.08:  # a surface scores ~0.01, points filling a volume ~0.3
+    if variation > 0.15:  # scans score ~0.05 (noise), points filling a volume ~0.3
         raise InputError(f"the kept points do not lie on a surface (median local surface variation "
-                         f"{variation:.2f}, expected < 0.08): is the input all outliers?")
+                         f"{variation:.2f}, expected < 0.15): is the input all outliers?")
     arrays = {"kept_index": kept["kept_index"], "merged_into": kept["merged_into"]}
     return arrays, figures
 
@@ -279,7 +296,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
                                     matched["map"], template, cfg.export.model_dump())
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     report = {
-        "scan": str(job.scan), "template": str(cfg.inputs.template), "version": __version__,
+        "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),
         "outputs": str(out),
         "seconds": round(time.perf_counter() - t_run, 3),
         "stages": {r.name: {"seconds": round(r.seconds, 3), "cached": r.cached, **r.figures} for r in records},
