@@ -14,14 +14,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 1024,
-                 candidates: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean nearest neighbour of each query row among reference rows.
 
-    Brute force, so the cost is predictable: a KD-tree in 20-50 dimensions
-    is faster on well-aligned embeddings but several times slower on poorly
-    aligned ones (measured on SHREC'16). float32 matrix products shortlist
-    ``candidates`` rows per query, which are then ranked exactly in float64.
+    Brute force in float32 matrix products, so the cost is predictable: a
+    KD-tree in 20-50 dimensions is faster on well-aligned embeddings but
+    several times slower on poorly aligned ones (measured on SHREC'16).
+    float32 can only confuse near-ties, whose distances differ by ~1e-6.
 
     Args:
         query: (p, d) float.
@@ -30,21 +29,13 @@ def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 1024,
     Returns:
         index (p,) int64 into reference, distance (p,) float.
     """
-    ref64 = np.ascontiguousarray(reference, dtype=np.float64)
-    ref32 = ref64.astype(np.float32)
-    ref_sq = np.einsum("ij,ij->i", ref32, ref32)
-    c = int(min(candidates, len(ref64)))
+    ref32 = np.ascontiguousarray(reference, dtype=np.float32)
+    half_sq = 0.5 * np.einsum("ij,ij->i", ref32, ref32)
     idx = np.empty(len(query), dtype=np.int64)
-    dist = np.empty(len(query))
     for start in range(0, len(query), chunk):
-        qb = np.asarray(query[start:start + chunk], dtype=np.float64)
-        d2 = ref_sq[None, :] - 2.0 * (qb.astype(np.float32) @ ref32.T)
-        short = np.argpartition(d2, c - 1, axis=1)[:, :c] if c < len(ref64) else np.tile(np.arange(c), (len(qb), 1))
-        exact = ((ref64[short] - qb[:, None, :]) ** 2).sum(axis=2)
-        best = np.argmin(exact, axis=1)
-        rows = np.arange(len(qb))
-        idx[start:start + len(qb)] = short[rows, best]
-        dist[start:start + len(qb)] = np.sqrt(exact[rows, best])
+        qb = np.asarray(query[start:start + chunk], dtype=np.float32)
+        idx[start:start + len(qb)] = np.argmin(half_sq[None, :] - qb @ ref32.T, axis=1)
+    dist = np.linalg.norm(np.asarray(query, dtype=np.float64) - np.asarray(reference, dtype=np.float64)[idx], axis=1)
     return idx, dist
 
 

@@ -83,8 +83,27 @@ def objective(Q: np.ndarray, evals: np.ndarray, A_r: np.ndarray, B: np.ndarray, 
     return off_diagonal_energy(Q, evals) + mu * l21_norm(A_r - Q.T @ B)
 
 
+NS_STEPS = 6
+
+
 def polar_retraction(X: np.ndarray) -> np.ndarray:
-    """Nearest Stiefel point to X (orthogonal polar factor)."""
+    """Nearest Stiefel point to X (orthogonal polar factor).
+
+    After a small tangent step X^T X = I + O(t^2), where Newton-Schulz
+    iterations ``X <- X (3I - X^T X) / 2`` converge quadratically using two
+    tiny matrix products each: ~30x cheaper than an SVD call at k ~ 50. Far
+    from the manifold it falls back to the SVD.
+    """
+    r = X.shape[1]
+    eye = np.eye(r)
+    for _ in range(NS_STEPS):
+        E = X.T @ X - eye
+        err = float(np.abs(E).max())
+        if err < 1e-13:
+            return X
+        if err > 0.3:
+            break
+        X = X - 0.5 * (X @ E)
     U, _, Vt = np.linalg.svd(X, full_matrices=False)
     return U @ Vt
 
