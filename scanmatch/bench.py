@@ -209,42 +209,63 @@ def run_speed(data: str | None, out: str, repeats: int = 5) -> int:
 
 
 def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
-    """Solver time (with refinement) at ~10k and ~160k vertices (paper Fig. 13).
+    """Solver time (with all refinement rounds) at ~10k and ~160k vertices (paper Fig. 13).
 
-    The bigger meshes are the same shapes, midpoint-subdivided twice, so the
-    only change is the vertex count.
+    The big meshes are the same shapes midpoint-subdivided twice, so only the
+    vertex count changes. Descriptors on the fine meshes are copied from the
+    nearest coarse vertex (SHOT at 160k vertices is a descriptor cost, not
+    the solver's, and would dominate the run); eigenbases are computed anew.
     """
-    from data_tools.shapes import bumpy_sphere, subdivide
+    from scipy.spatial import cKDTree
+
+    from data_tools.shapes import ridged_sphere, subdivide
+
+    from .laplacian import cached_eigenbasis
+    from .matching import PreparedShape, common_unit, descriptor_radius, match_prepared, prepare_shape
+    from .mesh import canonical_coordinates
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     if data and (Path(data) / "null" / "david.off").exists():
         base = io.read_mesh(Path(data) / "null" / "david.off")
-        part = io.read_mesh(sorted((Path(data) / "cuts").glob("cuts_david_shape_*.off"))[0])
-        label = "SHREC'16 david"
+        part = io.read_mesh(Path(data) / "cuts" / "cuts_david_shape_1.off")
+        label = "SHREC'16 cuts_david_shape_1 -> david"
     else:
-        v, f = bumpy_sphere(5)  # 10242 vertices
-        base = Mesh(v, f, name="bumpy")
-        keep = v[:, 0] < 0.6 * v[:, 0].max()
-        part = _cut(base, keep)
-        label = "generated bumpy sphere"
+        v, f = ridged_sphere(5)
+        base = Mesh(v, f, name="ridged")
+        part = _cut(base, v[:, 0] < 0.6 * v[:, 0].max())
+        label = "generated ridged sphere and a cut of it"
+    opts = MatchOptions(cache=False)
+    unit, radius = common_unit(base), descriptor_radius(base, opts)
+    coarse = [prepare_shape(m, opts, unit, radius) for m in (part, base)]
     results = []
     for level in (0, 2):
-        full = Mesh(*subdivide(base.vertices, base.faces, level), name=f"full-{level}")
-        partial = Mesh(*subdivide(part.vertices, part.faces, level), name=f"part-{level}")
-        opts = MatchOptions(cache=False)
-        times, solver_times = [], []
+        prepared = []
+        for mesh, c in zip((part, base), coarse):
+            if level == 0:
+                prepared.append(c)
+                continue
+            fine = Mesh(*subdivide(mesh.vertices, mesh.faces, level), name=f"{mesh.name}-x{4 ** level}")
+            vertices = canonical_coordinates(fine.vertices, unit)
+            basis = cached_eigenbasis(vertices, fine.faces, opts.k, cache_dir=False)
+            _, nearest = cKDTree(mesh.vertices).query(fine.vertices)
+            prepared.append(PreparedShape(fine, basis, surface_area(vertices, fine.faces), c.descriptors[nearest]))
+        solver_times, stage_times = [], []
         for _ in range(repeats):
-            res = match_partial(partial, full, opts)
+            res = match_prepared(prepared[0], prepared[1], opts)
             solver_times.append(res.timings["solver"] + res.timings["refine"])
-            times.append(res.timings)
-        results.append({"vertices_full": full.n_vertices, "vertices_partial": partial.n_vertices,
+            stage_times.append(res.timings)
+        results.append({"vertices_full": prepared[1].mesh.n_vertices, "vertices_partial": prepared[0].mesh.n_vertices,
                         "solver_plus_refine_s": round(statistics.median(solver_times), 3),
-                        "stage_medians_s": {k: round(statistics.median(t[k] for t in times), 3) for k in times[0]}})
-        print(f"{full.n_vertices:7d} vertices: solver+refine median {results[-1]['solver_plus_refine_s']:.3f} s")
+                        "stage_medians_s": {k: round(statistics.median(t[k] for t in stage_times), 3)
+                                            for k in stage_times[0]}})
+        print(f"{prepared[1].mesh.n_vertices:7d} vertices: solver + refinement median "
+              f"{results[-1]['solver_plus_refine_s']:.3f} s over {repeats} runs", flush=True)
     ratio = results[1]["solver_plus_refine_s"] / results[0]["solver_plus_refine_s"]
-    io.write_json(out_dir / "scaling.json", {"shape": label, "repeats": repeats, "levels": results, "ratio": round(ratio, 3)})
-    print(f"ratio {results[1]['vertices_full']} / {results[0]['vertices_full']} vertices: {ratio:.2f}; wrote {out_dir}/scaling.json")
+    io.write_json(out_dir / "scaling.json", {"shape": label, "repeats": repeats, "levels": results,
+                                             "ratio": round(ratio, 3)})
+    print(f"ratio {results[1]['vertices_full']} / {results[0]['vertices_full']} vertices: {ratio:.2f}; "
+          f"wrote {out_dir}/scaling.json")
     return 0
 
 

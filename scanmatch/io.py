@@ -542,14 +542,17 @@ def _ascii_column(values: np.ndarray, dtype: str) -> np.ndarray:
     return values if dtype.startswith("f") else values.astype(dtype)
 
 
+def _empty_element(el: _PlyElement) -> dict[str, np.ndarray]:
+    """Zero-row arrays for every property of an element with count 0."""
+    return {p.name: np.zeros((0, 3), np.int64) if p.is_list else np.zeros(0, p.dtype) for p in el.props}
+
+
 def _ply_ascii_list_element(tokens: list[str], pos: int, el: _PlyElement,
                             path: Path) -> tuple[dict, int]:
     """Parse an ascii element with list properties; try the fixed-length layout first."""
-    res: dict[str, Any] = {}
     if el.count == 0:
-        for p in el.props:
-            res[p.name] = np.zeros((0, 3), np.int64) if p.is_list else np.zeros(0, p.dtype)
-        return res, pos
+        return _empty_element(el), pos
+    res: dict[str, Any] = {}
     # Fast path: assume every list has the length of the first row's lists.
     guess = []
     q = pos
@@ -638,11 +641,9 @@ def _read_ply_binary(data: bytes, offset: int, elements: list[_PlyElement], orde
 def _ply_binary_list_element(data: bytes, offset: int, el: _PlyElement, order: str,
                              path: Path) -> tuple[dict, int]:
     """Binary element with list properties: fixed-length fast path, then a general loop."""
-    res: dict[str, Any] = {}
     if el.count == 0:
-        for p in el.props:
-            res[p.name] = np.zeros((0, 3), np.int64) if p.is_list else np.zeros(0, p.dtype)
-        return res, offset
+        return _empty_element(el), offset
+    res: dict[str, Any] = {}
     # Fast path: read the first row's list lengths and assume every row shares them.
     fields, q = [], offset
     try:

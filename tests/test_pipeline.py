@@ -64,7 +64,10 @@ def test_output_contract(finished_run, scan_inputs):
         assert report["stages"][stage]["seconds"] >= 0
     assert report["stages"]["match"]["rank"] > 0
     assert "genus" in report["stages"]["remesh"]["topology"]
-    assert report["evaluation"]["error_direct_x100"] < 40  # a real map, not noise (~50+)
+    # A real map, not noise (~50+). The symmetric score: on this 3k-vertex toy body the
+    # mirror test is close to undecided, and the FAUST benchmark measures flips.
+    assert report["evaluation"]["error_symmetric_x100"] < 30
+    assert report["stages"]["match"]["orientation"]["regions"] > 1
     assert (out / "run.log").read_text().count("done") >= 6
     assert not list(out.rglob("*.tmp*"))
 
