@@ -17,10 +17,11 @@ from scipy.spatial import cKDTree
 def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean nearest neighbour of each query row among reference rows.
 
-    Brute force in float32 matrix products, so the cost is predictable: a
-    KD-tree in 20-50 dimensions is faster on well-aligned embeddings but
-    several times slower on poorly aligned ones (measured on SHREC'16).
-    float32 can only confuse near-ties, whose distances differ by ~1e-6.
+    Up to ~20k x 20k rows: brute force in float32 matrix products, so the
+    cost is predictable (a KD-tree in 20-50 dimensions is faster on
+    well-aligned embeddings but several times slower on poorly aligned ones,
+    measured on SHREC'16); float32 can only confuse near-ties, whose
+    distances differ by ~1e-6. Beyond that: an exact KD-tree query.
 
     Args:
         query: (p, d) float.
@@ -29,6 +30,10 @@ def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 2048) ->
     Returns:
         index (p,) int64 into reference, distance (p,) float.
     """
+    if len(query) * len(reference) > 4e8:
+        # Brute force is quadratic: on ~100k-vertex meshes the tree wins whatever the alignment.
+        dist, idx = cKDTree(reference).query(query, k=1)
+        return idx.astype(np.int64), dist
     ref32 = np.ascontiguousarray(reference, dtype=np.float32)
     half_sq = 0.5 * np.einsum("ij,ij->i", ref32, ref32)
     idx = np.empty(len(query), dtype=np.int64)
