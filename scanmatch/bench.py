@@ -209,7 +209,7 @@ def run_speed(data: str | None, out: str, repeats: int = 5) -> int:
 
 
 def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
-    """Solver time (with all refinement rounds) at ~10k and ~160k vertices (paper Fig. 13).
+    """Solver time (one start, all refinement rounds) at ~10k and ~160k vertices (paper Fig. 13).
 
     The big meshes are the same shapes midpoint-subdivided twice, so only the
     vertex count changes. Descriptors on the fine meshes are copied from the
@@ -221,7 +221,10 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
     from data_tools.shapes import ridged_sphere, subdivide
 
     from .laplacian import cached_eigenbasis
-    from .matching import PreparedShape, common_unit, descriptor_radius, match_prepared, prepare_shape
+    from threadpoolctl import threadpool_limits
+
+    from .matching import (PreparedShape, common_unit, descriptor_radius, prepare_shape, refinement_samples,
+                           solve_and_refine)
     from .mesh import canonical_coordinates
 
     out_dir = Path(out)
@@ -250,15 +253,16 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
             basis = cached_eigenbasis(vertices, fine.faces, opts.k, cache_dir=False)
             _, nearest = cKDTree(mesh.vertices).query(fine.vertices)
             prepared.append(PreparedShape(fine, basis, surface_area(vertices, fine.faces), c.descriptors[nearest]))
-        solver_times, stage_times = [], []
-        for _ in range(repeats):
-            res = match_prepared(prepared[0], prepared[1], opts)
-            solver_times.append(res.timings["solver"] + res.timings["refine"])
-            stage_times.append(res.timings)
+        samples = refinement_samples(prepared[0], opts)
+        solver_times = []
+        with threadpool_limits(limits=1, user_api="blas"):
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                solve_and_refine(prepared[0], prepared[1], opts, samples)
+                solver_times.append(time.perf_counter() - t0)
         results.append({"vertices_full": prepared[1].mesh.n_vertices, "vertices_partial": prepared[0].mesh.n_vertices,
-                        "solver_plus_refine_s": round(statistics.median(solver_times), 3),
-                        "stage_medians_s": {k: round(statistics.median(t[k] for t in stage_times), 3)
-                                            for k in stage_times[0]}})
+                        "anchors": len(samples), "solver_plus_refine_s": round(statistics.median(solver_times), 3),
+                        "runs_s": [round(t, 3) for t in solver_times]})
         print(f"{prepared[1].mesh.n_vertices:7d} vertices: solver + refinement median "
               f"{results[-1]['solver_plus_refine_s']:.3f} s over {repeats} runs", flush=True)
     ratio = results[1]["solver_plus_refine_s"] / results[0]["solver_plus_refine_s"]

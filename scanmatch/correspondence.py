@@ -288,3 +288,57 @@ def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, 
     diff = np.abs(part_distances - full_distances[:, match])
     finite = np.isfinite(diff)  # disconnected pieces have infinite distances
     return float(diff[finite].mean()) if finite.any() else float("inf")
+
+
+def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray, sources: np.ndarray,
+                           full_distance_rows, match: np.ndarray, symmetry: np.ndarray,
+                           granularities: tuple[int, ...] = (6, 12, 24, 48, 96)) -> tuple[np.ndarray, dict]:
+    """Undo limb swaps: mirror a region of the map wherever that lowers geodesic distortion.
+
+    A body part laid on its mirror part (left leg on the right leg) keeps
+    the map locally isometric and, if the limb is also turned about its
+    axis, orientation-preserving; but distances from that limb to the rest
+    of the body come out wrong by about the hip or shoulder width. The part
+    is split into regions around farthest-point seeds (coarse to fine); a
+    region's map is replaced by its mirror ``symmetry[match]`` when that
+    lowers :func:`geodesic_distortion`. Regions holding most of the part are
+    left alone: a global mirror is isometric, so only orientation can judge it.
+
+    Args:
+        part_vertices: (p, 3) float.
+        part_distances: (s, p) float geodesics on the part from ``sources``.
+        sources: (s,) int part vertices.
+        full_distance_rows: callable (m,) int full vertices -> (m, n) geodesics.
+        match: (p,) int current map.
+        symmetry: (n,) int the full shape's left/right self-map.
+        granularities: region counts tried, in order.
+
+    Returns:
+        The repaired (p,) map and figures (distortion before/after, regions mirrored).
+    """
+    rows: dict[int, np.ndarray] = {}
+
+    def distortion(m: np.ndarray) -> float:
+        need = [int(v) for v in np.unique(m[sources]) if int(v) not in rows]
+        if need:
+            for v, row in zip(need, full_distance_rows(np.asarray(need))):
+                rows[v] = row
+        return geodesic_distortion(part_distances, np.array([rows[int(v)] for v in m[sources]]), m)
+
+    current = match.copy()
+    best = before = distortion(current)
+    mirrored = 0
+    for count in granularities:
+        seeds = farthest_point_sampling(part_vertices, min(count, len(part_vertices)))
+        _, region = cKDTree(part_vertices[seeds]).query(part_vertices)
+        for patch in range(len(seeds)):
+            inside = region == patch
+            if inside.mean() > 0.4:  # a mirror of most of the body is the global test's call
+                continue
+            trial = current.copy()
+            trial[inside] = symmetry[current[inside]]
+            value = distortion(trial)
+            if value < best * 0.995:
+                current, best, mirrored = trial, value, mirrored + 1
+    return current, {"distortion_before": round(before, 6), "distortion_after": round(best, 6),
+                     "regions_mirrored": mirrored}

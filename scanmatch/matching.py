@@ -42,6 +42,7 @@ class MatchOptions:
     select_sources: int = 24         # geodesic sources of the distortion test
     refine_rounds: int = 5
     refine_fraction: float = 0.1
+    refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
     refine_keep: float = 0.9
     refine_iter: int = 60
     icp_rounds: int = 0
@@ -220,8 +221,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         A, B = A / norm, B / norm
         r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
         solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter)
-        samples = corr.farthest_point_sampling(partial.mesh.vertices,
-                                               max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
+        samples = refinement_samples(partial, opts)
         # Candidates: several seeds, each solved at the full k and from a coarse
         # basis; a few refinement rounds each, then the least distorting map
         # (geodesic isometry test, no ground truth) finishes the refinement.
@@ -282,9 +282,32 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                        refine_iterations=refine_iterations, objective=res.objective, timings=timings)
 
 
+def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:
+    """The fixed, well-spread part vertices whose matches drive refinement."""
+    count = min(opts.refine_max_anchors, max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
+    return corr.farthest_point_sampling(partial.mesh.vertices, count)
+
+
+def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
+                     samples: np.ndarray) -> tuple[np.ndarray, int]:
+    """One start: the descriptor solve at k, then every refinement round. Returns Q, rank."""
+    phi, psi = partial.basis, full.basis
+    A, B = phi.project(partial.descriptors), psi.project(full.descriptors)
+    norm = np.linalg.norm(B, axis=0).mean()
+    evals = psi.evals / psi.evals[-1]
+    r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
+    res = solve_partial(evals, A / norm, B / norm, r, options=SolverOptions(
+        mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter), seed=opts.seed)
+    Q, _ = _refine(phi, psi, evals, res.Q, r, samples, opts, opts.refine_rounds)
+    return Q, r
+
+
 def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
     """The first k eigenpairs of a basis."""
     return Eigenbasis(basis.evals[:k], basis.evecs[:, :k], basis.mass)
+
+
+REFINE_REFERENCE = 10000
 
 
 def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, r: int,
@@ -293,9 +316,15 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, 
     iterations = 0
     t_heat = opts.heat_time / psi.evals[-1]
     refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+    # Anchors only need approximate matches: search a fixed subset of at most
+    # REFINE_REFERENCE full vertices so the rounds cost the same on any mesh.
+    n_full = psi.evecs.shape[0]
+    reference = (np.arange(n_full) if n_full <= REFINE_REFERENCE else
+                 np.sort(np.random.default_rng(0).choice(n_full, REFINE_REFERENCE, replace=False)))
     for _ in range(rounds):
         # Only the samples' matches feed the next round: map just those.
-        sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=samples)
+        sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs[reference], Q, rows=samples)
+        sample_match = reference[sample_match]
         anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
         A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
         B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)

@@ -197,7 +197,7 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
 
 
 def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
-    from .correspondence import resolve_orientation
+    from .correspondence import farthest_point_sampling, repair_symmetric_swaps, resolve_orientation
     from .matching import MatchOptions, match_partial
 
     params = dict(params)
@@ -207,9 +207,19 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     figures = result.report()
     match = result.map
     if orientation == "auto" and symmetry is not None:
+        # The whole-body mirror test (orientation), then limb swaps (geodesic distortion).
+        from .evaluation import heat_distance_solver
+
+        part_solver = heat_distance_solver(mesh.vertices, mesh.faces)
+        full_solver = heat_distance_solver(template.vertices, template.faces)
+        sources = farthest_point_sampling(mesh.vertices, 32)
+        part_d = np.array([part_solver.compute_distance(int(s)) for s in sources])
         match, info = resolve_orientation(mesh.vertices, mesh.faces, template.vertices, template.faces,
-                                          match, symmetry)
-        figures["orientation"] = info
+                                          match, symmetry, patches=1)
+        match, swaps = repair_symmetric_swaps(
+            mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
+            match, symmetry)
+        figures["orientation"] = {**info, **swaps}
     return {"map": match}, figures
 
 

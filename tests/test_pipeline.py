@@ -67,7 +67,7 @@ def test_output_contract(finished_run, scan_inputs):
     # A real map, not noise (~50+). The symmetric score: on this 3k-vertex toy body the
     # mirror test is close to undecided, and the FAUST benchmark measures flips.
     assert report["evaluation"]["error_symmetric_x100"] < 30
-    assert report["stages"]["match"]["orientation"]["regions"] > 1
+    assert "regions_mirrored" in report["stages"]["match"]["orientation"]
     assert (out / "run.log").read_text().count("done") >= 6
     assert not list(out.rglob("*.tmp*"))
 

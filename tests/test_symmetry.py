@@ -1,0 +1,42 @@
+"""Mirror handling on the generated body, whose left/right symmetry is known."""
+
+import numpy as np
+import pytest
+
+from scanmatch.correspondence import (farthest_point_sampling, orientation_score, repair_symmetric_swaps)
+from scanmatch.evaluation import heat_distance_solver
+
+
+@pytest.fixture(scope="module")
+def body():
+    from data_tools.humanoid import rest_body, symmetry_map
+
+    mesh, skeleton = rest_body(target_vertices=3000)
+    return mesh, skeleton, symmetry_map(mesh)
+
+
+def test_orientation_tells_a_map_from_its_mirror(body):
+    mesh, _, sym = body
+    identity = np.arange(mesh.n_vertices)
+    v, f = mesh.vertices, mesh.faces
+    assert orientation_score(v, f, v, f, identity) > 0.8
+    assert orientation_score(v, f, v, f, sym) < -0.8
+
+
+def test_swapped_limbs_are_mirrored_back(body):
+    mesh, skeleton, sym = body
+    truth = np.arange(mesh.n_vertices)
+    leg = skeleton.part_mask("left_hip", "left_knee", "left_ankle", "left_toe")
+    arm = skeleton.part_mask("right_shoulder", "right_elbow", "right_wrist", "right_hand_tip")
+    swapped = truth.copy()
+    swapped[leg | arm] = sym[truth[leg | arm]]
+    solver = heat_distance_solver(mesh.vertices, mesh.faces)
+    sources = farthest_point_sampling(mesh.vertices, 32)
+    part_d = np.array([solver.compute_distance(int(s)) for s in sources])
+    repaired, info = repair_symmetric_swaps(mesh.vertices, part_d, sources,
+                                            lambda vs: [solver.compute_distance(int(x)) for x in vs], swapped, sym)
+    assert info["distortion_after"] < info["distortion_before"]
+    # Up to a global mirror (isometric too; the orientation test settles that one).
+    agree = lambda m: max(np.mean(m == truth), np.mean(m == sym))  # noqa: E731
+    assert agree(swapped) < 0.75
+    assert agree(repaired) > 0.82
