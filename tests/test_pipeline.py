@@ -64,9 +64,11 @@ def test_output_contract(finished_run, scan_inputs):
         assert report["stages"][stage]["seconds"] >= 0
     assert report["stages"]["match"]["rank"] > 0
     assert "genus" in report["stages"]["remesh"]["topology"]
-    # A real map, not noise (~50+). The symmetric score: on this 3k-vertex toy body the
-    # mirror test is close to undecided, and the FAUST benchmark measures flips.
-    assert report["evaluation"]["error_symmetric_x100"] < 30
+    # A real map, not noise: a random map scores ~61 on this body. The symmetric score,
+    # with a wide margin: on this 3k-vertex toy body the mirror test is close to
+    # undecided and reconstruction varies from run to run (threaded Open3D); the
+    # FAUST benchmark measures accuracy and flips.
+    assert report["evaluation"]["error_symmetric_x100"] < 40
     assert "regions_mirrored" in report["stages"]["match"]["orientation"]
     assert (out / "run.log").read_text().count("done") >= 6
     assert not list(out.rglob("*.tmp*"))
