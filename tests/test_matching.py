@@ -81,18 +81,19 @@ def test_bad_meshes_are_rejected_not_matched(bumpy, problem):
 
 def test_real_shrec16_pair_rigidly_moved(shared_data):
     root = shared_data / "shrec16_partial"
-    if not (root / "cuts" / "cuts_michael_shape_2.off").exists():
+    if not (root / "cuts" / "cuts_david_shape_15.off").exists():
         pytest.skip("SHREC'16 partial data not present")
-    partial = io.read_mesh(root / "cuts" / "cuts_michael_shape_2.off")
-    full = io.read_mesh(root / "null" / "michael.off")
+    partial = io.read_mesh(root / "cuts" / "cuts_david_shape_15.off")
+    full = io.read_mesh(root / "null" / "david.off")
     R, t = random_rigid_motion(1, translation_scale=100.0)
     partial.vertices = partial.vertices @ R.T + t
     res = match_partial(partial, full, MatchOptions(cache=False))
-    gf, gb = io.read_baryc_gt(root / "cuts" / "cuts_michael_shape_2.baryc_gt")
-    sf, sb = io.read_baryc_gt(root / "cuts" / "cuts_michael_shape_2.baryc_gt_sym")
+    gf, gb = io.read_baryc_gt(root / "cuts" / "cuts_david_shape_15.baryc_gt")
+    sf, sb = io.read_baryc_gt(root / "cuts" / "cuts_david_shape_15.baryc_gt_sym")
     sources = np.unique(res.map)
     geo = ev.geodesic_from_sources(full.vertices, full.faces, sources)
     area = surface_area(full.vertices, full.faces)
     err, _ = ev.symmetric_best(ev.point_errors(geo, full.faces, res.map, gf, gb, area, geo_sources=sources),
                                ev.point_errors(geo, full.faces, res.map, sf, sb, area, geo_sources=sources))
-    assert np.nanmean(err) < 0.1  # a broken matcher scores > 0.2 here, a random map ~0.5
+    # Measured 0.019-0.023 across solver variants; a broken matcher scores > 0.2, a random map ~0.5.
+    assert np.nanmean(err) < 0.06
