@@ -142,19 +142,6 @@ def procrustes_stiefel(X: np.ndarray, Y: np.ndarray, weights: np.ndarray) -> np.
     return U @ Vt
 
 
-def alignment_residual(phi_partial: np.ndarray, mass_partial: np.ndarray, psi_full: np.ndarray,
-                       Q: np.ndarray, match: np.ndarray) -> float:
-    """Area-weighted mean squared misfit of the aligned embeddings under a map.
-
-    ``sum_x m_x ||Phi_M[x, :r] - Psi_N[match[x]] Q||^2 / (r sum_x m_x)``: small
-    when the map and the basis transform agree. Needs no ground truth, so it
-    can rank candidate solutions.
-    """
-    r = Q.shape[1]
-    diff = phi_partial[:, :r] - psi_full[match] @ Q
-    return float((mass_partial * np.einsum("ij,ij->i", diff, diff)).sum() / (r * mass_partial.sum()))
-
-
 def spectral_icp(phi_partial: np.ndarray, mass_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray,
                  ranks: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Progressive spectral ICP (ZoomOut-style, in the FSPM parametrisation).

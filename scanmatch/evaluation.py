@@ -24,7 +24,6 @@ and are counted by :func:`summarize` (``n`` vs ``n_scored``);
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -33,6 +32,7 @@ import numpy as np
 
 from .errors import InputError
 from .io import atomic_write
+from .laplacian import default_cache_dir, mesh_hash
 from .mesh import connected_component_labels
 
 __all__ = [
@@ -160,23 +160,6 @@ def geodesic_matrix(vertices: np.ndarray, faces: np.ndarray, *, block: int = 102
     return d
 
 
-def default_cache_dir() -> Path:
-    """``$SCANMATCH_CACHE`` if set, else ``~/.cache/scanmatch``."""
-    env = os.environ.get("SCANMATCH_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "scanmatch"
-
-
-def _mesh_key(vertices: np.ndarray, faces: np.ndarray) -> str:
-    h = hashlib.sha1(_GEODESIC_VERSION)
-    v = np.ascontiguousarray(vertices, dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    h.update(np.asarray(v.shape, np.int64).tobytes())
-    h.update(v.tobytes())
-    h.update(np.asarray(f.shape, np.int64).tobytes())
-    h.update(f.tobytes())
-    return h.hexdigest()
-
-
 def cached_geodesic_matrix(vertices: np.ndarray, faces: np.ndarray,
                            cache_dir: str | os.PathLike | None = None) -> np.ndarray:
     """:func:`geodesic_matrix`, memoised on disk.
@@ -195,7 +178,7 @@ def cached_geodesic_matrix(vertices: np.ndarray, faces: np.ndarray,
     """
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     n = len(vertices)
-    file = cache / f"geodesic_{_mesh_key(vertices, faces)}.npy"
+    file = cache / f"geodesic_{mesh_hash(vertices, faces, _GEODESIC_VERSION)}.npy"
     if file.is_file():
         try:
             d = np.load(file, allow_pickle=False)

@@ -16,8 +16,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
-
 from . import io
 from .mesh import Mesh, surface_area
 
@@ -47,13 +45,14 @@ def scan_point_map(points: np.ndarray, kept_index: np.ndarray, merged_into: np.n
     Returns:
         (p,) int64.
     """
+    from .reconstruction import point_to_vertex
+
     out = np.full(len(points), -1, dtype=np.int64)
-    surviving = np.flatnonzero(merged_into >= 0)
-    if len(surviving):
-        # Each surviving point goes to the mesh vertex nearest to its own position.
-        _, nearest = cKDTree(mesh_vertices).query(points[surviving])
-        out[surviving] = mesh_map[nearest]
-    out[kept_index] = mesh_map[cKDTree(mesh_vertices).query(points[kept_index])[1]]
+    # Kept and merged points alike go to the mesh vertex nearest their own position.
+    rows = np.union1d(np.flatnonzero(merged_into >= 0), kept_index)
+    if len(rows):
+        nearest, _ = point_to_vertex(points[rows], mesh_vertices)
+        out[rows] = np.where(nearest >= 0, mesh_map[nearest], -1)
     return out
 
 

@@ -10,7 +10,7 @@ optional eigenbasis cache.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -347,8 +347,3 @@ def _part_geodesics(shape: PreparedShape, count: int) -> tuple[np.ndarray, np.nd
     sources = corr.farthest_point_sampling(shape.mesh.vertices, count)
     solver = _geodesic_solver(shape)
     return np.array([solver.compute_distance(int(s)) for s in sources]), sources
-
-
-def options_dict(opts: MatchOptions) -> dict:
-    """Options as a plain dict (for reports)."""
-    return asdict(opts)

@@ -93,13 +93,6 @@ def vertex_adjacency(n_vertices: int, faces: np.ndarray) -> sp.csr_matrix:
     return a.tocsr()
 
 
-def edge_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
-    """Symmetric (n, n) sparse graph weighted by Euclidean edge length."""
-    a = vertex_adjacency(len(vertices), faces).tocoo()
-    w = np.linalg.norm(vertices[a.row] - vertices[a.col], axis=1)
-    return sp.csr_matrix((w, (a.row, a.col)), shape=a.shape)
-
-
 def connected_component_labels(n_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
     """Number of face-connected components and the (n,) int label of each vertex.
 
@@ -121,13 +114,6 @@ def boundary_vertices(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     mask = np.zeros(n_vertices, dtype=bool)
     mask[boundary_edges(faces).ravel()] = True
     return mask
-
-
-def non_manifold_edge_count(faces: np.ndarray) -> int:
-    """Number of edges shared by more than two faces."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
-    return int((counts > 2).sum())
 
 
 def validate_mesh(mesh: Mesh, *, require_faces: bool = True, allow_disconnected: bool = False) -> None:
