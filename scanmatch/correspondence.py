@@ -221,42 +221,22 @@ def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_ve
 
 
 def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
-                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray,
-                        patches: int = 24) -> tuple[np.ndarray, dict]:
-    """Undo mirror flips, globally and per body region, with the full shape's symmetry.
+                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Keep ``match`` or its whole-body mirror ``symmetry[match]``, whichever preserves orientation.
 
-    A left/right flip of the whole map, or of one limb (a left leg laid on
-    the right one), reverses orientation there. The part is split into
-    ``patches`` regions around farthest-point seeds; in each region the map
-    or its mirror ``symmetry[match]`` is kept, whichever preserves
-    orientation (the global choice is made first, so regions only fix
-    local swaps).
+    Local swaps (one limb on its mirror limb) are :func:`repair_symmetric_swaps`'s job.
 
     Args:
         symmetry: (n,) int the full shape's left/right self-map.
 
     Returns:
-        The corrected (p,) map and figures for the report.
+        The chosen (p,) map and figures for the report.
     """
     mirrored = symmetry[match]
     kept = orientation_score(part_vertices, part_faces, full_vertices, full_faces, match)
     flipped = orientation_score(part_vertices, part_faces, full_vertices, full_faces, mirrored)
-    base, other = (mirrored, match) if flipped > kept else (match, mirrored)
-    seeds = farthest_point_sampling(part_vertices, min(patches, len(part_vertices)))
-    _, region = cKDTree(part_vertices[seeds]).query(part_vertices)
-    corner, sign_base = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, base, samples=1500)
-    corner_o, sign_other = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, other, samples=1500)
-    result = base.copy()
-    swapped = 0
-    for patch in range(len(seeds)):
-        in_base = region[corner] == patch
-        in_other = region[corner_o] == patch
-        if in_base.sum() >= 5 and sign_other[in_other].mean() > sign_base[in_base].mean() + 0.5:
-            result[region == patch] = other[region == patch]
-            swapped += 1
-    info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept),
-            "regions_swapped": swapped, "regions": len(seeds)}
-    return result, info
+    info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept)}
+    return (mirrored if flipped > kept else match), info
 
 
 def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray) -> float:

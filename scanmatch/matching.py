@@ -88,6 +88,8 @@ class MatchResult:
     refine_iterations: int
     objective: float
     timings: dict = field(default_factory=dict)
+    partial: "PreparedShape | None" = None  # the prepared shapes, reusable by callers
+    full: "PreparedShape | None" = None
 
     def report(self) -> dict:
         return {"k": self.k, "rank": self.rank, "iterations": self.iterations,
@@ -202,6 +204,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     prepared_partial = prepare_shape(partial, opts, unit, radius, timings)
     prepared_full = prepare_shape(full, opts, unit, radius, timings)
     result = match_prepared(prepared_partial, prepared_full, opts)
+    result.partial, result.full = prepared_partial, prepared_full
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
     return result
 
@@ -213,13 +216,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     t_start = time.perf_counter()
     with threadpool_limits(limits=1, user_api="blas"):
         phi, psi = partial.basis, full.basis  # both already in the common unit
-        t0 = time.perf_counter()
-        evals = psi.evals / psi.evals[-1]
-        A = phi.project(partial.descriptors)
-        B = psi.project(full.descriptors)
-        norm = np.linalg.norm(B, axis=0).mean()
-        A, B = A / norm, B / norm
-        r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
+        evals, A, B, r = spectral_problem(partial, full, opts)
         solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter)
         samples = refinement_samples(partial, opts)
         # Candidates: several seeds, each solved at the full k and from a coarse
@@ -250,8 +247,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             candidates.append([res, Q, n_iter])
         t0 = time.perf_counter()
         if len(candidates) > 1:
-            part_d, src = _part_geodesics(partial, opts.select_sources)
-            full_solver = _geodesic_solver(full)
+            part_d, src = part_geodesics(partial, opts.select_sources)
+            full_solver = geodesic_solver(full)
             test_rows = np.arange(0, partial.mesh.n_vertices, 3)
             scores = []
             for res, Q, _ in candidates:
@@ -288,17 +285,25 @@ def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray
     return corr.farthest_point_sampling(partial.mesh.vertices, count)
 
 
-def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
-                     samples: np.ndarray) -> tuple[np.ndarray, int]:
-    """One start: the descriptor solve at k, then every refinement round. Returns Q, rank."""
+def spectral_problem(partial: PreparedShape, full: PreparedShape,
+                     opts: MatchOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The normalised eq. 14 inputs: eigenvalues (k,) scaled to max 1, descriptor
+    coefficients A, B (k, q) divided by B's mean column norm (so mu ~ 1 works
+    at any size), and the rank r."""
     phi, psi = partial.basis, full.basis
     A, B = phi.project(partial.descriptors), psi.project(full.descriptors)
     norm = np.linalg.norm(B, axis=0).mean()
-    evals = psi.evals / psi.evals[-1]
     r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
-    res = solve_partial(evals, A / norm, B / norm, r, options=SolverOptions(
+    return psi.evals / psi.evals[-1], A / norm, B / norm, r
+
+
+def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
+                     samples: np.ndarray) -> tuple[np.ndarray, int]:
+    """One start: the descriptor solve at k, then every refinement round. Returns Q, rank."""
+    evals, A, B, r = spectral_problem(partial, full, opts)
+    res = solve_partial(evals, A, B, r, options=SolverOptions(
         mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter), seed=opts.seed)
-    Q, _ = _refine(phi, psi, evals, res.Q, r, samples, opts, opts.refine_rounds)
+    Q, _ = _refine(partial.basis, full.basis, evals, res.Q, r, samples, opts, opts.refine_rounds)
     return Q, r
 
 
@@ -334,7 +339,8 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, 
     return Q, iterations
 
 
-def _geodesic_solver(shape: PreparedShape):
+def geodesic_solver(shape: PreparedShape):
+    """The shape's prefactored heat-method distance solver, built once and kept."""
     if shape.geodesic_solver is None:
         from .evaluation import heat_distance_solver
 
@@ -342,8 +348,8 @@ def _geodesic_solver(shape: PreparedShape):
     return shape.geodesic_solver
 
 
-def _part_geodesics(shape: PreparedShape, count: int) -> tuple[np.ndarray, np.ndarray]:
+def part_geodesics(shape: PreparedShape, count: int) -> tuple[np.ndarray, np.ndarray]:
     """Geodesics on the part from ``count`` well-spread sources: (count, p), sources."""
     sources = corr.farthest_point_sampling(shape.mesh.vertices, count)
-    solver = _geodesic_solver(shape)
+    solver = geodesic_solver(shape)
     return np.array([solver.compute_distance(int(s)) for s in sources]), sources

@@ -197,8 +197,8 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
 
 
 def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
-    from .correspondence import farthest_point_sampling, repair_symmetric_swaps, resolve_orientation
-    from .matching import MatchOptions, match_partial
+    from .correspondence import repair_symmetric_swaps, resolve_orientation
+    from .matching import MatchOptions, geodesic_solver, match_partial, part_geodesics
 
     params = dict(params)
     orientation = params.pop("orientation")
@@ -207,15 +207,12 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     figures = result.report()
     match = result.map
     if orientation == "auto" and symmetry is not None:
-        # The whole-body mirror test (orientation), then limb swaps (geodesic distortion).
-        from .evaluation import heat_distance_solver
-
-        part_solver = heat_distance_solver(mesh.vertices, mesh.faces)
-        full_solver = heat_distance_solver(template.vertices, template.faces)
-        sources = farthest_point_sampling(mesh.vertices, 32)
-        part_d = np.array([part_solver.compute_distance(int(s)) for s in sources])
+        # The whole-body mirror test (orientation), then limb swaps (geodesic distortion);
+        # the matcher's geodesic solvers are reused.
+        part_d, sources = part_geodesics(result.partial, 32)
+        full_solver = geodesic_solver(result.full)
         match, info = resolve_orientation(mesh.vertices, mesh.faces, template.vertices, template.faces,
-                                          match, symmetry, patches=1)
+                                          match, symmetry)
         match, swaps = repair_symmetric_swaps(
             mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
             match, symmetry)
