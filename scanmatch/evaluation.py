@@ -222,6 +222,11 @@ def _row_lookup(geo: np.ndarray, pred: np.ndarray, geo_sources: np.ndarray | Non
     return rows
 
 
+def _check_area(full_area: float) -> None:
+    if not full_area > 0:
+        raise InputError(f"full_area must be positive, got {full_area}")
+
+
 def point_errors(geo: np.ndarray, full_faces: np.ndarray, pred_vertex: np.ndarray,
                  gt_face: np.ndarray, gt_bary: np.ndarray, full_area: float, *,
                  geo_sources: np.ndarray | None = None) -> np.ndarray:
@@ -256,8 +261,7 @@ def point_errors(geo: np.ndarray, full_faces: np.ndarray, pred_vertex: np.ndarra
                          "must describe the same p points")
     if gf.size and gf.max() >= len(faces):
         raise InputError(f"ground-truth triangle {int(gf.max())} >= {len(faces)} full-shape faces")
-    if not full_area > 0:
-        raise InputError(f"full_area must be positive, got {full_area}")
+    _check_area(full_area)
     rows = _row_lookup(geo, pred, geo_sources)
     ok = (rows >= 0) & (gf >= 0)
     err = np.full(len(pred), np.nan)
@@ -288,8 +292,7 @@ def vertex_gt_errors(geo: np.ndarray, pred: np.ndarray, gt_vertex: np.ndarray,
         raise InputError(f"pred {pr.shape} and gt_vertex {gt.shape} must have the same length")
     if gt.size and gt.max() >= geo.shape[1]:
         raise InputError(f"ground-truth vertex {int(gt.max())} >= {geo.shape[1]} target vertices")
-    if not full_area > 0:
-        raise InputError(f"full_area must be positive, got {full_area}")
+    _check_area(full_area)
     rows = _row_lookup(geo, pr, geo_sources)
     ok = (rows >= 0) & (gt >= 0)
     err = np.full(len(pr), np.nan)

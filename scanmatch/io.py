@@ -547,6 +547,18 @@ def _empty_element(el: _PlyElement) -> dict[str, np.ndarray]:
     return {p.name: np.zeros((0, 3), np.int64) if p.is_list else np.zeros(0, p.dtype) for p in el.props}
 
 
+def _collected_columns(el: _PlyElement, lists: dict, path: Path, scalar_column) -> dict[str, Any]:
+    """Row-by-row parsed values -> arrays: index lists become triangles, scalars a column."""
+    res: dict[str, Any] = {}
+    for p in el.props:
+        if p.is_list:
+            res[p.name] = (_polys_to_tris(lists[p.name], path) if p.name.startswith("vertex_ind")
+                           else lists[p.name])
+        else:
+            res[p.name] = scalar_column(lists[p.name], p.dtype)
+    return res
+
+
 def _ply_ascii_list_element(tokens: list[str], pos: int, el: _PlyElement,
                             path: Path) -> tuple[dict, int]:
     """Parse an ascii element with list properties; try the fixed-length layout first."""
@@ -609,12 +621,8 @@ def _ply_ascii_list_element(tokens: list[str], pos: int, el: _PlyElement,
                     pos += 1
     except (IndexError, ValueError):
         raise InputError(f"{path}: truncated or malformed PLY element {el.name!r}") from None
-    for p in el.props:
-        if p.is_list:
-            res[p.name] = (_polys_to_tris(lists[p.name], path) if p.name.startswith("vertex_ind")
-                           else lists[p.name])
-        else:
-            res[p.name] = _ascii_column(np.array(lists[p.name], dtype=np.float64), p.dtype)
+    res.update(_collected_columns(el, lists, path,
+                                  lambda values, dtype: _ascii_column(np.array(values, dtype=np.float64), dtype)))
     return res, pos
 
 
@@ -691,12 +699,7 @@ def _ply_binary_list_element(data: bytes, offset: int, el: _PlyElement, order: s
                     lists[p.name].append(val)
     except struct.error:
         raise InputError(f"{path}: truncated PLY element {el.name!r}") from None
-    for p in el.props:
-        if p.is_list:
-            res[p.name] = (_polys_to_tris(lists[p.name], path) if p.name.startswith("vertex_ind")
-                           else lists[p.name])
-        else:
-            res[p.name] = np.array(lists[p.name], dtype=p.dtype)
+    res.update(_collected_columns(el, lists, path, lambda values, dtype: np.array(values, dtype=dtype)))
     return res, offset
 
 
