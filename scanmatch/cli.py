@@ -31,7 +31,10 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rank-rule", choices=["area", "eigenvalues", "full"], default=d.rank_rule)
     g.add_argument("--mu", type=float, default=d.mu, help=f"data-term weight (default {d.mu})")
     g.add_argument("--max-iter", type=int, default=d.max_iter, help="MADMM iterations (descriptor solve)")
-    g.add_argument("--starts", type=int, default=d.starts, help="solver starts; the lowest objective wins")
+    g.add_argument("--starts", type=int, default=d.starts,
+                   help="solver seeds (each also from a coarse basis); the least distorting map wins")
+    g.add_argument("--orientation-weight", type=float, default=d.orientation_weight,
+                   help=f"weight of the orientation-preserving term, 0 = off (default {d.orientation_weight})")
     g.add_argument("--refine-rounds", type=int, default=d.refine_rounds)
     g.add_argument("--shot-radius", type=float, default=d.shot_radius,
                    help="SHOT radius relative to sqrt(full area) (default: area and resolution rule)")
@@ -46,6 +49,7 @@ def _match_options(args: argparse.Namespace):
 
     return MatchOptions(k=args.k, laplacian=args.laplacian, rank_rule=args.rank_rule, mu=args.mu,
                         max_iter=args.max_iter, starts=args.starts, refine_rounds=args.refine_rounds,
+                        orientation_weight=args.orientation_weight,
                         shot_radius=args.shot_radius, seed=args.seed, cache=not args.no_cache,
                         allow_disconnected=args.allow_disconnected)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import InputError
 
@@ -64,8 +64,16 @@ class MatchConfig(_Section):
     refine_rounds: int = Field(5, ge=0)
     icp_rounds: int = Field(0, ge=0)
     seed: int = 0
+    orientation_weight: float = Field(0.0, ge=0, description="orientation-preserving solver term (0 = off)")
+    orientation_functions: int = Field(8, ge=1)
     orientation: Literal["auto", "off"] = Field(
         "auto", description="resolve left/right flips with the template's symmetry map when available")
+
+    @field_validator("orientation", mode="before")
+    @classmethod
+    def _yaml_off(cls, value: Any) -> Any:
+        # YAML 1.1 reads a bare `off` as False.
+        return "off" if value is False else value
 
 
 class ExportConfig(_Section):

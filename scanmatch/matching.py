@@ -21,7 +21,8 @@ from .descriptors import shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
-from .solver import SolverOptions, solve_partial
+from .orientation import orientation_operators
+from .solver import OrientationTerm, SolverOptions, solve_partial
 
 
 @dataclass
@@ -47,6 +48,9 @@ class MatchOptions:
     refine_iter: int = 60
     icp_rounds: int = 0
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
+    orientation_weight: float = 0.0  # orientation-preserving term (Ren et al. 2018); 0 = off
+    orientation_functions: int = 8   # descriptor directions whose operators it uses
+    orientation_refine: bool = True  # keep the term in the refinement rounds
     seed: int = 0
     cache: bool = True
     cache_dir: str | None = None
@@ -132,6 +136,7 @@ class PreparedShape:
     area: float
     descriptors: np.ndarray
     geodesic_solver: object = None  # built on first use (candidate selection)
+    points: np.ndarray | None = None  # (n, 3) canonical positions (the eigenbasis' frame)
 
 
 def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
@@ -166,7 +171,7 @@ def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
     for key, value in (("laplacian", t["laplacian"]), ("eigen", t["eigen"]),
                        ("descriptors", time.perf_counter() - t0)):
         timings[key] = timings.get(key, 0.0) + value
-    return PreparedShape(mesh, basis, surface_area(vertices, mesh.faces), descriptors)
+    return PreparedShape(mesh, basis, surface_area(vertices, mesh.faces), descriptors, points=vertices)
 
 
 def common_unit(full: Mesh) -> float:
@@ -217,7 +222,11 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     with threadpool_limits(limits=1, user_api="blas"):
         phi, psi = partial.basis, full.basis  # both already in the common unit
         evals, A, B, r = spectral_problem(partial, full, opts)
-        solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter)
+        solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter,
+                                    orientation_weight=opts.orientation_weight)
+        t0 = time.perf_counter()
+        orientation = orientation_term(partial, full, A, B, opts)
+        timings["orientation"] = time.perf_counter() - t0
         samples = refinement_samples(partial, opts)
         # Candidates: several seeds, each solved at the full k and from a coarse
         # basis; a few refinement rounds each, then the least distorting map
@@ -232,17 +241,18 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             evals0 = psi0.evals / psi0.evals[-1]
             r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
             t0 = time.perf_counter()
-            res = solve_partial(evals0, A[:k0], B[:k0], r0, options=solver_opts, seed=seed)
+            res = solve_partial(evals0, A[:k0], B[:k0], r0, options=solver_opts, seed=seed,
+                                orientation=orientation)
             timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
             Q, n_iter = res.Q, 0
             if k0 < opts.k:
                 # Coarse to fine: the coarse map initialises the full basis (Procrustes).
-                Q, n_iter = _refine(phi0, psi0, evals0, Q, r0, samples, opts, select_rounds)
+                Q, n_iter = _refine(phi0, psi0, evals0, Q, r0, samples, opts, select_rounds, orientation)
                 sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
                 Q = corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r], np.ones(len(samples)))
             else:
-                Q, n_iter = _refine(phi, psi, evals, Q, r, samples, opts, select_rounds)
+                Q, n_iter = _refine(phi, psi, evals, Q, r, samples, opts, select_rounds, orientation)
             timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
             candidates.append([res, Q, n_iter])
         t0 = time.perf_counter()
@@ -263,7 +273,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         timings["select"] = time.perf_counter() - t0
         res, Q, refine_iterations = best
         t0 = time.perf_counter()
-        Q, more = _refine(phi, psi, evals, Q, r, samples, opts, opts.refine_rounds - select_rounds)
+        Q, more = _refine(phi, psi, evals, Q, r, samples, opts, opts.refine_rounds - select_rounds,
+                          orientation)
         refine_iterations += more
         if opts.icp_rounds:
             ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
@@ -297,6 +308,28 @@ def spectral_problem(partial: PreparedShape, full: PreparedShape,
     return psi.evals / psi.evals[-1], A / norm, B / norm, r
 
 
+def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray, B: np.ndarray,
+                     opts: MatchOptions) -> OrientationTerm | None:
+    """Operators of the orientation term, from the descriptor field's leading directions.
+
+    The functions are the descriptor combinations that vary most on the
+    full shape (right singular vectors of B), smoothed by the bases, so the
+    part's and the full shape's functions correspond wherever the
+    descriptors do. Both sets share one scale: the full operators' mean norm.
+    """
+    if opts.orientation_weight <= 0 or opts.orientation_functions < 1:
+        return None
+    count = min(opts.orientation_functions, B.shape[1], B.shape[0])
+    directions = np.linalg.svd(B, full_matrices=False)[2][:count].T     # (q, count)
+    phi, psi = partial.basis, full.basis
+    part_points = partial.points if partial.points is not None else partial.mesh.vertices
+    full_points = full.points if full.points is not None else full.mesh.vertices
+    O_part = orientation_operators(part_points, partial.mesh.faces, phi.evecs, phi.evecs @ (A @ directions))
+    O_full = orientation_operators(full_points, full.mesh.faces, psi.evecs, psi.evecs @ (B @ directions))
+    scale = float(np.linalg.norm(O_full, axis=(1, 2)).mean())
+    return OrientationTerm(full=O_full / scale, part=O_part / scale)
+
+
 def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
                      samples: np.ndarray) -> tuple[np.ndarray, int]:
     """One start: the descriptor solve at k, then every refinement round. Returns Q, rank."""
@@ -316,11 +349,13 @@ REFINE_REFERENCE = 10000
 
 
 def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, r: int,
-            samples: np.ndarray, opts: MatchOptions, rounds: int) -> tuple[np.ndarray, int]:
+            samples: np.ndarray, opts: MatchOptions, rounds: int,
+            orientation: OrientationTerm | None = None) -> tuple[np.ndarray, int]:
     """The paper's refinement: matched samples -> heat kernels -> re-solve, warm-started."""
     iterations = 0
     t_heat = opts.heat_time / psi.evals[-1]
-    refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+    refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter,
+                                orientation_weight=opts.orientation_weight if opts.orientation_refine else 0.0)
     # Anchors only need approximate matches: search a fixed subset of at most
     # REFINE_REFERENCE full vertices so the rounds cost the same on any mesh.
     n_full = psi.evecs.shape[0]
@@ -333,7 +368,7 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, 
         anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
         A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
         B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)
-        res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts)
+        res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts, orientation=orientation)
         iterations += res.iterations
         Q = res.Q
     return Q, iterations

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import inspect
 import json
 import logging
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,25 +122,60 @@ def _json_default(obj):
     raise TypeError(type(obj).__name__)
 
 
-_CODE_VERSION: str | None = None
+# The modules each stage runs (their package imports are followed): editing
+# the matcher must not throw away finished reconstructions, which are the
+# slow and not bit-reproducible part of a run.
+_STAGE_ROOTS = {
+    "load": ("io",),
+    "clean": ("reconstruction",),
+    "normals": ("reconstruction",),
+    "reconstruct": ("reconstruction",),
+    "remesh": ("reconstruction",),
+    "match": ("matching", "correspondence"),
+}
+_CODE_VERSIONS: dict[str, str] = {}
+_RELATIVE_IMPORT = re.compile(r"^\s*from \.(\w*) import ([\w, ]+)", re.MULTILINE)
 
 
-def code_version() -> str:
-    """Package version plus a hash of the package's source: edited code invalidates the cache."""
-    global _CODE_VERSION
-    if _CODE_VERSION is None:
+def _module_closure(roots: tuple[str, ...]) -> list[str]:
+    """The package modules ``roots`` import, directly or not (sorted, roots included)."""
+    package = Path(__file__).resolve().parent
+    seen: set[str] = set()
+    todo = list(roots)
+    while todo:
+        name = todo.pop()
+        if name in seen or not (package / f"{name}.py").exists():
+            continue
+        seen.add(name)
+        for module, names in _RELATIVE_IMPORT.findall((package / f"{name}.py").read_text()):
+            todo.extend([module] if module else [n.strip() for n in names.split(",")])
+    return sorted(seen)
+
+
+def code_version(stage: str | None = None) -> str:
+    """Package version plus a hash of the source a stage runs (all of the package when None).
+
+    The stage's adapter function is hashed too, so an edit to one adapter
+    invalidates only that stage and those downstream of it.
+    """
+    key = stage or ""
+    if key not in _CODE_VERSIONS:
         h = hashlib.sha1(__version__.encode())
-        roots = [Path(__file__).resolve().parent, Path(__file__).resolve().parents[1] / "data_tools"]
-        for root in roots:
-            for src in sorted(root.glob("*.py")):
-                h.update(src.name.encode())
-                h.update(src.read_bytes())
-        _CODE_VERSION = f"{__version__}+{h.hexdigest()[:12]}"
-    return _CODE_VERSION
+        package = Path(__file__).resolve().parent
+        if stage is None:
+            sources = sorted(package.glob("*.py")) + sorted((package.parent / "data_tools").glob("*.py"))
+        else:
+            sources = [package / f"{m}.py" for m in _module_closure(_STAGE_ROOTS[stage])]
+            h.update(inspect.getsource(globals()[f"_stage_{stage}"]).encode())
+        for src in sources:
+            h.update(src.name.encode())
+            h.update(src.read_bytes())
+        _CODE_VERSIONS[key] = f"{__version__}+{h.hexdigest()[:12]}"
+    return _CODE_VERSIONS[key]
 
 
 def _stage_key(stage: str, params: dict, upstream: str) -> str:
-    text = json.dumps({"stage": stage, "params": params, "upstream": upstream, "version": code_version()},
+    text = json.dumps({"stage": stage, "params": params, "upstream": upstream, "version": code_version(stage)},
                       sort_keys=True, default=str)
     return hashlib.sha1(text.encode()).hexdigest()
 

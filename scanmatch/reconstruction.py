@@ -644,8 +644,10 @@ def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "
     figures: dict[str, Any] = {"method": method, "points": int(len(pts)),
                                "zero_normals_dropped": int((~ok).sum())}
     if method == "poisson":
+        # One thread: the multi-threaded solve is not bit-reproducible (run-to-run
+        # differences the matcher then amplifies); measured ~20 % slower here.
         o3_mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=int(depth), scale=float(scale), linear_fit=False, n_threads=-1)
+            pcd, depth=int(depth), scale=float(scale), linear_fit=False, n_threads=1)
         v = np.asarray(o3_mesh.vertices).copy()
         f = np.asarray(o3_mesh.triangles).astype(np.int64)
         dens = np.asarray(dens)

@@ -36,6 +36,34 @@ class SolverOptions:
     tol_abs: float = 1e-5
     tol_rel: float = 1e-4
     adapt_rho: bool = True
+    orientation_weight: float = 0.0  # weight of the orientation term (needs operators)
+
+
+@dataclass
+class OrientationTerm:
+    """Operators of the orientation-preserving term (Ren et al. 2018).
+
+    ``sum_j || Q^T O_full[j] - O_part[j][:r, :r] Q^T ||_F^2``: the map must
+    commute with the operators ``<n, grad f_j x grad .>`` of matched
+    functions f_j; a mirrored map anti-commutes instead.
+
+    Attributes:
+        full: (m, k, k) float operators on the full shape.
+        part: (m, k, k) float operators on the part (sliced to r inside).
+    """
+
+    full: np.ndarray
+    part: np.ndarray
+
+    def restricted(self, k: int, r: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.full[:, :k, :k], self.part[:, :r, :r]
+
+
+def orientation_energy(Q: np.ndarray, O_full: np.ndarray, O_part: np.ndarray) -> tuple[float, np.ndarray]:
+    """The orientation term and its Euclidean gradient in Q, (k, r)."""
+    R = np.matmul(Q.T[None], O_full) - np.matmul(O_part, Q.T[None])   # (m, r, k)
+    grad = 2.0 * (np.matmul(O_full, R.transpose(0, 2, 1)) - np.matmul(R.transpose(0, 2, 1), O_part)).sum(axis=0)
+    return float((R * R).sum()), grad
 
 
 @dataclass
@@ -127,8 +155,9 @@ def _validate(evals: np.ndarray, A: np.ndarray, B: np.ndarray, r: int) -> None:
             raise InputError(f"solver input {name} contains NaN or infinite values")
 
 
-def _q_step(Q, evals, BBt, BCt, rho, n_steps, step):
-    """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2.
+def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
+    """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2
+    (+ w * orientation term when ``orient = (w, O_full, O_part)``).
 
     ``BBt = B B^T`` and ``BCt = B C^T`` are precomputed, so the cost is
     independent of the descriptor count q. ``step`` carries the BB step size
@@ -143,6 +172,10 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step):
         BX = BBt @ X
         f = float((dM * dM).sum()) + 0.5 * rho * float((X * (BX - 2.0 * BCt)).sum())
         g = 4.0 * LX @ dM + rho * (BX - BCt)
+        if orient is not None:
+            fo, go = orientation_energy(X, orient[1], orient[2])
+            f += orient[0] * fo
+            g = g + orient[0] * go
         return f, g
 
     f, g = cost_grad(Q)
@@ -177,6 +210,7 @@ def solve_partial(
     Q0: np.ndarray | None = None,
     options: SolverOptions | None = None,
     seed: int = 0,
+    orientation: OrientationTerm | None = None,
 ) -> SolverResult:
     """Solve eq. 14 for the (k, r) basis transform Q.
 
@@ -188,6 +222,8 @@ def solve_partial(
         Q0: (k, r) warm start; a seeded random Stiefel point when None.
         options: solver knobs.
         seed: seed for the random start.
+        orientation: operators of the orientation term, used when
+            ``options.orientation_weight > 0``.
 
     Returns:
         SolverResult with Q satisfying ``Q^T Q = I`` to machine precision.
@@ -205,6 +241,9 @@ def solve_partial(
             raise InputError(f"warm start has shape {Q0.shape}, expected {(k, r)}")
         Q = polar_retraction(np.asarray(Q0, dtype=np.float64))
     A_r = A[:r]
+    orient = None
+    if orientation is not None and opts.orientation_weight > 0:
+        orient = (float(opts.orientation_weight), *orientation.restricted(k, r))
     BBt = B @ B.T
     BAt = B @ A_r.T
     rho, mu = float(opts.rho), float(opts.mu)
@@ -219,7 +258,7 @@ def solve_partial(
     for it in range(1, opts.max_iter + 1):
         # Q-step: C = A_r - Z + U, so B C^T = B A_r^T - B (Z - U)^T.
         BCt = BAt - B @ (Z - U).T
-        Q, step = _q_step(Q, evals, BBt, BCt, rho, opts.inner_iter, step)
+        Q, step = _q_step(Q, evals, BBt, BCt, rho, opts.inner_iter, step, orient)
         QtB = Q.T @ B
         R = A_r - QtB
         Z_old = Z

@@ -45,3 +45,9 @@ def test_bad_pipeline_files_name_file_and_key(tmp_path, text, overrides, message
 def test_missing_pipeline_file():
     with pytest.raises(InputError, match="no such pipeline file"):
         load_pipeline("/nonexistent/p.yaml")
+
+
+def test_yaml_off_means_off(tmp_path):
+    # YAML 1.1 reads a bare `off` as False; the schema takes it as the word.
+    cfg = load_pipeline(REPO / "pipelines" / "scan_to_template.yaml", ["match.orientation=off"])
+    assert cfg.match.orientation == "off"

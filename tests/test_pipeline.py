@@ -120,3 +120,13 @@ def test_all_outlier_scan_fails_naming_the_stage(scan_inputs, tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "stage" in err
     assert not (tmp_path / "o" / "mesh_to_template.map").exists()
+
+
+def test_stage_versions_follow_only_the_code_each_stage_runs():
+    from scanmatch.pipeline import _STAGE_ROOTS, _module_closure, code_version
+
+    reconstruction = _module_closure(_STAGE_ROOTS["remesh"])
+    matcher = _module_closure(_STAGE_ROOTS["match"])
+    assert "matching" not in reconstruction and "solver" not in reconstruction
+    assert {"solver", "orientation", "laplacian", "descriptors", "mesh"} <= set(matcher)
+    assert code_version("remesh") != code_version("reconstruct")  # the adapters differ
