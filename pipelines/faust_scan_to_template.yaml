@@ -34,7 +34,8 @@ match:
   k: 50
   refine_rounds: 5
   starts: 3               # solver seeds (x2: full and coarse basis); the least distorting map wins
-  orientation: auto       # mirror test against inputs.template_symmetry when given
+  orientation_weight: 2.0 # orientation-preserving solver term: keeps left and right apart (0 = off)
+  orientation: auto       # then a mirror test and limb-swap repair against inputs.template_symmetry when given
 
 export:
   colored_ply: true       # mesh_colored.ply + template_colored.ply: same colour = same point

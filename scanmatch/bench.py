@@ -315,6 +315,8 @@ def run_faust_scans(data: str | None, out: str, pairs: int = 10, seed: int = 0,
                "direct": ev_["error_direct_x100"], "symmetric": ev_["error_symmetric_x100"],
                "pointwise_best": ev_["error_pointwise_best_x100"], "flipped": ev_["flipped"],
                "genus": report["stages"]["remesh"]["topology"].get("genus"),
+               # A rerun reuses finished stages: their times are then cache loads.
+               "cached_stages": sum(bool(st.get("cached")) for st in report["stages"].values()),
                **{f"t_{s}": report["stages"][s]["seconds"] for s in report["stages"]}}
         rows.append(row)
         print(f"{name}: direct {row['direct']:.2f}  symmetric {row['symmetric']:.2f}  point-wise best "

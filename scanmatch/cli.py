@@ -35,6 +35,8 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help="solver seeds (each also from a coarse basis); the least distorting map wins")
     g.add_argument("--orientation-weight", type=float, default=d.orientation_weight,
                    help=f"weight of the orientation-preserving term, 0 = off (default {d.orientation_weight})")
+    g.add_argument("--orientation-functions", type=int, default=d.orientation_functions,
+                   help=f"descriptor directions the orientation term uses (default {d.orientation_functions})")
     g.add_argument("--refine-rounds", type=int, default=d.refine_rounds)
     g.add_argument("--shot-radius", type=float, default=d.shot_radius,
                    help="SHOT radius relative to sqrt(full area) (default: area and resolution rule)")
@@ -50,6 +52,7 @@ def _match_options(args: argparse.Namespace):
     return MatchOptions(k=args.k, laplacian=args.laplacian, rank_rule=args.rank_rule, mu=args.mu,
                         max_iter=args.max_iter, starts=args.starts, refine_rounds=args.refine_rounds,
                         orientation_weight=args.orientation_weight,
+                        orientation_functions=args.orientation_functions,
                         shot_radius=args.shot_radius, seed=args.seed, cache=not args.no_cache,
                         allow_disconnected=args.allow_disconnected)
 

@@ -64,7 +64,7 @@ class MatchConfig(_Section):
     refine_rounds: int = Field(5, ge=0)
     icp_rounds: int = Field(0, ge=0)
     seed: int = 0
-    orientation_weight: float = Field(0.0, ge=0, description="orientation-preserving solver term (0 = off)")
+    orientation_weight: float = Field(2.0, ge=0, description="orientation-preserving solver term (0 = off)")
     orientation_functions: int = Field(8, ge=1)
     orientation: Literal["auto", "off"] = Field(
         "auto", description="resolve left/right flips with the template's symmetry map when available")

@@ -48,7 +48,7 @@ class MatchOptions:
     refine_iter: int = 60
     icp_rounds: int = 0
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
-    orientation_weight: float = 0.0  # orientation-preserving term (Ren et al. 2018); 0 = off
+    orientation_weight: float = 2.0  # orientation-preserving term (Ren et al. 2018); 0 = off
     orientation_functions: int = 8   # descriptor directions whose operators it uses
     orientation_refine: bool = True  # keep the term in the refinement rounds
     seed: int = 0

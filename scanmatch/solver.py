@@ -9,7 +9,9 @@ the Q-step is a smooth problem on the manifold solved by a few Riemannian
 gradient steps (Barzilai-Borwein step, Armijo backtracking, polar
 retraction); the Z-step is the exact proximal map of the l2,1 norm (column
 shrinkage). The penalty rho adapts by residual balancing and the loop stops
-on primal and dual residuals.
+on primal and dual residuals. An optional orientation-preserving term
+(:class:`OrientationTerm`, Ren et al. 2018) joins the smooth Q-step, so the
+solver itself prefers a map over its left/right mirror.
 
 Every iteration costs O(k^2 r + k r q) with k ~ 50: nothing depends on the
 number of vertices. Arrays in, arrays out; no I/O.
@@ -55,15 +57,32 @@ class OrientationTerm:
     full: np.ndarray
     part: np.ndarray
 
-    def restricted(self, k: int, r: int) -> tuple[np.ndarray, np.ndarray]:
-        return self.full[:, :k, :k], self.part[:, :r, :r]
+    def energy_function(self, k: int, r: int):
+        """``Q -> (energy, Euclidean gradient)`` for a (k, r) Q, as stacked GEMMs.
+
+        The m operators are laid side by side (full) and on top of each other
+        (part), so each evaluation is four matrix products instead of 4m.
+        """
+        m = self.full.shape[0]
+        full_h = np.ascontiguousarray(self.full[:, :k, :k].transpose(1, 0, 2).reshape(k, m * k))
+        part_v = np.ascontiguousarray(self.part[:, :r, :r].reshape(m * r, r))
+
+        def energy(Q: np.ndarray) -> tuple[float, np.ndarray]:
+            R = (Q.T @ full_h).reshape(r, m, k).transpose(1, 0, 2) - (part_v @ Q.T).reshape(m, r, k)
+            grad = full_h @ R.transpose(0, 2, 1).reshape(m * k, r) - R.transpose(2, 0, 1).reshape(k, m * r) @ part_v
+            return float((R * R).sum()), 2.0 * grad
+
+        return energy
 
 
 def orientation_energy(Q: np.ndarray, O_full: np.ndarray, O_part: np.ndarray) -> tuple[float, np.ndarray]:
-    """The orientation term and its Euclidean gradient in Q, (k, r)."""
-    R = np.matmul(Q.T[None], O_full) - np.matmul(O_part, Q.T[None])   # (m, r, k)
-    grad = 2.0 * (np.matmul(O_full, R.transpose(0, 2, 1)) - np.matmul(R.transpose(0, 2, 1), O_part)).sum(axis=0)
-    return float((R * R).sum()), grad
+    """The orientation term and its Euclidean gradient in Q, (k, r).
+
+    Args:
+        Q: (k, r) float; O_full: (m, k, k) float; O_part: (m, r, r) float.
+    """
+    k, r = Q.shape
+    return OrientationTerm(O_full, O_part).energy_function(k, r)(Q)
 
 
 @dataclass
@@ -157,7 +176,7 @@ def _validate(evals: np.ndarray, A: np.ndarray, B: np.ndarray, r: int) -> None:
 
 def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
     """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2
-    (+ w * orientation term when ``orient = (w, O_full, O_part)``).
+    (+ w * orientation term when ``orient = (w, energy_function)``).
 
     ``BBt = B B^T`` and ``BCt = B C^T`` are precomputed, so the cost is
     independent of the descriptor count q. ``step`` carries the BB step size
@@ -173,7 +192,7 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
         f = float((dM * dM).sum()) + 0.5 * rho * float((X * (BX - 2.0 * BCt)).sum())
         g = 4.0 * LX @ dM + rho * (BX - BCt)
         if orient is not None:
-            fo, go = orientation_energy(X, orient[1], orient[2])
+            fo, go = orient[1](X)
             f += orient[0] * fo
             g = g + orient[0] * go
         return f, g
@@ -243,7 +262,7 @@ def solve_partial(
     A_r = A[:r]
     orient = None
     if orientation is not None and opts.orientation_weight > 0:
-        orient = (float(opts.orientation_weight), *orientation.restricted(k, r))
+        orient = (float(opts.orientation_weight), orientation.energy_function(k, r))
     BBt = B @ B.T
     BAt = B @ A_r.T
     rho, mu = float(opts.rho), float(opts.mu)

@@ -64,11 +64,10 @@ def test_output_contract(finished_run, scan_inputs):
         assert report["stages"][stage]["seconds"] >= 0
     assert report["stages"]["match"]["rank"] > 0
     assert "genus" in report["stages"]["remesh"]["topology"]
-    # A real map, not noise: a random map scores ~61 on this body. The symmetric score,
-    # with a wide margin: on this 3k-vertex toy body the mirror test is close to
-    # undecided and reconstruction varies from run to run (threaded Open3D); the
-    # FAUST benchmark measures accuracy and flips.
-    assert report["evaluation"]["error_symmetric_x100"] < 40
+    # A real map with left and right kept apart: a random map scores ~61 on this
+    # body, and a mirrored one well above 15 (direct score); this run measured
+    # 5.2. The FAUST benchmark measures accuracy and flips on real bodies.
+    assert report["evaluation"]["error_direct_x100"] < 15
     assert "regions_mirrored" in report["stages"]["match"]["orientation"]
     assert (out / "run.log").read_text().count("done") >= 6
     assert not list(out.rglob("*.tmp*"))
