@@ -50,7 +50,6 @@ class MatchOptions:
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
     orientation_weight: float = 2.0  # orientation-preserving term (Ren et al. 2018); 0 = off
     orientation_functions: int = 8   # descriptor directions whose operators it uses
-    orientation_refine: bool = True  # keep the term in the refinement rounds
     seed: int = 0
     cache: bool = True
     cache_dir: str | None = None
@@ -67,6 +66,8 @@ class MatchOptions:
             raise InputError("refine_rounds must be >= 0, starts and max_iter >= 1")
         if not 0 < self.refine_fraction <= 1 or not 0 < self.refine_keep <= 1:
             raise InputError("refine_fraction and refine_keep must be in (0, 1]")
+        if self.orientation_weight < 0 or self.orientation_functions < 1:
+            raise InputError("orientation_weight must be >= 0 and orientation_functions >= 1")
 
 
 @dataclass
@@ -137,6 +138,11 @@ class PreparedShape:
     descriptors: np.ndarray
     geodesic_solver: object = None  # built on first use (candidate selection)
     points: np.ndarray | None = None  # (n, 3) canonical positions (the eigenbasis' frame)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(n, 3) positions in the eigenbasis' frame (the mesh's own when not recorded)."""
+        return self.points if self.points is not None else self.mesh.vertices
 
 
 def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
@@ -317,15 +323,13 @@ def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray,
     part's and the full shape's functions correspond wherever the
     descriptors do. Both sets share one scale: the full operators' mean norm.
     """
-    if opts.orientation_weight <= 0 or opts.orientation_functions < 1:
+    if opts.orientation_weight <= 0:
         return None
     count = min(opts.orientation_functions, B.shape[1], B.shape[0])
     directions = np.linalg.svd(B, full_matrices=False)[2][:count].T     # (q, count)
     phi, psi = partial.basis, full.basis
-    part_points = partial.points if partial.points is not None else partial.mesh.vertices
-    full_points = full.points if full.points is not None else full.mesh.vertices
-    O_part = orientation_operators(part_points, partial.mesh.faces, phi.evecs, phi.evecs @ (A @ directions))
-    O_full = orientation_operators(full_points, full.mesh.faces, psi.evecs, psi.evecs @ (B @ directions))
+    O_part = orientation_operators(partial.positions, partial.mesh.faces, phi.evecs, phi.evecs @ (A @ directions))
+    O_full = orientation_operators(full.positions, full.mesh.faces, psi.evecs, psi.evecs @ (B @ directions))
     scale = float(np.linalg.norm(O_full, axis=(1, 2)).mean())
     return OrientationTerm(full=O_full / scale, part=O_part / scale)
 
@@ -355,7 +359,7 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, 
     iterations = 0
     t_heat = opts.heat_time / psi.evals[-1]
     refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter,
-                                orientation_weight=opts.orientation_weight if opts.orientation_refine else 0.0)
+                                orientation_weight=opts.orientation_weight)
     # Anchors only need approximate matches: search a fixed subset of at most
     # REFINE_REFERENCE full vertices so the rounds cost the same on any mesh.
     n_full = psi.evecs.shape[0]

@@ -131,7 +131,7 @@ _STAGE_ROOTS = {
     "normals": ("reconstruction",),
     "reconstruct": ("reconstruction",),
     "remesh": ("reconstruction",),
-    "match": ("matching", "correspondence"),
+    "match": ("matching",),
 }
 _CODE_VERSIONS: dict[str, str] = {}
 _RELATIVE_IMPORT = re.compile(r"^\s*from \.(\w*) import ([\w, ]+)", re.MULTILINE)

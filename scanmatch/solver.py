@@ -57,8 +57,8 @@ class OrientationTerm:
     full: np.ndarray
     part: np.ndarray
 
-    def energy_function(self, k: int, r: int):
-        """``Q -> (energy, Euclidean gradient)`` for a (k, r) Q, as stacked GEMMs.
+    def energy_function(self, k: int, r: int, weight: float = 1.0):
+        """``Q -> (weight * energy, its Euclidean gradient)`` for a (k, r) Q, as stacked GEMMs.
 
         The m operators are laid side by side (full) and on top of each other
         (part), so each evaluation is four matrix products instead of 4m.
@@ -70,7 +70,7 @@ class OrientationTerm:
         def energy(Q: np.ndarray) -> tuple[float, np.ndarray]:
             R = (Q.T @ full_h).reshape(r, m, k).transpose(1, 0, 2) - (part_v @ Q.T).reshape(m, r, k)
             grad = full_h @ R.transpose(0, 2, 1).reshape(m * k, r) - R.transpose(2, 0, 1).reshape(k, m * r) @ part_v
-            return float((R * R).sum()), 2.0 * grad
+            return weight * float((R * R).sum()), (2.0 * weight) * grad
 
         return energy
 
@@ -176,7 +176,7 @@ def _validate(evals: np.ndarray, A: np.ndarray, B: np.ndarray, r: int) -> None:
 
 def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
     """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2
-    (+ w * orientation term when ``orient = (w, energy_function)``).
+    (+ the weighted orientation term when ``orient`` is its energy function).
 
     ``BBt = B B^T`` and ``BCt = B C^T`` are precomputed, so the cost is
     independent of the descriptor count q. ``step`` carries the BB step size
@@ -192,9 +192,9 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
         f = float((dM * dM).sum()) + 0.5 * rho * float((X * (BX - 2.0 * BCt)).sum())
         g = 4.0 * LX @ dM + rho * (BX - BCt)
         if orient is not None:
-            fo, go = orient[1](X)
-            f += orient[0] * fo
-            g = g + orient[0] * go
+            fo, go = orient(X)
+            f += fo
+            g = g + go
         return f, g
 
     f, g = cost_grad(Q)
@@ -262,7 +262,7 @@ def solve_partial(
     A_r = A[:r]
     orient = None
     if orientation is not None and opts.orientation_weight > 0:
-        orient = (float(opts.orientation_weight), orientation.energy_function(k, r))
+        orient = orientation.energy_function(k, r, float(opts.orientation_weight))
     BBt = B @ B.T
     BAt = B @ A_r.T
     rho, mu = float(opts.rho), float(opts.mu)
