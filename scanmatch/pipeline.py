@@ -148,7 +148,8 @@ def _module_closure(roots: tuple[str, ...]) -> list[str]:
             continue
         seen.add(name)
         for module, names in _RELATIVE_IMPORT.findall((package / f"{name}.py").read_text()):
-            todo.extend([module] if module else [n.strip() for n in names.split(",")])
+            # ``from . import a as b, c``: the module names are the first word of each item.
+            todo.extend([module] if module else [n.split()[0] for n in names.split(",") if n.strip()])
     return sorted(seen)
 
 

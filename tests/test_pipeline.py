@@ -127,5 +127,5 @@ def test_stage_versions_follow_only_the_code_each_stage_runs():
     reconstruction = _module_closure(_STAGE_ROOTS["remesh"])
     matcher = _module_closure(_STAGE_ROOTS["match"])
     assert "matching" not in reconstruction and "solver" not in reconstruction
-    assert {"solver", "orientation", "laplacian", "descriptors", "mesh"} <= set(matcher)
+    assert {"solver", "orientation", "laplacian", "descriptors", "correspondence", "mesh"} <= set(matcher)
     assert code_version("remesh") != code_version("reconstruct")  # the adapters differ
