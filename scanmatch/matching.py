@@ -334,14 +334,23 @@ def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray,
     return OrientationTerm(full=O_full / scale, part=O_part / scale)
 
 
-def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
-                     samples: np.ndarray) -> tuple[np.ndarray, int]:
-    """One start: the descriptor solve at k, then every refinement round. Returns Q, rank."""
-    evals, A, B, r = spectral_problem(partial, full, opts)
-    res = solve_partial(evals, A, B, r, options=SolverOptions(
-        mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter), seed=opts.seed)
-    Q, _ = _refine(partial.basis, full.basis, evals, res.Q, r, samples, opts, opts.refine_rounds)
-    return Q, r
+def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, samples: np.ndarray,
+                     problem: tuple, orientation: OrientationTerm | None = None) -> tuple[np.ndarray, int]:
+    """One start of the spectral part: the descriptor solve at k, then every refinement round.
+
+    Args:
+        problem: ``spectral_problem(partial, full, opts)`` (vertex-sized work, done once).
+        orientation: ``orientation_term(...)`` of the same problem, or None.
+
+    Returns:
+        Q (k, r) and the MADMM iterations run in all.
+    """
+    evals, A, B, r = problem
+    res = solve_partial(evals, A, B, r, seed=opts.seed, orientation=orientation, options=SolverOptions(
+        mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter, orientation_weight=opts.orientation_weight))
+    Q, iterations = _refine(partial.basis, full.basis, evals, res.Q, r, samples, opts, opts.refine_rounds,
+                            orientation)
+    return Q, res.iterations + iterations
 
 
 def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:

@@ -49,6 +49,12 @@ class OrientationTerm:
     commute with the operators ``<n, grad f_j x grad .>`` of matched
     functions f_j; a mirrored map anti-commutes instead.
 
+    Only the skew-symmetric part of each operator is kept. On a closed
+    surface the operators are skew already; on a part, the symmetric rest is
+    the integral along the cut boundary, which the full shape has no
+    counterpart for. Skew operators also make the term cheap (see
+    :meth:`energy_function`).
+
     Attributes:
         full: (m, k, k) float operators on the full shape.
         part: (m, k, k) float operators on the part (sliced to r inside).
@@ -57,20 +63,33 @@ class OrientationTerm:
     full: np.ndarray
     part: np.ndarray
 
-    def energy_function(self, k: int, r: int, weight: float = 1.0):
-        """``Q -> (weight * energy, its Euclidean gradient)`` for a (k, r) Q, as stacked GEMMs.
+    def __post_init__(self):
+        self.full = 0.5 * (self.full - self.full.transpose(0, 2, 1))
+        self.part = 0.5 * (self.part - self.part.transpose(0, 2, 1))
 
-        The m operators are laid side by side (full) and on top of each other
-        (part), so each evaluation is four matrix products instead of 4m.
+    def energy_function(self, k: int, r: int, weight: float = 1.0):
+        """``Q -> (weight * energy, its Euclidean gradient)`` for a (k, r) Q.
+
+        With F_j, P_j skew the energy expands to
+        ``tr(Q^T S Q) + tr(T Q^T Q) + 2 <W, Q>`` with ``S = sum F_j F_j^T``,
+        ``T = sum P_j^T P_j`` (precomputed) and ``W = sum_j F_j Q P_j``; the
+        gradient is ``2 S Q + 2 Q T + 4 W``. W is two stacked matrix
+        products, half the work of forming every residual.
         """
         m = self.full.shape[0]
-        full_h = np.ascontiguousarray(self.full[:, :k, :k].transpose(1, 0, 2).reshape(k, m * k))
-        part_v = np.ascontiguousarray(self.part[:, :r, :r].reshape(m * r, r))
+        F = self.full[:, :k, :k]
+        P = self.part[:, :r, :r]
+        F_h = np.ascontiguousarray(F.transpose(1, 0, 2).reshape(k, m * k))   # [F_1 ... F_m]
+        P_h = np.ascontiguousarray(P.transpose(1, 0, 2).reshape(r, m * r))   # [P_1 ... P_m]
+        S = F_h @ F_h.T
+        T = np.einsum("jab,jac->bc", P, P)
 
         def energy(Q: np.ndarray) -> tuple[float, np.ndarray]:
-            R = (Q.T @ full_h).reshape(r, m, k).transpose(1, 0, 2) - (part_v @ Q.T).reshape(m, r, k)
-            grad = full_h @ R.transpose(0, 2, 1).reshape(m * k, r) - R.transpose(2, 0, 1).reshape(k, m * r) @ part_v
-            return weight * float((R * R).sum()), (2.0 * weight) * grad
+            QP = (Q @ P_h).reshape(k, m, r).transpose(1, 0, 2).reshape(m * k, r)  # stacked Q P_j
+            W = F_h @ QP
+            SQ, QT = S @ Q, Q @ T
+            value = float((Q * SQ).sum() + (Q * QT).sum() + 2.0 * (W * Q).sum())
+            return weight * value, (2.0 * weight) * (SQ + QT + 2.0 * W)
 
         return energy
 
@@ -142,9 +161,9 @@ def polar_retraction(X: np.ndarray) -> np.ndarray:
     from the manifold it falls back to the SVD.
     """
     r = X.shape[1]
-    eye = np.eye(r)
     for _ in range(NS_STEPS):
-        E = X.T @ X - eye
+        E = X.T @ X
+        E.flat[:: r + 1] -= 1.0
         err = float(np.abs(E).max())
         if err < 1e-13:
             return X
@@ -174,30 +193,38 @@ def _validate(evals: np.ndarray, A: np.ndarray, B: np.ndarray, r: int) -> None:
             raise InputError(f"solver input {name} contains NaN or infinite values")
 
 
-def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
+def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
     """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2
     (+ the weighted orientation term when ``orient`` is its energy function).
 
     ``BBt = B B^T`` and ``BCt = B C^T`` are precomputed, so the cost is
     independent of the descriptor count q. ``step`` carries the BB step size
-    between calls (warm start).
+    between calls (warm start). The terms that do not involve C (the
+    off-diagonal and orientation terms) are returned for the final Q as
+    ``fixed`` so the next call starts without re-evaluating them.
+
+    Returns:
+        (Q, step, fixed) with ``fixed = (value, gradient)`` at Q.
     """
     lam = evals[:, None]
 
-    def cost_grad(X):
+    def fixed_terms(X):
         LX = lam * X
         M = X.T @ LX
-        dM = M - np.diag(np.diag(M))
-        BX = BBt @ X
-        f = float((dM * dM).sum()) + 0.5 * rho * float((X * (BX - 2.0 * BCt)).sum())
-        g = 4.0 * LX @ dM + rho * (BX - BCt)
+        M.flat[:: M.shape[0] + 1] = 0.0  # off-diagonal part
+        f, g = float((M * M).sum()), 4.0 * LX @ M
         if orient is not None:
             fo, go = orient(X)
-            f += fo
-            g = g + go
+            f, g = f + fo, g + go
         return f, g
 
-    f, g = cost_grad(Q)
+    def cost_grad(X, fixed_at_X=None):
+        f0, g0 = fixed_terms(X) if fixed_at_X is None else fixed_at_X
+        BX = BBt @ X
+        f = f0 + 0.5 * rho * float((X * (BX - 2.0 * BCt)).sum())
+        return f, g0 + rho * (BX - BCt), (f0, g0)
+
+    f, g, fixed = cost_grad(Q, fixed)
     rg = g - Q @ (0.5 * (Q.T @ g + g.T @ Q))
     for _ in range(n_steps):
         gnorm2 = float((rg * rg).sum())
@@ -206,7 +233,7 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
         t = step
         for _ in range(20):  # Armijo backtracking
             Qn = polar_retraction(Q - t * rg)
-            fn, gn = cost_grad(Qn)
+            fn, gn, fixed_n = cost_grad(Qn)
             if fn <= f - 1e-4 * t * gnorm2:
                 break
             t *= 0.5
@@ -217,8 +244,8 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None):
         sy = abs(float((s * y).sum()))
         step = float((s * s).sum()) / sy if sy > 1e-30 else t * 2.0
         step = min(max(step, 1e-8), 1e8)
-        Q, f, rg = Qn, fn, rgn
-    return Q, step
+        Q, f, rg, fixed = Qn, fn, rgn, fixed_n
+    return Q, step, fixed
 
 
 def solve_partial(
@@ -269,7 +296,7 @@ def solve_partial(
     QtB = Q.T @ B
     Z = prox_l21(A_r - QtB, mu / rho)
     U = np.zeros_like(Z)
-    step = 1.0
+    step, fixed = 1.0, None
     history: list[float] = []
     converged = False
     it = 0
@@ -277,7 +304,7 @@ def solve_partial(
     for it in range(1, opts.max_iter + 1):
         # Q-step: C = A_r - Z + U, so B C^T = B A_r^T - B (Z - U)^T.
         BCt = BAt - B @ (Z - U).T
-        Q, step = _q_step(Q, evals, BBt, BCt, rho, opts.inner_iter, step, orient)
+        Q, step, fixed = _q_step(Q, evals, BBt, BCt, rho, opts.inner_iter, step, orient, fixed)
         QtB = Q.T @ B
         R = A_r - QtB
         Z_old = Z

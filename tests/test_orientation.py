@@ -62,6 +62,31 @@ def test_the_term_vanishes_on_the_true_map_and_not_on_its_mirror():
     assert mirror_energy > 2.0 * (O ** 2).sum()
 
 
+def test_the_fast_energy_matches_the_residual_form_and_its_gradient():
+    # The term is evaluated through S, T and W (skew operators); compare with
+    # sum ||Q^T F - P Q^T||^2 formed directly, and the gradient with finite
+    # differences, at a Q off the manifold (the expansion must not assume Q^T Q = I).
+    rng = np.random.default_rng(3)
+    m, k, r = 3, 7, 5
+    F, P = (rng.standard_normal((m, k, k)) for _ in range(2))
+    term = OrientationTerm(F, P)
+    assert np.abs(term.full + term.full.transpose(0, 2, 1)).max() == 0.0  # the skew part is kept
+    skew_F, skew_P = term.full, term.part[:, :r, :r]
+
+    def direct(Q):
+        return 2.5 * sum(((Q.T @ skew_F[j] - skew_P[j] @ Q.T) ** 2).sum() for j in range(m))
+
+    Q = rng.standard_normal((k, r))
+    value, grad = term.energy_function(k, r, 2.5)(Q)
+    assert value == pytest.approx(direct(Q), rel=1e-12)
+    h, numeric = 1e-6, np.zeros_like(Q)
+    for index in np.ndindex(Q.shape):
+        step = np.zeros_like(Q)
+        step[index] = h
+        numeric[index] = (direct(Q + step) - direct(Q - step)) / (2 * h)
+    np.testing.assert_allclose(grad, numeric, rtol=1e-6, atol=1e-5)
+
+
 def test_the_solver_term_resolves_a_mirror_ambiguity():
     # Descriptors symmetric under the mirror cannot tell the identity from the
     # flip; with the orientation term the solver recovers the identity.
