@@ -24,9 +24,14 @@ from scanmatch import io
 from scanmatch.errors import InputError
 
 
-def default_pairs(count: int = 10) -> list[tuple[int, int]]:
-    """(template, scan) shape indices: pose 0 of each person against another of their poses."""
-    return [(10 * p, 10 * p + 1 + (3 * p) % 9) for p in range(count)]
+def default_pairs(count: int = 10, shift: int = 0) -> list[tuple[int, int]]:
+    """(template, scan) shape indices: pose 0 of each person against another of their poses.
+
+    ``shift`` picks other scan poses for the same people (a hold-out set:
+    shift 0 is the benchmark's default, shifts 1-8 give disjoint pose choices);
+    beyond 10 pairs the people repeat with the next pose.
+    """
+    return [(10 * (p % 10), 10 * (p % 10) + 1 + (3 * p + shift + p // 10) % 9) for p in range(count)]
 
 
 def _vertex_correspondence(src_vertices: np.ndarray, src_vts: np.ndarray, dst_vts: np.ndarray) -> np.ndarray:

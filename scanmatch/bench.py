@@ -264,7 +264,7 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
         solver_times, iterations = [], 0
         with threadpool_limits(limits=1, user_api="blas"):
             problem = spectral_problem(prepared[0], prepared[1], opts)
-            orientation = orientation_term(prepared[0], prepared[1], problem[1], problem[2], opts)
+            orientation = orientation_term(prepared[0], prepared[1], problem[1], problem[2], problem[3], opts)
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 _, iterations = solve_and_refine(prepared[0], prepared[1], opts, samples, problem, orientation)
@@ -296,7 +296,7 @@ def _cut(mesh: Mesh, keep_vertex: np.ndarray) -> Mesh:
 
 
 def run_faust_scans(data: str | None, out: str, pairs: int = 10, seed: int = 0,
-                    overrides: list[str] | None = None) -> int:
+                    overrides: list[str] | None = None, pose_shift: int = 0) -> int:
     """Virtual scans of FAUST pose B through the whole pipeline against pose A.
 
     Scores ``scan_to_template.map`` against the direct ground truth (a
@@ -313,7 +313,7 @@ def run_faust_scans(data: str | None, out: str, pairs: int = 10, seed: int = 0,
     data_dir, out_dir = Path(data), Path(out)
     pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "scan_to_template.yaml"
     rows = []
-    for template_id, scan_id in default_pairs(pairs):
+    for template_id, scan_id in default_pairs(pairs, pose_shift):
         name = f"{scan_id:03d}_to_{template_id:03d}"
         paths = make_pair(data_dir, template_id, scan_id, out_dir / "inputs" / name, seed=seed)
         config = load_pipeline(pipeline, [f"inputs.scan={paths['scan']}", f"inputs.template={paths['template']}",

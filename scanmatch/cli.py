@@ -92,7 +92,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return bench.run_scaling(args.out, data=args.data, repeats=args.repeats)
     if args.suite == "faust-scans":
         return bench.run_faust_scans(args.data, args.out, pairs=args.pairs, seed=args.pose_seed,
-                                     overrides=args.set)
+                                     overrides=args.set, pose_shift=args.pose_shift)
     if args.suite == "speed":
         return bench.run_speed(args.data, args.out, repeats=args.repeats)
     raise AssertionError(args.suite)
@@ -158,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--pose-seed", type=int, default=0, help="seed of the rigid motion applied to partial shapes")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
     b.add_argument("--pairs", type=int, default=10, help="faust-scans: number of FAUST pairs")
+    b.add_argument("--pose-shift", type=int, default=0,
+                   help="faust-scans: scan other poses of the same people (hold-out pairs)")
     b.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
                    help="faust-scans: pipeline overrides (as in `scanmatch run`)")
     _add_match_options(b)

@@ -22,7 +22,7 @@ from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
 from .orientation import orientation_operators
-from .solver import OrientationTerm, SolverOptions, solve_partial
+from .solver import OrientationTerm, SolverOptions, objective, random_stiefel, solve_partial, solve_partial_batch
 
 
 @dataclass
@@ -39,8 +39,8 @@ class MatchOptions:
     inner_iter: int = 4
     starts: int = 3                  # solver seeds
     coarse_ks: tuple = (30,)         # also start from these coarse basis sizes
-    select_rounds: int = 2           # refinement rounds before choosing among candidates
-    select_sources: int = 24         # geodesic sources of the distortion test
+    coarse_rounds: int = 2           # refinement rounds of coarse candidates before lifting them to k
+    finalists: int = 6               # candidates (lowest objective after coarse_rounds) that finish refining
     refine_rounds: int = 5
     refine_fraction: float = 0.1
     refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
@@ -62,8 +62,8 @@ class MatchOptions:
             raise InputError(f"rank_rule must be 'area', 'eigenvalues' or 'full', got {self.rank_rule!r}")
         if not 0 < self.rank_cap <= 1:
             raise InputError(f"rank_cap must be in (0, 1], got {self.rank_cap}")
-        if self.refine_rounds < 0 or self.starts < 1 or self.max_iter < 1:
-            raise InputError("refine_rounds must be >= 0, starts and max_iter >= 1")
+        if self.refine_rounds < 0 or self.starts < 1 or self.max_iter < 1 or self.finalists < 1:
+            raise InputError("refine_rounds must be >= 0, starts, max_iter and finalists >= 1")
         if not 0 < self.refine_fraction <= 1 or not 0 < self.refine_keep <= 1:
             raise InputError("refine_fraction and refine_keep must be in (0, 1]")
         if self.orientation_weight < 0 or self.orientation_functions < 1:
@@ -80,7 +80,8 @@ class MatchResult:
         k, rank: basis size and reduced rank.
         iterations: MADMM iterations of the descriptor solve (all starts).
         refine_iterations: MADMM iterations over all refinement rounds.
-        objective: final eq. 14 objective of the descriptor solve.
+        objective: eq. 14 objective (descriptor data term) of the chosen
+            candidate's final Q: the selection criterion.
         timings: seconds per stage (laplacian, eigen, descriptors, solver,
             refine, map, total).
     """
@@ -136,7 +137,7 @@ class PreparedShape:
     basis: Eigenbasis
     area: float
     descriptors: np.ndarray
-    geodesic_solver: object = None  # built on first use (candidate selection)
+    geodesic_solver: object = None  # built on first use (the pipeline's swap repair)
     points: np.ndarray | None = None  # (n, 3) canonical positions (the eigenbasis' frame)
 
     @property
@@ -231,57 +232,61 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter,
                                     orientation_weight=opts.orientation_weight)
         t0 = time.perf_counter()
-        orientation = orientation_term(partial, full, A, B, opts)
+        orientation = orientation_term(partial, full, A, B, r, opts)
         timings["orientation"] = time.perf_counter() - t0
         samples = refinement_samples(partial, opts)
         # Candidates: several seeds, each solved at the full k and from a coarse
-        # basis; a few refinement rounds each, then the least distorting map
-        # (geodesic isometry test, no ground truth) finishes the refinement.
-        plans = [(seed, coarse) for seed in range(opts.seed, opts.seed + opts.starts)
-                 for coarse in dict.fromkeys([None, *opts.coarse_ks])]
-        select_rounds = min(opts.select_rounds, opts.refine_rounds) if len(plans) > 1 else opts.refine_rounds
-        candidates = []
-        for seed, coarse in plans:
-            k0 = min(coarse or opts.k, opts.k)
+        # basis (the seeds of one basis size as one batch). The coarse ones
+        # take their first rounds of refinement at their own size and are then
+        # lifted to the full basis; all candidates finish the refinement side
+        # by side, and the one with the lowest eq. 14 objective (the problem's
+        # own energy, with the descriptor data term) wins.
+        seeds = list(range(opts.seed, opts.seed + opts.starts))
+        sizes = list(dict.fromkeys(min(size or opts.k, opts.k) for size in [None, *opts.coarse_ks]))
+        coarse_rounds = min(opts.coarse_rounds, opts.refine_rounds)
+        first_results, lifted, refine_iterations = [], [], 0
+        for k0 in sizes:
             phi0, psi0 = _truncate(phi, k0), _truncate(psi, k0)
             evals0 = psi0.evals / psi0.evals[-1]
             r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
             t0 = time.perf_counter()
-            res = solve_partial(evals0, A[:k0], B[:k0], r0, options=solver_opts, seed=seed,
-                                orientation=orientation)
+            starts = np.stack([random_stiefel(k0, r0, seed) for seed in seeds])
+            results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, starts, options=solver_opts,
+                                          orientation=orientation)
             timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
+            first_results += results
+            if k0 == opts.k:
+                lifted.append(np.stack([res.Q for res in results]))
+                continue
             t0 = time.perf_counter()
-            Q, n_iter = res.Q, 0
-            if k0 < opts.k:
-                # Coarse to fine: the coarse map initialises the full basis (Procrustes).
-                Q, n_iter = _refine(phi0, psi0, evals0, Q, r0, samples, opts, select_rounds, orientation)
+            Qs, n_iter = _refine(phi0, psi0, evals0, np.stack([res.Q for res in results]), r0, samples, opts,
+                                 coarse_rounds, orientation)
+            refine_iterations += int(n_iter.sum())
+            # Coarse to fine: each coarse map initialises the full basis (Procrustes).
+            fine = []
+            for Q in Qs:
                 sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
-                Q = corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r], np.ones(len(samples)))
-            else:
-                Q, n_iter = _refine(phi, psi, evals, Q, r, samples, opts, select_rounds, orientation)
+                fine.append(corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r],
+                                                    np.ones(len(samples))))
+            lifted.append(np.stack(fine))
             timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
-            candidates.append([res, Q, n_iter])
         t0 = time.perf_counter()
-        if len(candidates) > 1:
-            part_d, src = part_geodesics(partial, opts.select_sources)
-            full_solver = geodesic_solver(full)
-            test_rows = np.arange(0, partial.mesh.n_vertices, 3)
-            scores = []
-            for res, Q, _ in candidates:
-                # The distortion test needs the map on the sources and on a dense subset.
-                src_match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=src)
-                test_match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q, rows=test_rows)
-                full_d = np.array([full_solver.compute_distance(int(j)) for j in src_match])
-                scores.append(corr.geodesic_distortion(part_d[:, test_rows], full_d, test_match))
-            best = candidates[int(np.argmin(scores))]
-        else:
-            best = candidates[0]
-        timings["select"] = time.perf_counter() - t0
-        res, Q, refine_iterations = best
-        t0 = time.perf_counter()
-        Q, more = _refine(phi, psi, evals, Q, r, samples, opts, opts.refine_rounds - select_rounds,
-                          orientation)
-        refine_iterations += more
+        # Full-size starts take all rounds, lifted ones the rest (same count per batch).
+        full_size = [Qs for Qs, k0 in zip(lifted, sizes) if k0 == opts.k]
+        coarse = [Qs for Qs, k0 in zip(lifted, sizes) if k0 != opts.k]
+        if full_size and coarse_rounds:
+            full_size[0], n_iter = _refine(phi, psi, evals, full_size[0], r, samples, opts, coarse_rounds,
+                                           orientation)
+            refine_iterations += int(n_iter.sum())
+        Qs = np.concatenate(full_size + coarse)
+        if opts.finalists < len(Qs):
+            # Only the most promising candidates (same criterion) finish the refinement.
+            Qs = Qs[np.sort(np.argsort(objective(Qs, evals, A[:r], B, opts.mu), kind="stable")[:opts.finalists])]
+        Qs, n_iter = _refine(phi, psi, evals, Qs, r, samples, opts, opts.refine_rounds - coarse_rounds, orientation)
+        refine_iterations += int(n_iter.sum())
+        objectives = objective(Qs, evals, A[:r], B, opts.mu)
+        best = int(np.argmin(objectives))
+        Q = Qs[best]
         if opts.icp_rounds:
             ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
             Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
@@ -289,11 +294,10 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         t0 = time.perf_counter()
         match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
         timings["map"] = time.perf_counter() - t0
-        iterations = sum(c[0].iterations for c in candidates)
-        refine_iterations += sum(c[2] for c in candidates if c is not best)
+        iterations = sum(res.iterations for res in first_results)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
-                       refine_iterations=refine_iterations, objective=res.objective, timings=timings)
+                       refine_iterations=refine_iterations, objective=float(objectives[best]), timings=timings)
 
 
 def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:
@@ -314,7 +318,7 @@ def spectral_problem(partial: PreparedShape, full: PreparedShape,
     return psi.evals / psi.evals[-1], A / norm, B / norm, r
 
 
-def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray, B: np.ndarray,
+def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray, B: np.ndarray, r: int,
                      opts: MatchOptions) -> OrientationTerm | None:
     """Operators of the orientation term, from the descriptor field's leading directions.
 
@@ -328,7 +332,9 @@ def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray,
     count = min(opts.orientation_functions, B.shape[1], B.shape[0])
     directions = np.linalg.svd(B, full_matrices=False)[2][:count].T     # (q, count)
     phi, psi = partial.basis, full.basis
-    O_part = orientation_operators(partial.positions, partial.mesh.faces, phi.evecs, phi.evecs @ (A @ directions))
+    # The part's operators are only ever used on its first r basis functions.
+    O_part = orientation_operators(partial.positions, partial.mesh.faces, phi.evecs[:, :r],
+                                   phi.evecs @ (A @ directions))
     O_full = orientation_operators(full.positions, full.mesh.faces, psi.evecs, psi.evecs @ (B @ directions))
     scale = float(np.linalg.norm(O_full, axis=(1, 2)).mean())
     return OrientationTerm(full=O_full / scale, part=O_part / scale)
@@ -348,9 +354,9 @@ def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOpt
     evals, A, B, r = problem
     res = solve_partial(evals, A, B, r, seed=opts.seed, orientation=orientation, options=SolverOptions(
         mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter, orientation_weight=opts.orientation_weight))
-    Q, iterations = _refine(partial.basis, full.basis, evals, res.Q, r, samples, opts, opts.refine_rounds,
-                            orientation)
-    return Q, res.iterations + iterations
+    Qs, iterations = _refine(partial.basis, full.basis, evals, res.Q[None], r, samples, opts, opts.refine_rounds,
+                             orientation)
+    return Qs[0], res.iterations + int(iterations[0])
 
 
 def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
@@ -361,11 +367,16 @@ def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
 REFINE_REFERENCE = 10000
 
 
-def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, r: int,
+def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray, r: int,
             samples: np.ndarray, opts: MatchOptions, rounds: int,
-            orientation: OrientationTerm | None = None) -> tuple[np.ndarray, int]:
-    """The paper's refinement: matched samples -> heat kernels -> re-solve, warm-started."""
-    iterations = 0
+            orientation: OrientationTerm | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's refinement: matched samples -> heat kernels -> re-solve, warm-started.
+
+    ``Qs`` is a batch (b, k, r) of candidate maps refined side by side, each
+    with its own anchors. Returns the refined (b, k, r) batch and the MADMM
+    iterations (b,) each ran.
+    """
+    iterations = np.zeros(len(Qs), dtype=np.int64)
     t_heat = opts.heat_time / psi.evals[-1]
     refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter,
                                 orientation_weight=opts.orientation_weight)
@@ -374,17 +385,20 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Q: np.ndarray, 
     n_full = psi.evecs.shape[0]
     reference = (np.arange(n_full) if n_full <= REFINE_REFERENCE else
                  np.sort(np.random.default_rng(0).choice(n_full, REFINE_REFERENCE, replace=False)))
+    psi_reference = psi.evecs[reference]
     for _ in range(rounds):
-        # Only the samples' matches feed the next round: map just those.
-        sample_match, sample_residual = corr.spectral_map(phi.evecs, psi.evecs[reference], Q, rows=samples)
-        sample_match = reference[sample_match]
-        anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
-        A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat)
-        B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, sample_match[anchors], t_heat)
-        res = solve_partial(evals, A_h, B_h, r, Q0=Q, options=refine_opts, orientation=orientation)
-        iterations += res.iterations
-        Q = res.Q
-    return Q, iterations
+        A_h, B_h = [], []
+        for Q in Qs:
+            # Only the samples' matches feed the next round: map just those.
+            sample_match, sample_residual = corr.spectral_map(phi.evecs, psi_reference, Q, rows=samples)
+            anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
+            A_h.append(corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat))
+            B_h.append(corr.heat_kernel_coefficients(psi.evecs, psi.evals, reference[sample_match[anchors]], t_heat))
+        results = solve_partial_batch(evals, np.stack(A_h), np.stack(B_h), r, Qs, options=refine_opts,
+                                      orientation=orientation)
+        iterations += [res.iterations for res in results]
+        Qs = np.stack([res.Q for res in results])
+    return Qs, iterations
 
 
 def geodesic_solver(shape: PreparedShape):

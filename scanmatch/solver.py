@@ -57,7 +57,7 @@ class OrientationTerm:
 
     Attributes:
         full: (m, k, k) float operators on the full shape.
-        part: (m, k, k) float operators on the part (sliced to r inside).
+        part: (m, k_p, k_p) float operators on the part, k_p >= r (sliced to r inside).
     """
 
     full: np.ndarray
@@ -68,7 +68,7 @@ class OrientationTerm:
         self.part = 0.5 * (self.part - self.part.transpose(0, 2, 1))
 
     def energy_function(self, k: int, r: int, weight: float = 1.0):
-        """``Q -> (weight * energy, its Euclidean gradient)`` for a (k, r) Q.
+        """``Q -> (weight * energy, its Euclidean gradient)`` for a batch Q of shape (b, k, r).
 
         With F_j, P_j skew the energy expands to
         ``tr(Q^T S Q) + tr(T Q^T Q) + 2 <W, Q>`` with ``S = sum F_j F_j^T``,
@@ -84,11 +84,12 @@ class OrientationTerm:
         S = F_h @ F_h.T
         T = np.einsum("jab,jac->bc", P, P)
 
-        def energy(Q: np.ndarray) -> tuple[float, np.ndarray]:
-            QP = (Q @ P_h).reshape(k, m, r).transpose(1, 0, 2).reshape(m * k, r)  # stacked Q P_j
+        def energy(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # Q: (b, k, r), a batch of starts.
+            QP = (Q @ P_h).reshape(-1, k, m, r).transpose(0, 2, 1, 3).reshape(-1, m * k, r)  # stacked Q P_j
             W = F_h @ QP
             SQ, QT = S @ Q, Q @ T
-            value = float((Q * SQ).sum() + (Q * QT).sum() + 2.0 * (W * Q).sum())
+            value = (Q * (SQ + QT + 2.0 * W)).sum(axis=(1, 2))
             return weight * value, (2.0 * weight) * (SQ + QT + 2.0 * W)
 
         return energy
@@ -101,7 +102,8 @@ def orientation_energy(Q: np.ndarray, O_full: np.ndarray, O_part: np.ndarray) ->
         Q: (k, r) float; O_full: (m, k, k) float; O_part: (m, r, r) float.
     """
     k, r = Q.shape
-    return OrientationTerm(O_full, O_part).energy_function(k, r)(Q)
+    value, grad = OrientationTerm(O_full, O_part).energy_function(k, r)(Q[None])
+    return float(value[0]), grad[0]
 
 
 @dataclass
@@ -123,47 +125,53 @@ class SolverResult:
     history: list = field(default_factory=list)
 
 
-def off_diagonal_energy(Q: np.ndarray, evals: np.ndarray) -> float:
-    """``off(Q^T diag(evals) Q)``: sum of squared off-diagonal entries."""
-    M = Q.T @ (evals[:, None] * Q)
-    return float((M * M).sum() - (np.diag(M) ** 2).sum())
+def off_diagonal_energy(Q: np.ndarray, evals: np.ndarray):
+    """``off(Q^T diag(evals) Q)``: sum of squared off-diagonal entries.
+
+    Q is (k, r) (returns a float) or a batch (b, k, r) (returns (b,)).
+    """
+    M = np.swapaxes(Q, -1, -2) @ (evals[:, None] * Q)
+    value = (M * M).sum(axis=(-2, -1)) - (np.diagonal(M, axis1=-2, axis2=-1) ** 2).sum(axis=-1)
+    return float(value) if Q.ndim == 2 else value
 
 
-def l21_norm(X: np.ndarray) -> float:
-    """Sum of the column norms of X."""
-    return float(np.linalg.norm(X, axis=0).sum())
+def l21_norm(X: np.ndarray):
+    """Sum of the column norms of X: (r, q) -> float, (b, r, q) -> (b,)."""
+    value = np.linalg.norm(X, axis=-2).sum(axis=-1)
+    return float(value) if X.ndim == 2 else value
 
 
-def prox_l21(W: np.ndarray, threshold: float) -> np.ndarray:
+def prox_l21(W: np.ndarray, threshold) -> np.ndarray:
     """Proximal map of ``threshold * ||.||_{2,1}``: shrink each column's norm.
 
     ``Z_j = max(0, 1 - threshold / ||W_j||) W_j``; exact, not an approximation.
+    W is (r, q) or (b, r, q); threshold a float or (b, 1, 1).
     """
-    norms = np.linalg.norm(W, axis=0)
+    norms = np.linalg.norm(W, axis=-2, keepdims=True)
     scale = np.maximum(0.0, 1.0 - threshold / np.maximum(norms, 1e-300))
     return W * scale
 
 
-def objective(Q: np.ndarray, evals: np.ndarray, A_r: np.ndarray, B: np.ndarray, mu: float) -> float:
-    """The eq. 14 objective."""
-    return off_diagonal_energy(Q, evals) + mu * l21_norm(A_r - Q.T @ B)
+def objective(Q: np.ndarray, evals: np.ndarray, A_r: np.ndarray, B: np.ndarray, mu: float):
+    """The eq. 14 objective (batched like :func:`off_diagonal_energy`)."""
+    return off_diagonal_energy(Q, evals) + mu * l21_norm(A_r - np.swapaxes(Q, -1, -2) @ B)
 
 
 NS_STEPS = 6
 
 
 def polar_retraction(X: np.ndarray) -> np.ndarray:
-    """Nearest Stiefel point to X (orthogonal polar factor).
+    """Nearest Stiefel point to X (orthogonal polar factor); X is (k, r) or (b, k, r).
 
     After a small tangent step X^T X = I + O(t^2), where Newton-Schulz
     iterations ``X <- X (3I - X^T X) / 2`` converge quadratically using two
     tiny matrix products each: ~30x cheaper than an SVD call at k ~ 50. Far
     from the manifold it falls back to the SVD.
     """
-    r = X.shape[1]
+    r = X.shape[-1]
     for _ in range(NS_STEPS):
-        E = X.T @ X
-        E.flat[:: r + 1] -= 1.0
+        E = np.swapaxes(X, -1, -2) @ X
+        E.reshape(-1, r * r)[:, :: r + 1] -= 1.0
         err = float(np.abs(E).max())
         if err < 1e-13:
             return X
@@ -195,57 +203,80 @@ def _validate(evals: np.ndarray, A: np.ndarray, B: np.ndarray, r: int) -> None:
 
 def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
     """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2
-    (+ the weighted orientation term when ``orient`` is its energy function).
+    (+ the weighted orientation term when ``orient`` is its energy function),
+    for a batch of b independent starts.
 
-    ``BBt = B B^T`` and ``BCt = B C^T`` are precomputed, so the cost is
-    independent of the descriptor count q. ``step`` carries the BB step size
-    between calls (warm start). The terms that do not involve C (the
-    off-diagonal and orientation terms) are returned for the final Q as
-    ``fixed`` so the next call starts without re-evaluating them.
+    Args:
+        Q: (b, k, r) current points; BBt: (1 or b, k, k) ``B B^T``; BCt:
+            (b, k, r) ``B C^T`` (precomputed, so the cost is independent of
+            the descriptor count q); rho: (b,) penalties; step: (b,) BB step
+            sizes carried between calls (warm start).
+        fixed: ``(value, gradient)`` of the C-free terms (off-diagonal and
+            orientation) at Q, as returned by the previous call, or None.
+
+    Each start takes its own Barzilai-Borwein steps with its own Armijo
+    backtracking, exactly as it would alone; only the matrix products are
+    shared, which amortises numpy's per-call overhead over the batch.
 
     Returns:
-        (Q, step, fixed) with ``fixed = (value, gradient)`` at Q.
+        (Q, step, fixed) with ``fixed`` evaluated at the returned Q.
     """
     lam = evals[:, None]
+    r = Q.shape[-1]
+    shared_B = BBt.shape[0] == 1
 
     def fixed_terms(X):
         LX = lam * X
-        M = X.T @ LX
-        M.flat[:: M.shape[0] + 1] = 0.0  # off-diagonal part
-        f, g = float((M * M).sum()), 4.0 * LX @ M
+        M = np.swapaxes(X, 1, 2) @ LX
+        M.reshape(len(X), r * r)[:, :: r + 1] = 0.0  # off-diagonal part
+        f, g = (M * M).sum(axis=(1, 2)), 4.0 * (LX @ M)
         if orient is not None:
             fo, go = orient(X)
             f, g = f + fo, g + go
         return f, g
 
-    def cost_grad(X, fixed_at_X=None):
+    def cost_grad(X, sel, fixed_at_X=None):
         f0, g0 = fixed_terms(X) if fixed_at_X is None else fixed_at_X
-        BX = BBt @ X
-        f = f0 + 0.5 * rho * float((X * (BX - 2.0 * BCt)).sum())
-        return f, g0 + rho * (BX - BCt), (f0, g0)
+        BX = (BBt if shared_B else BBt[sel]) @ X
+        C = BCt[sel]
+        f = f0 + 0.5 * rho[sel] * (X * (BX - 2.0 * C)).sum(axis=(1, 2))
+        return f, g0 + rho[sel, None, None] * (BX - C), (f0, g0)
 
-    f, g, fixed = cost_grad(Q, fixed)
-    rg = g - Q @ (0.5 * (Q.T @ g + g.T @ Q))
+    def riemannian(X, G):
+        XtG = np.swapaxes(X, 1, 2) @ G
+        return G - X @ (0.5 * (XtG + np.swapaxes(XtG, 1, 2)))
+
+    everyone = np.arange(len(Q))
+    f, g, (f0, g0) = cost_grad(Q, everyone, fixed)
+    Q, f0, g0, step = Q.copy(), f0.copy(), g0.copy(), step.copy()
+    rg = riemannian(Q, g)
+    stepping = np.ones(len(Q), dtype=bool)
     for _ in range(n_steps):
-        gnorm2 = float((rg * rg).sum())
-        if gnorm2 < 1e-24:
-            break
-        t = step
-        for _ in range(20):  # Armijo backtracking
-            Qn = polar_retraction(Q - t * rg)
-            fn, gn, fixed_n = cost_grad(Qn)
-            if fn <= f - 1e-4 * t * gnorm2:
+        gnorm2 = (rg * rg).sum(axis=(1, 2))
+        stepping &= gnorm2 >= 1e-24
+        pending = np.flatnonzero(stepping)
+        t = step.copy()
+        accepted, new = [], []
+        for _ in range(20):  # Armijo backtracking, per start
+            if not len(pending):
                 break
-            t *= 0.5
-        else:
-            break
-        rgn = gn - Qn @ (0.5 * (Qn.T @ gn + gn.T @ Qn))
-        s, y = Qn - Q, rgn - rg
-        sy = abs(float((s * y).sum()))
-        step = float((s * s).sum()) / sy if sy > 1e-30 else t * 2.0
-        step = min(max(step, 1e-8), 1e8)
-        Q, f, rg, fixed = Qn, fn, rgn, fixed_n
-    return Q, step, fixed
+            Xp = polar_retraction(Q[pending] - t[pending, None, None] * rg[pending])
+            fp, gp, (fp0, gp0) = cost_grad(Xp, pending)
+            ok = fp <= f[pending] - 1e-4 * t[pending] * gnorm2[pending]
+            if ok.any():
+                accepted.append(pending[ok])
+                new.append((Xp[ok], fp[ok], gp[ok], fp0[ok], gp0[ok]))
+            t[pending[~ok]] *= 0.5
+            pending = pending[~ok]
+        stepping[pending] = False  # backtracking failed: this start stops for this Q-step
+        for idx, (Xn, fn, gn, fn0, gn0) in zip(accepted, new):
+            rgn = riemannian(Xn, gn)
+            s_, y_ = Xn - Q[idx], rgn - rg[idx]
+            sy = np.abs((s_ * y_).sum(axis=(1, 2)))
+            bb = (s_ * s_).sum(axis=(1, 2)) / np.where(sy > 1e-30, sy, 1.0)
+            step[idx] = np.clip(np.where(sy > 1e-30, bb, t[idx] * 2.0), 1e-8, 1e8)
+            Q[idx], f[idx], rg[idx], f0[idx], g0[idx] = Xn, fn, rgn, fn0, gn0
+    return Q, step, (f0, g0)
 
 
 def solve_partial(
@@ -274,57 +305,107 @@ def solve_partial(
     Returns:
         SolverResult with Q satisfying ``Q^T Q = I`` to machine precision.
     """
+    k = np.shape(evals)[0]
+    if Q0 is None:
+        Q0 = random_stiefel(k, r, seed)
+    elif np.shape(Q0) != (k, r):
+        raise InputError(f"warm start has shape {np.shape(Q0)}, expected {(k, r)}")
+    return solve_partial_batch(evals, A, B, r, np.asarray(Q0)[None], options, orientation)[0]
+
+
+def solve_partial_batch(
+    evals: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+    r: int,
+    Q0: np.ndarray,
+    options: SolverOptions | None = None,
+    orientation: OrientationTerm | None = None,
+) -> list[SolverResult]:
+    """Solve eq. 14 from several starts at once (one result per start).
+
+    Every start runs as it would alone: its own penalty, step sizes and
+    stopping test; a start that has converged is kept as it was while the
+    others go on. At k ~ 50 the matrices are too small to keep numpy busy,
+    so sharing each product across the starts saves most of the per-call
+    overhead.
+
+    Args:
+        evals: (k,) float full-shape eigenvalues (normalised, e.g. max 1).
+        A, B: (k, q) float coefficients shared by all starts, or (b, k, q)
+            one problem per start (refinement of several candidates).
+        r: reduced rank, 1 <= r <= k.
+        Q0: (b, k, r) starting points (projected onto the manifold).
+        options: solver knobs.
+        orientation: operators of the orientation term, used when
+            ``options.orientation_weight > 0``.
+    """
     opts = options or SolverOptions()
     evals = np.asarray(evals, dtype=np.float64)
     A = np.asarray(A, dtype=np.float64)
     B = np.asarray(B, dtype=np.float64)
-    _validate(evals, A, B, r)
-    k, q = B.shape
-    if Q0 is None:
-        Q = random_stiefel(k, r, seed)
-    else:
-        if Q0.shape != (k, r):
-            raise InputError(f"warm start has shape {Q0.shape}, expected {(k, r)}")
-        Q = polar_retraction(np.asarray(Q0, dtype=np.float64))
-    A_r = A[:r]
+    Q = np.asarray(Q0, dtype=np.float64)
+    k = evals.shape[0]
+    if Q.ndim != 3 or Q.shape[1:] != (k, r):
+        raise InputError(f"starting points have shape {Q.shape}, expected (b, {k}, {r})")
+    A3, B3 = (A[None] if A.ndim == 2 else A), (B[None] if B.ndim == 2 else B)
+    if A3.ndim != 3 or B3.ndim != 3 or A3.shape[0] not in (1, len(Q)) or A3.shape[0] != B3.shape[0]:
+        raise InputError(f"solver needs A and B of shape (k, q) or (b, k, q) with b = {len(Q)}; "
+                         f"got {A.shape} and {B.shape}")
+    for A_i, B_i in zip(A3, B3):
+        _validate(evals, A_i, B_i, r)
+    b, q = len(Q), B3.shape[2]
+    Q = polar_retraction(Q)
     orient = None
     if orientation is not None and opts.orientation_weight > 0:
         orient = orientation.energy_function(k, r, float(opts.orientation_weight))
-    BBt = B @ B.T
-    BAt = B @ A_r.T
-    rho, mu = float(opts.rho), float(opts.mu)
-    QtB = Q.T @ B
-    Z = prox_l21(A_r - QtB, mu / rho)
+    A_r = A3[:, :r]
+    BBt = B3 @ np.swapaxes(B3, 1, 2)
+    BAt = B3 @ np.swapaxes(A_r, 1, 2)
+    if B3.shape[0] != b:  # one shared problem: BAt is needed per start below
+        BAt = np.broadcast_to(BAt, (b, k, r))
+    rho = np.full(b, float(opts.rho))
+    mu = float(opts.mu)
+    Z = prox_l21(A_r - np.swapaxes(Q, 1, 2) @ B3, (mu / rho)[:, None, None])
     U = np.zeros_like(Z)
-    step, fixed = 1.0, None
-    history: list[float] = []
-    converged = False
-    it = 0
+    step, fixed = np.ones(b), None
+    history = np.zeros((opts.max_iter, b))
+    done_at = np.zeros(b, dtype=np.int64)  # iteration at which a start converged (0: not yet)
+    Q_done = np.empty_like(Q)
     scale = np.sqrt(r * q)
+    it = 0
     for it in range(1, opts.max_iter + 1):
         # Q-step: C = A_r - Z + U, so B C^T = B A_r^T - B (Z - U)^T.
-        BCt = BAt - B @ (Z - U).T
+        BCt = BAt - B3 @ np.swapaxes(Z - U, 1, 2)
         Q, step, fixed = _q_step(Q, evals, BBt, BCt, rho, opts.inner_iter, step, orient, fixed)
-        QtB = Q.T @ B
-        R = A_r - QtB
+        R = A_r - np.swapaxes(Q, 1, 2) @ B3
         Z_old = Z
-        Z = prox_l21(R + U, mu / rho)
+        Z = prox_l21(R + U, (mu / rho)[:, None, None])
         primal = R - Z
         U = U + primal
-        r_norm = float(np.linalg.norm(primal))
-        s_norm = rho * float(np.linalg.norm(Z - Z_old))
-        history.append(off_diagonal_energy(Q, evals) + mu * l21_norm(R))
-        eps_pri = opts.tol_abs * scale + opts.tol_rel * max(np.linalg.norm(R), np.linalg.norm(Z))
-        eps_dual = opts.tol_abs * scale + opts.tol_rel * rho * float(np.linalg.norm(U))
-        if it > 5 and r_norm < eps_pri and s_norm < eps_dual:
-            converged = True
-            break
+        r_norm = np.linalg.norm(primal, axis=(1, 2))
+        s_norm = rho * np.linalg.norm(Z - Z_old, axis=(1, 2))
+        history[it - 1] = off_diagonal_energy(Q, evals) + mu * l21_norm(R)
+        eps_pri = opts.tol_abs * scale + opts.tol_rel * np.maximum(np.linalg.norm(R, axis=(1, 2)),
+                                                                   np.linalg.norm(Z, axis=(1, 2)))
+        eps_dual = opts.tol_abs * scale + opts.tol_rel * rho * np.linalg.norm(U, axis=(1, 2))
+        newly = (done_at == 0) & (r_norm < eps_pri) & (s_norm < eps_dual) & (it > 5)
+        if newly.any():
+            done_at[newly] = it
+            Q_done[newly] = Q[newly]
+            if (done_at > 0).all():
+                break
         if opts.adapt_rho:
-            if r_norm > 10.0 * s_norm:
-                rho *= 2.0
-                U *= 0.5
-            elif s_norm > 10.0 * r_norm:
-                rho *= 0.5
-                U *= 2.0
-    return SolverResult(Q=Q, iterations=it, converged=converged,
-                        objective=objective(Q, evals, A_r, B, mu), history=history)
+            up, down = r_norm > 10.0 * s_norm, s_norm > 10.0 * r_norm
+            rho = np.where(up, rho * 2.0, np.where(down, rho * 0.5, rho))
+            U = U * np.where(up, 0.5, np.where(down, 2.0, 1.0))[:, None, None]
+    results = []
+    for i in range(b):
+        converged = bool(done_at[i])
+        Q_i = Q_done[i] if converged else Q[i]
+        n_iter = int(done_at[i]) if converged else it
+        A_i, B_i = A_r[min(i, len(A_r) - 1)], B3[min(i, len(B3) - 1)]
+        results.append(SolverResult(Q=Q_i.copy(), iterations=n_iter, converged=converged,
+                                    objective=objective(Q_i, evals, A_i, B_i, mu),
+                                    history=list(history[:n_iter, i])))
+    return results

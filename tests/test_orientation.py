@@ -58,7 +58,7 @@ def test_the_term_vanishes_on_the_true_map_and_not_on_its_mirror():
     mirror_C = basis.evecs.T @ (basis.mass[:, None] * basis.evecs[mirror_of])  # a signed permutation
     identity_energy, _ = orientation_energy(np.eye(12), O, O)
     mirror_energy, _ = orientation_energy(mirror_C.T, O, O)
-    assert identity_energy < 1e-20
+    assert identity_energy < 1e-12 * (O ** 2).sum()  # zero up to the expansion's round-off
     assert mirror_energy > 2.0 * (O ** 2).sum()
 
 
@@ -77,8 +77,10 @@ def test_the_fast_energy_matches_the_residual_form_and_its_gradient():
         return 2.5 * sum(((Q.T @ skew_F[j] - skew_P[j] @ Q.T) ** 2).sum() for j in range(m))
 
     Q = rng.standard_normal((k, r))
-    value, grad = term.energy_function(k, r, 2.5)(Q)
+    values, grads = term.energy_function(k, r, 2.5)(np.stack([Q, 2 * Q]))  # a batch of two
+    value, grad = values[0], grads[0]
     assert value == pytest.approx(direct(Q), rel=1e-12)
+    assert values[1] == pytest.approx(direct(2 * Q), rel=1e-12)
     h, numeric = 1e-6, np.zeros_like(Q)
     for index in np.ndindex(Q.shape):
         step = np.zeros_like(Q)

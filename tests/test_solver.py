@@ -5,7 +5,7 @@ import pytest
 
 from scanmatch.errors import InputError
 from scanmatch.solver import (SolverOptions, l21_norm, off_diagonal_energy, prox_l21, random_stiefel,
-                              solve_partial)
+                              solve_partial, solve_partial_batch)
 
 
 def _planted_problem(k=30, r=20, q=120, seed=1, outlier_columns=0):
@@ -70,6 +70,29 @@ def test_solver_is_deterministic_given_seed():
     a = solve_partial(evals, A, B, 20, options=SolverOptions(max_iter=50), seed=7)
     b = solve_partial(evals, A, B, 20, options=SolverOptions(max_iter=50), seed=7)
     np.testing.assert_array_equal(a.Q, b.Q)
+
+
+def test_a_batch_of_starts_runs_each_start_as_it_would_alone():
+    # One shared problem (the descriptor solve) and one problem per start
+    # (refinement of several candidates). The iteration amplifies round-off
+    # on non-convex problems, so compare on planted problems, where every
+    # start reaches the known minimum: same answer, same stopping point.
+    planted = [_planted_problem(seed=seed) for seed in (1, 2, 3)]
+    evals = planted[0][0]
+    planted = [(evals, *p[1:]) for p in planted]  # one spectrum, three problems
+    starts = np.stack([random_stiefel(30, 20, seed) for seed in range(3)])
+    opts = SolverOptions(max_iter=400, tol_abs=1e-6, tol_rel=1e-5)
+    shared = (planted[0][1], planted[0][2])
+    per_start = (np.stack([p[1] for p in planted]), np.stack([p[2] for p in planted]))
+    for A, B in (shared, per_start):
+        batch = solve_partial_batch(evals, A, B, 20, starts, opts)
+        for i, result in enumerate(batch):
+            A_i, B_i = (A, B) if A.ndim == 2 else (A[i], B[i])
+            alone = solve_partial(evals, A_i, B_i, 20, Q0=starts[i], options=opts)
+            assert result.converged and alone.converged
+            assert abs(result.iterations - alone.iterations) <= 1
+            np.testing.assert_allclose(result.Q, alone.Q, atol=1e-5)
+    assert len({r.iterations for r in batch}) > 1  # the starts stopped at different times
 
 
 def test_off_diagonal_energy_zero_for_coordinate_columns():
