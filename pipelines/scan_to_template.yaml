@@ -33,7 +33,7 @@ remesh:
 match:
   k: 50
   refine_rounds: 5
-  starts: 3               # solver seeds (x2: full and coarse basis); the least distorting map wins
+  starts: 3               # solver seeds (x2: full and coarse basis); the lowest eq. 14 objective wins
   orientation_weight: 2.0 # orientation-preserving solver term: keeps left and right apart (0 = off)
   orientation: auto       # then a mirror test and limb-swap repair against inputs.template_symmetry when given
 

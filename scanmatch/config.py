@@ -13,6 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import InputError
+from .matching import MatchOptions
 
 
 class _Section(BaseModel):
@@ -53,19 +54,23 @@ class RemeshConfig(_Section):
 
 
 class MatchConfig(_Section):
-    k: int = Field(50, ge=5, le=300)
-    laplacian: Literal["cotangent", "robust"] = "cotangent"
-    rank_rule: Literal["area", "eigenvalues", "full"] = "area"
-    rank_cap: float = Field(0.9, gt=0, le=1)
-    shot_radius: float | None = Field(None, gt=0)
-    mu: float = Field(1.0, gt=0)
-    max_iter: int = Field(300, ge=1)
-    starts: int = Field(1, ge=1)
-    refine_rounds: int = Field(5, ge=0)
-    icp_rounds: int = Field(0, ge=0)
-    seed: int = 0
-    orientation_weight: float = Field(2.0, ge=0, description="orientation-preserving solver term (0 = off)")
-    orientation_functions: int = Field(8, ge=1)
+    """The matcher's options; defaults come from :class:`~scanmatch.matching.MatchOptions` (one home)."""
+
+    k: int = Field(MatchOptions.k, ge=5, le=300)
+    laplacian: Literal["cotangent", "robust"] = MatchOptions.laplacian
+    rank_rule: Literal["area", "eigenvalues", "full"] = MatchOptions.rank_rule
+    rank_cap: float = Field(MatchOptions.rank_cap, gt=0, le=1)
+    shot_radius: float | None = Field(MatchOptions.shot_radius, gt=0)
+    mu: float = Field(MatchOptions.mu, gt=0)
+    max_iter: int = Field(MatchOptions.max_iter, ge=1)
+    starts: int = Field(MatchOptions.starts, ge=1)
+    refine_rounds: int = Field(MatchOptions.refine_rounds, ge=0)
+    refine_iter: int = Field(MatchOptions.refine_iter, ge=1)
+    icp_rounds: int = Field(MatchOptions.icp_rounds, ge=0)
+    seed: int = MatchOptions.seed
+    orientation_weight: float = Field(MatchOptions.orientation_weight, ge=0,
+                                      description="orientation-preserving solver term (0 = off)")
+    orientation_functions: int = Field(MatchOptions.orientation_functions, ge=1)
     orientation: Literal["auto", "off"] = Field(
         "auto", description="resolve left/right flips with the template's symmetry map when available")
 

@@ -40,12 +40,11 @@ class MatchOptions:
     starts: int = 3                  # solver seeds
     coarse_ks: tuple = (30,)         # also start from these coarse basis sizes
     coarse_rounds: int = 2           # refinement rounds of coarse candidates before lifting them to k
-    finalists: int = 6               # candidates (lowest objective after coarse_rounds) that finish refining
     refine_rounds: int = 5
     refine_fraction: float = 0.1
     refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
     refine_keep: float = 0.9
-    refine_iter: int = 60
+    refine_iter: int = 40            # MADMM iterations per refinement round
     icp_rounds: int = 0
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
     orientation_weight: float = 2.0  # orientation-preserving term (Ren et al. 2018); 0 = off
@@ -62,8 +61,8 @@ class MatchOptions:
             raise InputError(f"rank_rule must be 'area', 'eigenvalues' or 'full', got {self.rank_rule!r}")
         if not 0 < self.rank_cap <= 1:
             raise InputError(f"rank_cap must be in (0, 1], got {self.rank_cap}")
-        if self.refine_rounds < 0 or self.starts < 1 or self.max_iter < 1 or self.finalists < 1:
-            raise InputError("refine_rounds must be >= 0, starts, max_iter and finalists >= 1")
+        if self.refine_rounds < 0 or self.starts < 1 or self.max_iter < 1 or self.refine_iter < 1:
+            raise InputError("refine_rounds must be >= 0, starts, max_iter and refine_iter >= 1")
         if not 0 < self.refine_fraction <= 1 or not 0 < self.refine_keep <= 1:
             raise InputError("refine_fraction and refine_keep must be in (0, 1]")
         if self.orientation_weight < 0 or self.orientation_functions < 1:
@@ -271,18 +270,17 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             lifted.append(np.stack(fine))
             timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
-        # Full-size starts take all rounds, lifted ones the rest (same count per batch).
+        # Full-size starts take their first rounds now, so all candidates join one batch for the rest.
         full_size = [Qs for Qs, k0 in zip(lifted, sizes) if k0 == opts.k]
         coarse = [Qs for Qs, k0 in zip(lifted, sizes) if k0 != opts.k]
         if full_size and coarse_rounds:
             full_size[0], n_iter = _refine(phi, psi, evals, full_size[0], r, samples, opts, coarse_rounds,
                                            orientation)
             refine_iterations += int(n_iter.sum())
-        Qs = np.concatenate(full_size + coarse)
-        if opts.finalists < len(Qs):
-            # Only the most promising candidates (same criterion) finish the refinement.
-            Qs = Qs[np.sort(np.argsort(objective(Qs, evals, A[:r], B, opts.mu), kind="stable")[:opts.finalists])]
-        Qs, n_iter = _refine(phi, psi, evals, Qs, r, samples, opts, opts.refine_rounds - coarse_rounds, orientation)
+        # Every candidate finishes: pruning to the 2 or 3 lowest objectives after
+        # the coarse rounds measured worse on SHREC'16 cuts (4.3-4.4 against 3.6).
+        Qs, n_iter = _refine(phi, psi, evals, np.concatenate(full_size + coarse), r, samples, opts,
+                             opts.refine_rounds - coarse_rounds, orientation)
         refine_iterations += int(n_iter.sum())
         objectives = objective(Qs, evals, A[:r], B, opts.mu)
         best = int(np.argmin(objectives))

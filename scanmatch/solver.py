@@ -88,9 +88,8 @@ class OrientationTerm:
             # Q: (b, k, r), a batch of starts.
             QP = (Q @ P_h).reshape(-1, k, m, r).transpose(0, 2, 1, 3).reshape(-1, m * k, r)  # stacked Q P_j
             W = F_h @ QP
-            SQ, QT = S @ Q, Q @ T
-            value = (Q * (SQ + QT + 2.0 * W)).sum(axis=(1, 2))
-            return weight * value, (2.0 * weight) * (SQ + QT + 2.0 * W)
+            half_grad = S @ Q + Q @ T + 2.0 * W
+            return weight * (Q * half_grad).sum(axis=(1, 2)), (2.0 * weight) * half_grad
 
         return energy
 
