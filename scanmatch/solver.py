@@ -13,8 +13,11 @@ on primal and dual residuals. An optional orientation-preserving term
 (:class:`OrientationTerm`, Ren et al. 2018) joins the smooth Q-step, so the
 solver itself prefers a map over its left/right mirror.
 
-Every iteration costs O(k^2 r + k r q) with k ~ 50: nothing depends on the
-number of vertices. Arrays in, arrays out; no I/O.
+An outer iteration costs O(k r q) for the data residual and O((1 + m) k^2 r)
+per inner gradient step, with k ~ 50, q descriptor channels and m
+orientation functions: nothing depends on the number of vertices. :func:`solve_partial_batch`
+runs several starts through the same matrix products. Arrays in, arrays
+out; no I/O.
 """
 
 from __future__ import annotations
