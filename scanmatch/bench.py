@@ -21,6 +21,7 @@ import numpy as np
 from . import evaluation as ev
 from . import io
 from .errors import InputError
+from .correspondence import spectral_map
 from .matching import MatchOptions, match_partial
 from .mesh import Mesh, surface_area
 
@@ -104,11 +105,20 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
         err_direct = ev.point_errors(geo, full.faces, result.map, gt_face, gt_bary, full_area)
         err_sym = ev.point_errors(geo, full.faces, result.map, sym_face, sym_bary, full_area)
         err, used_sym = ev.symmetric_best(err_direct, err_sym)
+        # How good the pick among the candidates is: the first seed alone, and the best candidate in hindsight.
+        candidate_errors = []
+        for Q in result.candidates:
+            m, _ = spectral_map(result.partial.basis.evecs, result.full.basis.evecs, Q)
+            c_err, _ = ev.symmetric_best(ev.point_errors(geo, full.faces, m, gt_face, gt_bary, full_area),
+                                         ev.point_errors(geo, full.faces, m, sym_face, sym_bary, full_area))
+            candidate_errors.append(float(np.nanmean(c_err)))
         row = {"set": set_name, "class": cls, "shape": partial_path.stem, "null_pose": null_pose,
                "vertices": partial.n_vertices, "area_ratio": round(surface_area(partial.vertices, partial.faces) / full_area, 4),
                "rank": result.rank, "iterations": result.iterations, "refine_iterations": result.refine_iterations,
                "error": float(np.nanmean(err)), "error_direct": float(np.nanmean(err_direct)),
                "error_sym": float(np.nanmean(err_sym)), "used_sym": used_sym,
+               "error_first_start": candidate_errors[0], "error_oracle": min(candidate_errors),
+               "chosen_candidate": int(np.argmin(result.candidate_objectives)),
                "under_0.05": float(np.nanmean(err[~np.isnan(err)] <= 0.05)),
                "under_0.10": float(np.nanmean(err[~np.isnan(err)] <= 0.10))}
         row.update({f"t_{k}": round(result.timings.get(k, 0.0), 4) for k in TIMING_KEYS})
@@ -132,16 +142,21 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
             # Mean over shapes of the per-shape mean (SHREC'16 style), and over all vertices.
             "mean_error_x100": round(100 * float(np.mean([r["error"] for r in members])), 2),
             "mean_error_x100_vertices": round(100 * float(all_err.mean()), 2),
+            # The same, had the matcher kept its first start, or picked the best candidate in hindsight.
+            "mean_error_x100_first_start": round(100 * float(np.mean([r["error_first_start"] for r in members])), 2),
+            "mean_error_x100_oracle": round(100 * float(np.mean([r["error_oracle"] for r in members])), 2),
             "under_0.05": round(float((all_err <= 0.05).mean()), 4),
             "under_0.10": round(float((all_err <= 0.10).mean()), 4),
             "median_time_s": {k: round(statistics.median(r[f"t_{k}"] for r in members), 3) for k in TIMING_KEYS},
         }
     io.write_json(out_dir / "summary.json", summary)
-    lines = [f"{'group':28s} {'shapes':>6s} {'err x100':>9s} {'<0.05':>6s} {'<0.10':>6s} {'solver+refine s':>15s} {'total s':>8s}"]
+    lines = [f"{'group':28s} {'shapes':>6s} {'err x100':>9s} {'<0.05':>6s} {'<0.10':>6s} {'solver+refine s':>15s} "
+             f"{'total s':>8s} {'first start':>11s} {'oracle':>7s}"]
     for group, s in summary["groups"].items():
         t = s["median_time_s"]
         lines.append(f"{group:28s} {s['shapes']:6d} {s['mean_error_x100']:9.2f} {s['under_0.05']:6.3f} "
-                     f"{s['under_0.10']:6.3f} {t['solver'] + t['refine']:15.2f} {t['total']:8.2f}")
+                     f"{s['under_0.10']:6.3f} {t['solver'] + t['refine']:15.2f} {t['total']:8.2f} "
+                     f"{s['mean_error_x100_first_start']:11.2f} {s['mean_error_x100_oracle']:7.2f}")
     text = "\n".join(lines) + "\n"
     with io.atomic_write(out_dir / "summary.txt", "w") as fh:
         fh.write(text)

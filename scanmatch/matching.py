@@ -83,6 +83,9 @@ class MatchResult:
             candidate's final Q: the selection criterion.
         timings: seconds per stage (laplacian, eigen, descriptors, solver,
             refine, map, total).
+        candidates, candidate_objectives: every candidate's final Q, in the
+            order seeds at k, then seeds at each coarse size, and its
+            objective (for diagnosing the pick).
     """
 
     map: np.ndarray
@@ -95,6 +98,8 @@ class MatchResult:
     timings: dict = field(default_factory=dict)
     partial: "PreparedShape | None" = None  # the prepared shapes, reusable by callers
     full: "PreparedShape | None" = None
+    candidates: np.ndarray | None = None            # (c, k, r) every candidate's final Q
+    candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives; the lowest won
 
     def report(self) -> dict:
         return {"k": self.k, "rank": self.rank, "iterations": self.iterations,
@@ -278,7 +283,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                                            orientation)
             refine_iterations += int(n_iter.sum())
         # Every candidate finishes: pruning to the 2 or 3 lowest objectives after
-        # the coarse rounds measured worse on SHREC'16 cuts (4.3-4.4 against 3.6).
+        # the coarse rounds measured clearly worse on SHREC'16 cuts.
         Qs, n_iter = _refine(phi, psi, evals, np.concatenate(full_size + coarse), r, samples, opts,
                              opts.refine_rounds - coarse_rounds, orientation)
         refine_iterations += int(n_iter.sum())
@@ -295,7 +300,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         iterations = sum(res.iterations for res in first_results)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
-                       refine_iterations=refine_iterations, objective=float(objectives[best]), timings=timings)
+                       refine_iterations=refine_iterations, objective=float(objectives[best]), timings=timings,
+                       candidates=Qs, candidate_objectives=objectives)
 
 
 def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:
