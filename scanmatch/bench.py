@@ -20,8 +20,8 @@ import numpy as np
 
 from . import evaluation as ev
 from . import io
-from .errors import InputError
 from .correspondence import spectral_map
+from .errors import InputError
 from .matching import MatchOptions, match_partial
 from .mesh import Mesh, surface_area
 
