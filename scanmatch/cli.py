@@ -32,7 +32,7 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mu", type=float, default=d.mu, help=f"data-term weight (default {d.mu})")
     g.add_argument("--max-iter", type=int, default=d.max_iter, help="MADMM iterations (descriptor solve)")
     g.add_argument("--starts", type=int, default=d.starts,
-                   help="solver seeds (each also from a coarse basis); the least distorting map wins")
+                   help="solver seeds (each also from a coarse basis); the lowest eq. 14 objective wins")
     g.add_argument("--orientation-weight", type=float, default=d.orientation_weight,
                    help=f"weight of the orientation-preserving term, 0 = off (default {d.orientation_weight})")
     g.add_argument("--orientation-functions", type=int, default=d.orientation_functions,

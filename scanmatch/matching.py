@@ -233,8 +233,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     with threadpool_limits(limits=1, user_api="blas"):
         phi, psi = partial.basis, full.basis  # both already in the common unit
         evals, A, B, r = spectral_problem(partial, full, opts)
-        solver_opts = SolverOptions(mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter,
-                                    orientation_weight=opts.orientation_weight)
+        solver_opts = _solver_options(opts, opts.max_iter)
         t0 = time.perf_counter()
         orientation = orientation_term(partial, full, A, B, r, opts)
         timings["orientation"] = time.perf_counter() - t0
@@ -259,32 +258,26 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                                           orientation=orientation)
             timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
             first_results += results
-            if k0 == opts.k:
-                lifted.append(np.stack([res.Q for res in results]))
-                continue
             t0 = time.perf_counter()
+            # The first rounds at the candidate's own size, so that all have had as
+            # many when they join one batch at k for the rest.
             Qs, n_iter = _refine(phi0, psi0, evals0, np.stack([res.Q for res in results]), r0, samples, opts,
                                  coarse_rounds, orientation)
             refine_iterations += int(n_iter.sum())
-            # Coarse to fine: each coarse map initialises the full basis (Procrustes).
-            fine = []
-            for Q in Qs:
-                sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
-                fine.append(corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r],
-                                                    np.ones(len(samples))))
-            lifted.append(np.stack(fine))
+            if k0 < opts.k:
+                # Coarse to fine: each coarse map initialises the full basis (Procrustes).
+                fine = []
+                for Q in Qs:
+                    sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
+                    fine.append(corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r],
+                                                        np.ones(len(samples))))
+                Qs = np.stack(fine)
+            lifted.append(Qs)
             timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
-        # Full-size starts take their first rounds now, so all candidates join one batch for the rest.
-        full_size = [Qs for Qs, k0 in zip(lifted, sizes) if k0 == opts.k]
-        coarse = [Qs for Qs, k0 in zip(lifted, sizes) if k0 != opts.k]
-        if full_size and coarse_rounds:
-            full_size[0], n_iter = _refine(phi, psi, evals, full_size[0], r, samples, opts, coarse_rounds,
-                                           orientation)
-            refine_iterations += int(n_iter.sum())
         # Every candidate finishes: pruning to the 2 or 3 lowest objectives after
         # the coarse rounds measured clearly worse on SHREC'16 cuts.
-        Qs, n_iter = _refine(phi, psi, evals, np.concatenate(full_size + coarse), r, samples, opts,
+        Qs, n_iter = _refine(phi, psi, evals, np.concatenate(lifted), r, samples, opts,
                              opts.refine_rounds - coarse_rounds, orientation)
         refine_iterations += int(n_iter.sum())
         objectives = objective(Qs, evals, A[:r], B, opts.mu)
@@ -356,11 +349,17 @@ def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOpt
         Q (k, r) and the MADMM iterations run in all.
     """
     evals, A, B, r = problem
-    res = solve_partial(evals, A, B, r, seed=opts.seed, orientation=orientation, options=SolverOptions(
-        mu=opts.mu, max_iter=opts.max_iter, inner_iter=opts.inner_iter, orientation_weight=opts.orientation_weight))
+    res = solve_partial(evals, A, B, r, seed=opts.seed, orientation=orientation,
+                        options=_solver_options(opts, opts.max_iter))
     Qs, iterations = _refine(partial.basis, full.basis, evals, res.Q[None], r, samples, opts, opts.refine_rounds,
                              orientation)
     return Qs[0], res.iterations + int(iterations[0])
+
+
+def _solver_options(opts: MatchOptions, max_iter: int) -> SolverOptions:
+    """The solver knobs of a descriptor solve or a refinement round."""
+    return SolverOptions(mu=opts.mu, max_iter=max_iter, inner_iter=opts.inner_iter,
+                         orientation_weight=opts.orientation_weight)
 
 
 def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
@@ -382,8 +381,7 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray,
     """
     iterations = np.zeros(len(Qs), dtype=np.int64)
     t_heat = opts.heat_time / psi.evals[-1]
-    refine_opts = SolverOptions(mu=opts.mu, max_iter=opts.refine_iter, inner_iter=opts.inner_iter,
-                                orientation_weight=opts.orientation_weight)
+    refine_opts = _solver_options(opts, opts.refine_iter)
     # Anchors only need approximate matches: search a fixed subset of at most
     # REFINE_REFERENCE full vertices so the rounds cost the same on any mesh.
     n_full = psi.evecs.shape[0]
