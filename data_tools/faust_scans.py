@@ -6,6 +6,9 @@ meshed independently; ``corres/*.vts`` rows correspond across shapes and
 ``*.sym.vts`` give the left/right mirrored rows. This tool scans pose B with
 the virtual scanner and expresses each scan point's ground truth on the
 template (pose A of the same person), so ``scanmatch run`` can score itself.
+The scanned body is first given the template's surface area (see
+:func:`common_metric`): FAUST_r's unit-height scaling would otherwise hand
+the pipeline a scan and a template in different units.
 
     python -m data_tools.faust_scans --data ../shared/data/faust_r --out out/faust_inputs
 """
@@ -45,6 +48,22 @@ def symmetry_from_vts(vertices: np.ndarray, vts: np.ndarray, sym_vts: np.ndarray
     return _vertex_correspondence(vertices, vts, sym_vts)
 
 
+def common_metric(vertices: np.ndarray, faces: np.ndarray, template) -> np.ndarray:
+    """(n, 3) ``vertices`` rescaled about their centroid to the template's surface area.
+
+    FAUST_r scales every shape to unit height, so a pose with raised arms
+    comes out ~15 % smaller than the same person standing (~30 % less area).
+    A real scan and its template share metric units (the pipeline's
+    contract); a change of pose is near-isometric, so the same person's
+    surface area is what restores them.
+    """
+    from scanmatch.mesh import surface_area
+
+    factor = np.sqrt(surface_area(template.vertices, template.faces) / surface_area(vertices, faces))
+    centre = vertices.mean(axis=0)
+    return centre + factor * (vertices - centre)
+
+
 def make_pair(data: Path, template_id: int, scan_id: int, out: Path, seed: int = 0) -> dict[str, Path]:
     """Write template.ply, template_symmetry.map, scan.ply and scan.gt.txt into ``out``."""
     from data_tools.virtual_scan import virtual_scan, write_scan
@@ -55,6 +74,7 @@ def make_pair(data: Path, template_id: int, scan_id: int, out: Path, seed: int =
             raise InputError(f"{data}/off/{name}.off not found (FAUST_r layout: off/, corres/)")
     template = io.read_mesh(data / "off" / f"{a}.off")
     body = io.read_mesh(data / "off" / f"{b}.off")
+    body = dataclasses.replace(body, vertices=common_metric(body.vertices, body.faces, template))
     vts_a = io.read_vts(data / "corres" / f"{a}.vts", n_target=template.n_vertices)
     vts_b = io.read_vts(data / "corres" / f"{b}.vts", n_target=body.n_vertices)
     sym_a = io.read_vts(data / "corres" / f"{a}.sym.vts", n_target=template.n_vertices)

@@ -437,3 +437,16 @@ def test_cli(tmp_path, capsys):
     assert main([str(tmp_path / "nope.off"), str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("virtual_scan: error:") and err.count("\n") == 1
+
+
+def test_faust_common_metric_restores_the_templates_area():
+    from data_tools.faust_scans import common_metric
+    from scanmatch.mesh import surface_area
+
+    v, f = icosphere(3, radius=1.0)
+    template = Mesh(v, f)
+    shrunk = 0.8 * v + np.array([0.3, -0.2, 1.0])  # a unit-height rescaling, placed elsewhere
+    restored = common_metric(shrunk, f, template)
+    assert np.isclose(surface_area(restored, f), surface_area(v, f), rtol=1e-12)
+    assert np.allclose(restored.mean(axis=0), shrunk.mean(axis=0))  # scaled in place
+    assert np.allclose(restored - restored.mean(axis=0), (v - v.mean(axis=0)), atol=1e-12)
