@@ -67,7 +67,7 @@ def face_gradient_operator(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.
 
 
 def orientation_operators(vertices: np.ndarray, faces: np.ndarray, evecs: np.ndarray,
-                          functions: np.ndarray, block: int = 50000) -> np.ndarray:
+                          functions: np.ndarray, block: int = 4096) -> np.ndarray:
     """The operators O_f of each function, in the eigenbasis.
 
     ``O[j][a, b] = int phi_a < n, grad f_j x grad phi_b > dA`` with n the

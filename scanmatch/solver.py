@@ -6,8 +6,8 @@ Solves, over the Stiefel manifold ``St(k, r) = {Q in R^{k x r}: Q^T Q = I}``::
 
 with MADMM (Kovnatsky, Glashoff & Bronstein 2016): split ``Z = A_r - Q^T B``;
 the Q-step is a smooth problem on the manifold solved by a few Riemannian
-gradient steps (Barzilai-Borwein step, Armijo backtracking, polar
-retraction); the Z-step is the exact proximal map of the l2,1 norm (column
+gradient steps (Barzilai-Borwein step, Armijo backtracking by quadratic
+interpolation, polar retraction in r x r form); the Z-step is the exact proximal map of the l2,1 norm (column
 shrinkage). The penalty rho adapts by residual balancing and the loop stops
 on primal and dual residuals. An optional orientation-preserving term
 (:class:`OrientationTerm`, Ren et al. 2018) joins the smooth Q-step, so the
@@ -83,16 +83,16 @@ class OrientationTerm:
         F = self.full[:, :k, :k]
         P = self.part[:, :r, :r]
         F_h = np.ascontiguousarray(F.transpose(1, 0, 2).reshape(k, m * k))   # [F_1 ... F_m]
-        P_h = np.ascontiguousarray(P.transpose(1, 0, 2).reshape(r, m * r))   # [P_1 ... P_m]
+        P = np.ascontiguousarray(P)
         S = F_h @ F_h.T
         T = np.einsum("jab,jac->bc", P, P)
 
         def energy(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # Q: (b, k, r), a batch of starts.
-            QP = (Q @ P_h).reshape(-1, k, m, r).transpose(0, 2, 1, 3).reshape(-1, m * k, r)  # stacked Q P_j
+            QP = (Q[:, None] @ P[None]).reshape(-1, m * k, r)  # Q P_j stacked (no transposed copy)
             W = F_h @ QP
             half_grad = S @ Q + Q @ T + 2.0 * W
-            return weight * (Q * half_grad).sum(axis=(1, 2)), (2.0 * weight) * half_grad
+            return weight * _inner(Q, half_grad), (2.0 * weight) * half_grad
 
         return energy
 
@@ -127,6 +127,22 @@ class SolverResult:
     history: list = field(default_factory=list)
 
 
+def _column_norms(X: np.ndarray) -> np.ndarray:
+    """Column norms, (..., r, q) -> (..., q); einsum skips np.linalg.norm's overhead (the MADMM loop
+    calls this thousands of times on small arrays)."""
+    return np.sqrt(np.einsum("...ij,...ij->...j", X, X))
+
+
+def _inner(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Frobenius inner product of each pair of matrices of two (b, m, n) stacks: (b,)."""
+    return np.einsum("bij,bij->b", X, Y)
+
+
+def _frobenius(X: np.ndarray) -> np.ndarray:
+    """Frobenius norm of each matrix of a (b, m, n) stack: (b,)."""
+    return np.sqrt(_inner(X, X))
+
+
 def off_diagonal_energy(Q: np.ndarray, evals: np.ndarray):
     """``off(Q^T diag(evals) Q)``: sum of squared off-diagonal entries.
 
@@ -139,7 +155,7 @@ def off_diagonal_energy(Q: np.ndarray, evals: np.ndarray):
 
 def l21_norm(X: np.ndarray):
     """Sum of the column norms of X: (r, q) -> float, (b, r, q) -> (b,)."""
-    value = np.linalg.norm(X, axis=-2).sum(axis=-1)
+    value = _column_norms(X).sum(axis=-1)
     return float(value) if X.ndim == 2 else value
 
 
@@ -149,7 +165,7 @@ def prox_l21(W: np.ndarray, threshold) -> np.ndarray:
     ``Z_j = max(0, 1 - threshold / ||W_j||) W_j``; exact, not an approximation.
     W is (r, q) or (b, r, q); threshold a float or (b, 1, 1).
     """
-    norms = np.linalg.norm(W, axis=-2, keepdims=True)
+    norms = _column_norms(W)[..., None, :]
     scale = np.maximum(0.0, 1.0 - threshold / np.maximum(norms, 1e-300))
     return W * scale
 
@@ -182,6 +198,42 @@ def polar_retraction(X: np.ndarray) -> np.ndarray:
         X = X - 0.5 * (X @ E)
     U, _, Vt = np.linalg.svd(X, full_matrices=False)
     return U @ Vt
+
+
+def tangent_retraction(Y: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """:func:`polar_retraction` of Y given its Gram matrix ``A = Y^T Y``, mostly in r x r.
+
+    Along a step ``Y = Q - t G`` the Gram matrix is
+    ``Q^T Q - 2 t sym(Q^T G) + t^2 G^T G`` (see :func:`step_grams`), so every
+    trial step costs only r x r products: the Newton-Schulz iterates are
+    ``Y M`` with M a polynomial in A, the same iterates as
+    :func:`polar_retraction` without its (k, r) products.
+
+    Args:
+        Y: (b, k, r) points off the manifold; A: (b, r, r) ``Y^T Y``.
+    """
+    r = Y.shape[-1]
+    E = A.copy()
+    E.reshape(-1, r * r)[:, :: r + 1] -= 1.0
+    M = np.eye(r)  # broadcasts over the batch until the first update
+    for _ in range(NS_STEPS):
+        err = float(np.abs(E).max())
+        if err < 1e-13:
+            return Y @ M
+        if err > 0.3:
+            break
+        M = M - 0.5 * (M @ E)
+        E = M @ A @ M                                  # (Y M)^T (Y M) - I; M is symmetric
+        E.reshape(-1, r * r)[:, :: r + 1] -= 1.0
+    return polar_retraction(Y @ M)
+
+
+def step_grams(Q: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Q^T Q, 2 sym(Q^T G), G^T G)``, each (b, r, r): the Gram matrix of
+    ``Q - t G`` is ``QtQ - t S + t^2 GtG`` for any step t."""
+    Qt = np.swapaxes(Q, 1, 2)
+    QtG = Qt @ G
+    return Qt @ Q, QtG + np.swapaxes(QtG, 1, 2), np.swapaxes(G, 1, 2) @ G
 
 
 def random_stiefel(k: int, r: int, seed: int | np.random.Generator | None = 0) -> np.ndarray:
@@ -231,7 +283,7 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
         LX = lam * X
         M = np.swapaxes(X, 1, 2) @ LX
         M.reshape(len(X), r * r)[:, :: r + 1] = 0.0  # off-diagonal part
-        f, g = (M * M).sum(axis=(1, 2)), 4.0 * (LX @ M)
+        f, g = _inner(M, M), 4.0 * (LX @ M)
         if orient is not None:
             fo, go = orient(X)
             f, g = f + fo, g + go
@@ -241,7 +293,7 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
         f0, g0 = fixed_terms(X) if fixed_at_X is None else fixed_at_X
         BX = (BBt if shared_B else BBt[sel]) @ X
         C = BCt[sel]
-        f = f0 + 0.5 * rho[sel] * (X * (BX - 2.0 * C)).sum(axis=(1, 2))
+        f = f0 + 0.5 * rho[sel] * _inner(X, BX - 2.0 * C)
         return f, g0 + rho[sel, None, None] * (BX - C), (f0, g0)
 
     def riemannian(X, G):
@@ -254,28 +306,37 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
     rg = riemannian(Q, g)
     stepping = np.ones(len(Q), dtype=bool)
     for _ in range(n_steps):
-        gnorm2 = (rg * rg).sum(axis=(1, 2))
+        gnorm2 = _inner(rg, rg)
         stepping &= gnorm2 >= 1e-24
         pending = np.flatnonzero(stepping)
         t = step.copy()
+        QtQ, S2, GtG = step_grams(Q, rg)
         accepted, new = [], []
         for _ in range(20):  # Armijo backtracking, per start
             if not len(pending):
                 break
-            Xp = polar_retraction(Q[pending] - t[pending, None, None] * rg[pending])
+            tp = t[pending, None, None]
+            Xp = tangent_retraction(Q[pending] - tp * rg[pending],
+                                    QtQ[pending] - tp * S2[pending] + (tp * tp) * GtG[pending])
             fp, gp, (fp0, gp0) = cost_grad(Xp, pending)
             ok = fp <= f[pending] - 1e-4 * t[pending] * gnorm2[pending]
             if ok.any():
                 accepted.append(pending[ok])
                 new.append((Xp[ok], fp[ok], gp[ok], fp0[ok], gp0[ok]))
-            t[pending[~ok]] *= 0.5
-            pending = pending[~ok]
+            # Shorter trial from the quadratic through f(0), f'(0) and f(t), kept in
+            # [0.1 t, 0.5 t]: plain halving left a long tail of trials, and a batch
+            # waits for its slowest start.
+            rejected, t_bad = pending[~ok], t[pending[~ok]]
+            curvature = 2.0 * (fp[~ok] - f[rejected] + t_bad * gnorm2[rejected])
+            t_quad = gnorm2[rejected] * t_bad ** 2 / np.where(curvature > 0, curvature, 1.0)
+            t[rejected] = np.clip(np.where(curvature > 0, t_quad, 0.5 * t_bad), 0.1 * t_bad, 0.5 * t_bad)
+            pending = rejected
         stepping[pending] = False  # backtracking failed: this start stops for this Q-step
         for idx, (Xn, fn, gn, fn0, gn0) in zip(accepted, new):
             rgn = riemannian(Xn, gn)
             s_, y_ = Xn - Q[idx], rgn - rg[idx]
-            sy = np.abs((s_ * y_).sum(axis=(1, 2)))
-            bb = (s_ * s_).sum(axis=(1, 2)) / np.where(sy > 1e-30, sy, 1.0)
+            sy = np.abs(_inner(s_, y_))
+            bb = _inner(s_, s_) / np.where(sy > 1e-30, sy, 1.0)
             step[idx] = np.clip(np.where(sy > 1e-30, bb, t[idx] * 2.0), 1e-8, 1e8)
             Q[idx], f[idx], rg[idx], f0[idx], g0[idx] = Xn, fn, rgn, fn0, gn0
     return Q, step, (f0, g0)
@@ -385,12 +446,11 @@ def solve_partial_batch(
         Z = prox_l21(R + U, (mu / rho)[:, None, None])
         primal = R - Z
         U = U + primal
-        r_norm = np.linalg.norm(primal, axis=(1, 2))
-        s_norm = rho * np.linalg.norm(Z - Z_old, axis=(1, 2))
+        r_norm = _frobenius(primal)
+        s_norm = rho * _frobenius(Z - Z_old)
         history[it - 1] = off_diagonal_energy(Q, evals) + mu * l21_norm(R)
-        eps_pri = opts.tol_abs * scale + opts.tol_rel * np.maximum(np.linalg.norm(R, axis=(1, 2)),
-                                                                   np.linalg.norm(Z, axis=(1, 2)))
-        eps_dual = opts.tol_abs * scale + opts.tol_rel * rho * np.linalg.norm(U, axis=(1, 2))
+        eps_pri = opts.tol_abs * scale + opts.tol_rel * np.maximum(_frobenius(R), _frobenius(Z))
+        eps_dual = opts.tol_abs * scale + opts.tol_rel * rho * _frobenius(U)
         newly = (done_at == 0) & (r_norm < eps_pri) & (s_norm < eps_dual) & (it > 5)
         if newly.any():
             done_at[newly] = it

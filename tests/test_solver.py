@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from scanmatch.errors import InputError
-from scanmatch.solver import (SolverOptions, l21_norm, off_diagonal_energy, prox_l21, random_stiefel,
-                              solve_partial, solve_partial_batch)
+from scanmatch.solver import (SolverOptions, l21_norm, off_diagonal_energy, polar_retraction, prox_l21,
+                              random_stiefel, solve_partial, solve_partial_batch, step_grams,
+                              tangent_retraction)
 
 
 def _planted_problem(k=30, r=20, q=120, seed=1, outlier_columns=0):
@@ -26,6 +27,21 @@ def _planted_problem(k=30, r=20, q=120, seed=1, outlier_columns=0):
         bad = rng.choice(q, outlier_columns, replace=False)
         A[:r, bad] += 3.0 * rng.standard_normal((r, outlier_columns))
     return evals, A, B, Q_true
+
+
+def test_retraction_from_step_grams_is_the_polar_factor():
+    rng = np.random.default_rng(3)
+    Q = np.stack([random_stiefel(12, 5, seed) for seed in range(4)])
+    G = rng.standard_normal(Q.shape)
+    G = G - Q @ (0.5 * (np.swapaxes(Q, 1, 2) @ G + np.swapaxes(G, 1, 2) @ Q))  # tangent at Q
+    QtQ, S2, GtG = step_grams(Q, G)
+    for t in (1e-9, 1e-3, 0.05, 0.5, 3.0):  # no correction, Newton-Schulz, and the SVD fallback
+        step = t / np.linalg.norm(G, axis=(1, 2))[:, None, None]
+        X = tangent_retraction(Q - step * G, QtQ - step * S2 + step**2 * GtG)
+        U, _, Vt = np.linalg.svd(Q - step * G, full_matrices=False)
+        assert np.allclose(X, U @ Vt, atol=1e-12)
+        assert np.allclose(X, polar_retraction(Q - step * G), atol=1e-12)
+        assert np.allclose(np.swapaxes(X, 1, 2) @ X, np.eye(5), atol=1e-13)
 
 
 def test_prox_l21_is_exact():
