@@ -32,7 +32,10 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mu", type=float, default=d.mu, help=f"data-term weight (default {d.mu})")
     g.add_argument("--max-iter", type=int, default=d.max_iter, help="MADMM iterations (descriptor solve)")
     g.add_argument("--starts", type=int, default=d.starts,
-                   help="solver seeds (each also from a coarse basis); the lowest eq. 14 objective wins")
+                   help=f"solver seeds; the lowest eq. 14 objective wins (default {d.starts})")
+    g.add_argument("--coarse-k", type=int, action="append", dest="coarse_ks", metavar="K",
+                   help="also start every seed from a K-function basis, refined and lifted to k "
+                        "(repeatable; default none)")
     g.add_argument("--orientation-weight", type=float, default=d.orientation_weight,
                    help=f"weight of the orientation-preserving term, 0 = off (default {d.orientation_weight})")
     g.add_argument("--orientation-functions", type=int, default=d.orientation_functions,
@@ -50,7 +53,8 @@ def _match_options(args: argparse.Namespace):
     from .matching import MatchOptions
 
     return MatchOptions(k=args.k, laplacian=args.laplacian, rank_rule=args.rank_rule, mu=args.mu,
-                        max_iter=args.max_iter, starts=args.starts, refine_rounds=args.refine_rounds,
+                        max_iter=args.max_iter, starts=args.starts, coarse_ks=tuple(args.coarse_ks or ()),
+                        refine_rounds=args.refine_rounds,
                         orientation_weight=args.orientation_weight,
                         orientation_functions=args.orientation_functions,
                         shot_radius=args.shot_radius, seed=args.seed, cache=not args.no_cache,

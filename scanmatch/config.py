@@ -7,7 +7,7 @@ of any mistake; :func:`load_pipeline` turns that into one readable line.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -64,6 +64,8 @@ class MatchConfig(_Section):
     mu: float = Field(MatchOptions.mu, gt=0)
     max_iter: int = Field(MatchOptions.max_iter, ge=1)
     starts: int = Field(MatchOptions.starts, ge=1)
+    coarse_ks: list[Annotated[int, Field(ge=2)]] = Field(list(MatchOptions.coarse_ks),
+                                 description="also start every seed from these coarse basis sizes")
     refine_rounds: int = Field(MatchOptions.refine_rounds, ge=0)
     refine_iter: int = Field(MatchOptions.refine_iter, ge=1)
     icp_rounds: int = Field(MatchOptions.icp_rounds, ge=0)

@@ -38,7 +38,7 @@ class MatchOptions:
     max_iter: int = 150
     inner_iter: int = 4
     starts: int = 3                  # solver seeds
-    coarse_ks: tuple = (30,)         # also start from these coarse basis sizes
+    coarse_ks: tuple = ()            # also start every seed from these coarse sizes (>= k adds nothing; pipelines: 30)
     coarse_rounds: int = 2           # refinement rounds of coarse candidates before lifting them to k
     refine_rounds: int = 5
     refine_fraction: float = 0.1
@@ -65,6 +65,8 @@ class MatchOptions:
             raise InputError("refine_rounds must be >= 0, starts, max_iter and refine_iter >= 1")
         if not 0 < self.refine_fraction <= 1 or not 0 < self.refine_keep <= 1:
             raise InputError("refine_fraction and refine_keep must be in (0, 1]")
+        if any(int(size) != size or size < 2 for size in self.coarse_ks):
+            raise InputError(f"coarse_ks must be basis sizes >= 2, got {list(self.coarse_ks)}")
         if self.orientation_weight < 0 or self.orientation_functions < 1:
             raise InputError("orientation_weight must be >= 0 and orientation_functions >= 1")
 

@@ -31,6 +31,7 @@ def test_set_overrides_any_key(tmp_path):
     ("{}\n", ["nosuch.key=1"], "unknown key 'nosuch'"),
     ("{}\n", ["match.k"], "expected key.path=value"),
     ("reconstruct:\n  method: marching\n", [], "key 'reconstruct.method'"),
+    ("match:\n  coarse_ks: [1]\n", [], "key 'match.coarse_ks.0'"),
 ])
 def test_bad_pipeline_files_name_file_and_key(tmp_path, text, overrides, message):
     path = tmp_path / "p.yaml"
@@ -45,6 +46,12 @@ def test_bad_pipeline_files_name_file_and_key(tmp_path, text, overrides, message
 def test_missing_pipeline_file():
     with pytest.raises(InputError, match="no such pipeline file"):
         load_pipeline("/nonexistent/p.yaml")
+
+
+def test_coarse_basis_sizes_from_file_and_override():
+    cfg = load_pipeline(REPO / "pipelines" / "scan_to_template.yaml")
+    assert cfg.match.coarse_ks == [30]
+    assert load_pipeline(REPO / "pipelines" / "scan_to_template.yaml", ["match.coarse_ks=[]"]).match.coarse_ks == []
 
 
 def test_yaml_off_means_off(tmp_path):

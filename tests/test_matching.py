@@ -47,7 +47,7 @@ def test_partial_match_is_accurate(bumpy, bumpy_part):
     assert res.map.shape == (bumpy_part.n_vertices,)
     assert res.rank < res.k
     assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
-    # FAST: 2 seeds x {k = 30} (the coarse size equals k), so two candidates; the lowest objective wins.
+    # FAST: 2 seeds at k = 30 and no coarse basis, so two candidates; the lowest objective wins.
     assert res.candidates.shape == (2, res.k, res.rank)
     best = int(np.argmin(res.candidate_objectives))
     assert res.objective == res.candidate_objectives[best]
