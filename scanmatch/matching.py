@@ -198,6 +198,10 @@ def descriptor_radius(full: Mesh, options: MatchOptions) -> float:
     return round(radius, 10)  # the same bits whatever the input units
 
 
+#: Part area / full area outside these bounds: the shapes are in different units.
+PART_AREA_BOUNDS = (1e-3, 10.0)
+
+
 def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None) -> MatchResult:
     """Dense map from a partial shape to a full shape (FSPM, part-to-full).
 
@@ -218,6 +222,12 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     t_start = time.perf_counter()
     timings: dict = {}
     validate_mesh(full, allow_disconnected=opts.allow_disconnected)
+    validate_mesh(partial, allow_disconnected=opts.allow_disconnected)
+    area_ratio = surface_area(partial.vertices, partial.faces) / surface_area(full.vertices, full.faces)
+    if not PART_AREA_BOUNDS[0] <= area_ratio <= PART_AREA_BOUNDS[1]:
+        # A part ten times the full shape's area, or a thousandth of it, means other units (mm against m: 1e6).
+        raise InputError(f"{partial.name}: its area is {area_ratio:.3g} x that of {full.name}; both shapes must "
+                         f"share units (millimetres against metres gives 1e6)")
     unit, radius = common_unit(full), descriptor_radius(full, opts)
     prepared_partial = prepare_shape(partial, opts, unit, radius, timings)
     prepared_full = prepare_shape(full, opts, unit, radius, timings)

@@ -270,6 +270,30 @@ class ScanJob:
     force: set[str] = field(default_factory=set)
 
 
+#: Scan extent / template extent outside these bounds means different units (mm against m is 1000).
+UNIT_RATIO_BOUNDS = (0.1, 10.0)
+
+
+def _robust_extent(points: np.ndarray) -> float:
+    """Diagonal of the 1st-99th percentile box: stray points left after cleaning do not count."""
+    low, high = np.percentile(points, [1, 99], axis=0)
+    return float(np.linalg.norm(high - low))
+
+
+def _check_common_units(points: np.ndarray, template: Mesh) -> None:
+    """Fail when the cleaned scan and the template cannot be in the same units.
+
+    The matcher takes both in one unit (the template's area sets it), so a
+    scan in millimetres against a template in metres would give a garbage
+    map without any error. A partial scan is smaller than the template, but
+    not ten times smaller across, and never ten times larger.
+    """
+    ratio = _robust_extent(points) / _robust_extent(template.vertices)
+    if not UNIT_RATIO_BOUNDS[0] <= ratio <= UNIT_RATIO_BOUNDS[1]:
+        raise InputError(f"stage clean: the cleaned scan is {ratio:.3g} x the template's size across; scan and "
+                         f"template must share units (millimetres against metres gives 1000)")
+
+
 def _template(config: PipelineConfig) -> tuple[Mesh, np.ndarray | None]:
     if not config.inputs.template:
         raise InputError("inputs.template is not set (use --set inputs.template=PATH)")
@@ -321,6 +345,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     normals, k_normals = stage("normals", normal_params, k_clean, lambda: _stage_normals(load, clean, normal_params))
     rec_params = cfg.reconstruct.model_dump()
     points = load["points"][clean["kept_index"]]
+    _check_common_units(points, template)
     recon, k_recon = stage("reconstruct", rec_params, k_normals,
                            lambda: _stage_reconstruct(points, normals["normals"], rec_params))
     remesh_params = cfg.remesh.model_dump()

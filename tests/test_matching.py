@@ -65,7 +65,7 @@ def test_map_invariant_to_rigid_motion_and_common_scale(bumpy, bumpy_part):
     assert np.mean(scaled == base) > 0.98
 
 
-@pytest.mark.parametrize("problem", ["nan", "empty", "zero_area", "disconnected", "index_base"])
+@pytest.mark.parametrize("problem", ["nan", "empty", "zero_area", "disconnected", "index_base", "units"])
 def test_bad_meshes_are_rejected_not_matched(bumpy, problem):
     v, f = bumpy.vertices.copy(), bumpy.faces.copy()
     if problem == "nan":
@@ -80,7 +80,9 @@ def test_bad_meshes_are_rejected_not_matched(bumpy, problem):
         f = np.vstack([f, f + len(bumpy.vertices)])
     elif problem == "index_base":
         f = f + 1
-    with pytest.raises(InputError):
+    elif problem == "units":
+        v = v * 1000.0
+    with pytest.raises(InputError, match="share units" if problem == "units" else None):
         match_partial(Mesh(v, f, name=problem), bumpy, MatchOptions(**FAST))
 
 

@@ -121,6 +121,17 @@ def test_all_outlier_scan_fails_naming_the_stage(scan_inputs, tmp_path, capsys):
     assert not (tmp_path / "o" / "mesh_to_template.map").exists()
 
 
+def test_scan_in_other_units_than_the_template_fails(scan_inputs, tmp_path, capsys):
+    scan = io.read_mesh(scan_inputs["scan"])
+    scan.vertices = scan.vertices * 1000.0  # millimetres against a template in metres
+    io.write_mesh(tmp_path / "scan_mm.ply", scan)
+    code = main(["run", str(PIPELINE), "--out", str(tmp_path / "o"), "--set", f"inputs.scan={tmp_path / 'scan_mm.ply'}",
+                 "--set", f"inputs.template={scan_inputs['template']}", *sum([["--set", s] for s in SMALL], [])])
+    err = capsys.readouterr().err
+    assert code == 2 and "stage clean" in err and "share units" in err and "Traceback" not in err
+    assert not (tmp_path / "o" / "mesh.ply").exists()
+
+
 def test_stage_versions_follow_only_the_code_each_stage_runs():
     from scanmatch.pipeline import _STAGE_ROOTS, _module_closure, code_version
 
