@@ -36,6 +36,9 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--coarse-k", type=int, action="append", dest="coarse_ks", metavar="K",
                    help="also start every seed from a K-function basis, refined and lifted to k "
                         "(repeatable; default none)")
+    g.add_argument("--pick", choices=["objective", "consensus"], default=d.pick,
+                   help=f"winning candidate: lowest eq. 14 objective or the map the others agree with "
+                        f"(default {d.pick})")
     g.add_argument("--orientation-weight", type=float, default=d.orientation_weight,
                    help=f"weight of the orientation-preserving term, 0 = off (default {d.orientation_weight})")
     g.add_argument("--orientation-functions", type=int, default=d.orientation_functions,
@@ -54,6 +57,7 @@ def _match_options(args: argparse.Namespace):
 
     return MatchOptions(k=args.k, laplacian=args.laplacian, rank_rule=args.rank_rule, mu=args.mu,
                         max_iter=args.max_iter, starts=args.starts, coarse_ks=tuple(args.coarse_ks or ()),
+                        pick=args.pick,
                         refine_rounds=args.refine_rounds,
                         orientation_weight=args.orientation_weight,
                         orientation_functions=args.orientation_functions,

@@ -70,6 +70,26 @@ def spectral_map(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray,
     return nearest_rows(query, psi_full @ Q)
 
 
+def medoid_candidate(images: np.ndarray) -> int:
+    """The candidate map that agrees best with the others (their medoid).
+
+    Args:
+        images: (c, s, 3) float, where c candidate maps send the same s part
+            samples on the full shape.
+
+    Returns:
+        Index of the candidate with the least summed mean distance to the
+        others: when most candidates agree, one of them, whatever the energy
+        of a lone outlier (a part laid on its mirror image can score lower).
+    """
+    c = len(images)
+    disagreement = np.zeros((c, c))
+    for a in range(c):
+        for b in range(a + 1, c):
+            disagreement[a, b] = disagreement[b, a] = np.linalg.norm(images[a] - images[b], axis=1).mean()
+    return int(np.argmin(disagreement.sum(axis=1)))
+
+
 def farthest_point_sampling(points: np.ndarray, count: int, first: int = 0) -> np.ndarray:
     """Indices of ``count`` well-spread points (greedy farthest-point sampling).
 

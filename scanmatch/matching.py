@@ -45,6 +45,7 @@ class MatchOptions:
     refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
     refine_keep: float = 0.9
     refine_iter: int = 40            # MADMM iterations per refinement round
+    pick: str = "objective"          # winner: "objective" (lowest eq. 14) | "consensus" (the medoid map)
     icp_rounds: int = 0
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
     orientation_weight: float = 2.0  # orientation-preserving term (Ren et al. 2018); 0 = off
@@ -67,6 +68,8 @@ class MatchOptions:
             raise InputError("refine_fraction and refine_keep must be in (0, 1]")
         if any(int(size) != size or size < 2 for size in self.coarse_ks):
             raise InputError(f"coarse_ks must be basis sizes >= 2, got {list(self.coarse_ks)}")
+        if self.pick not in ("objective", "consensus"):
+            raise InputError(f"pick must be 'objective' or 'consensus', got {self.pick!r}")
         if self.orientation_weight < 0 or self.orientation_functions < 1:
             raise InputError("orientation_weight must be >= 0 and orientation_functions >= 1")
 
@@ -82,7 +85,7 @@ class MatchResult:
         iterations: MADMM iterations of the descriptor solve (all starts).
         refine_iterations: MADMM iterations over all refinement rounds.
         objective: eq. 14 objective (descriptor data term) of the chosen
-            candidate's final Q: the selection criterion.
+            candidate's final Q (the selection criterion of ``pick="objective"``).
         timings: seconds per stage (laplacian, eigen, descriptors, solver,
             refine, map, total).
         candidates, candidate_objectives: every candidate's final Q, in the
@@ -101,7 +104,7 @@ class MatchResult:
     partial: "PreparedShape | None" = None  # the prepared shapes, reusable by callers
     full: "PreparedShape | None" = None
     candidates: np.ndarray | None = None            # (c, k, r) every candidate's final Q
-    candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives; the lowest won
+    candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (the lowest wins by default)
 
     def report(self) -> dict:
         return {"k": self.k, "rank": self.rank, "iterations": self.iterations,
@@ -294,6 +297,11 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         refine_iterations += int(n_iter.sum())
         objectives = objective(Qs, evals, A[:r], B, opts.mu)
         best = int(np.argmin(objectives))
+        if opts.pick == "consensus" and len(Qs) > 2:
+            reference = _reference_rows(psi.evecs.shape[0])
+            images = np.stack([full.positions[reference[corr.spectral_map(phi.evecs, psi.evecs[reference], Q,
+                                                                          rows=samples)[0]]] for Q in Qs])
+            best = corr.medoid_candidate(images)
         Q = Qs[best]
         if opts.icp_rounds:
             ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
@@ -382,6 +390,14 @@ def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
 REFINE_REFERENCE = 10000
 
 
+def _reference_rows(n_full: int) -> np.ndarray:
+    """The full-shape vertices anchors are matched against: all, or a fixed subset of
+    REFINE_REFERENCE so that the cost does not grow with the mesh."""
+    if n_full <= REFINE_REFERENCE:
+        return np.arange(n_full)
+    return np.sort(np.random.default_rng(0).choice(n_full, REFINE_REFERENCE, replace=False))
+
+
 def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray, r: int,
             samples: np.ndarray, opts: MatchOptions, rounds: int,
             orientation: OrientationTerm | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -396,9 +412,7 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray,
     refine_opts = _solver_options(opts, opts.refine_iter)
     # Anchors only need approximate matches: search a fixed subset of at most
     # REFINE_REFERENCE full vertices so the rounds cost the same on any mesh.
-    n_full = psi.evecs.shape[0]
-    reference = (np.arange(n_full) if n_full <= REFINE_REFERENCE else
-                 np.sort(np.random.default_rng(0).choice(n_full, REFINE_REFERENCE, replace=False)))
+    reference = _reference_rows(psi.evecs.shape[0])
     psi_reference = psi.evecs[reference]
     for _ in range(rounds):
         A_h, B_h = [], []

@@ -1,8 +1,8 @@
-"""Map recovery pieces: nearest neighbours in the embedding, refinement anchors."""
+"""Map recovery pieces: nearest neighbours in the embedding, refinement anchors, the consensus pick."""
 
 import numpy as np
 
-from scanmatch.correspondence import nearest_rows, select_anchors
+from scanmatch.correspondence import medoid_candidate, nearest_rows, select_anchors
 
 
 def test_nearest_rows_matches_brute_force_across_chunk_boundaries():
@@ -22,3 +22,12 @@ def test_anchors_are_a_fixed_count_of_the_best_fitting_samples():
     np.testing.assert_array_equal(np.sort(residual[anchors]), [0.1] * 5)
     assert len(select_anchors(np.arange(10), residual, keep_best=0.9)) == 9
     assert len(select_anchors(np.arange(3), residual[:3], keep_best=0.01)) == 1
+
+
+def test_medoid_candidate_ignores_a_lone_outlier():
+    rng = np.random.default_rng(4)
+    truth = rng.standard_normal((50, 3))
+    mirror = truth * np.array([-1.0, 1.0, 1.0])
+    images = np.stack([truth + 0.01 * rng.standard_normal(truth.shape) for _ in range(4)] + [mirror])
+    assert medoid_candidate(images) in range(4)
+    assert medoid_candidate(images[[4, 0, 1]]) in (1, 2)  # order does not matter

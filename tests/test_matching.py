@@ -104,3 +104,19 @@ def test_real_shrec16_pair_rigidly_moved(shared_data):
                                ev.point_errors(geo, full.faces, res.map, sf, sb, area, geo_sources=sources))
     # Measured 0.019-0.023 across solver variants; a broken matcher scores > 0.2, a random map ~0.5.
     assert np.nanmean(err) < 0.06
+
+
+def test_consensus_pick_takes_the_medoid_candidate(bumpy, bumpy_part):
+    from scanmatch import correspondence as corr
+    from scanmatch.matching import refinement_samples
+
+    opts = MatchOptions(**{**FAST, "starts": 3, "pick": "consensus"})
+    res = match_partial(bumpy_part, bumpy, opts)
+    assert res.candidates.shape[0] == 3
+    samples = refinement_samples(res.partial, opts)
+    images = np.stack([res.full.positions[corr.spectral_map(res.partial.basis.evecs, res.full.basis.evecs, Q,
+                                                            rows=samples)[0]] for Q in res.candidates])
+    np.testing.assert_array_equal(res.Q, res.candidates[corr.medoid_candidate(images)])
+    assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
+    with pytest.raises(InputError, match="pick"):
+        MatchOptions(pick="vote").validate()
