@@ -253,12 +253,13 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         orientation = orientation_term(partial, full, A, B, r, opts)
         timings["orientation"] = time.perf_counter() - t0
         samples = refinement_samples(partial, opts)
-        # Candidates: several seeds, each solved at the full k and from a coarse
-        # basis (the seeds of one basis size as one batch). The coarse ones
+        # Candidates: several seeds, each solved at the full k and, with coarse_ks,
+        # from coarse bases (the seeds of one basis size as one batch). The coarse ones
         # take their first rounds of refinement at their own size and are then
         # lifted to the full basis; all candidates finish the refinement side
         # by side, and the one with the lowest eq. 14 objective (the problem's
-        # own energy, with the descriptor data term) wins.
+        # own energy, with the descriptor data term) wins, or with pick="consensus"
+        # the one whose map the others agree with.
         seeds = list(range(opts.seed, opts.seed + opts.starts))
         sizes = list(dict.fromkeys(min(size or opts.k, opts.k) for size in [None, *opts.coarse_ks]))
         coarse_rounds = min(opts.coarse_rounds, opts.refine_rounds)
@@ -297,11 +298,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         refine_iterations += int(n_iter.sum())
         objectives = objective(Qs, evals, A[:r], B, opts.mu)
         best = int(np.argmin(objectives))
-        if opts.pick == "consensus" and len(Qs) > 2:
-            reference = _reference_rows(psi.evecs.shape[0])
-            images = np.stack([full.positions[reference[corr.spectral_map(phi.evecs, psi.evecs[reference], Q,
-                                                                          rows=samples)[0]]] for Q in Qs])
-            best = corr.medoid_candidate(images)
+        if opts.pick == "consensus" and len(Qs) > 2:  # two candidates have no medoid
+            best = _consensus_pick(phi, psi, full.positions, Qs, samples)
         Q = Qs[best]
         if opts.icp_rounds:
             ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
@@ -388,6 +386,16 @@ def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
 
 
 REFINE_REFERENCE = 10000
+
+
+def _consensus_pick(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
+                    samples: np.ndarray) -> int:
+    """Index of the candidate (b, k, r) whose map of the samples the others agree with (the medoid)."""
+    reference = _reference_rows(psi.evecs.shape[0])
+    psi_reference = psi.evecs[reference]
+    images = np.stack([full_positions[reference[corr.spectral_map(phi.evecs, psi_reference, Q, rows=samples)[0]]]
+                       for Q in Qs])
+    return corr.medoid_candidate(images)
 
 
 def _reference_rows(n_full: int) -> np.ndarray:
