@@ -52,7 +52,8 @@ def common_metric(vertices: np.ndarray, faces: np.ndarray, template) -> np.ndarr
     """(n, 3) ``vertices`` rescaled about their centroid to the template's surface area.
 
     FAUST_r scales every shape to unit height, so a pose with raised arms
-    comes out ~15 % smaller than the same person standing (~30 % less area).
+    comes out ~18 % smaller than the same person standing (0.66-0.79 of the
+    area across the ten people).
     A real scan and its template share metric units (the pipeline's
     contract); a change of pose is near-isometric, so the same person's
     surface area is what restores them.

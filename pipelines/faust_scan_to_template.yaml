@@ -35,7 +35,7 @@ match:
   refine_rounds: 5
   max_iter: 300           # descriptor solves: reconstructed scans need longer ones than SHREC'16 (150)
   refine_iter: 60         # per refinement round (SHREC'16: 40); 150 / 40 here measured 10.2 against 6.2 on FAUST
-  starts: 3               # solver seeds; the lowest eq. 14 objective wins
+  starts: 3               # solver seeds, one candidate each (winner: see pick)
   coarse_ks: [30]         # each seed also from a 30-function basis: 6 candidates (matcher default: none)
   pick: consensus         # the candidate the others agree with (matcher default: lowest objective)
   orientation_weight: 2.0 # orientation-preserving solver term: keeps left and right apart (0 = off)

@@ -32,13 +32,13 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mu", type=float, default=d.mu, help=f"data-term weight (default {d.mu})")
     g.add_argument("--max-iter", type=int, default=d.max_iter, help="MADMM iterations (descriptor solve)")
     g.add_argument("--starts", type=int, default=d.starts,
-                   help=f"solver seeds; the lowest eq. 14 objective wins (default {d.starts})")
+                   help=f"solver seeds, one candidate each (default {d.starts}); see --pick")
     g.add_argument("--coarse-k", type=int, action="append", dest="coarse_ks", metavar="K",
                    help="also start every seed from a K-function basis, refined and lifted to k "
                         "(repeatable; default none)")
     g.add_argument("--pick", choices=["objective", "consensus"], default=d.pick,
-                   help=f"winning candidate: lowest eq. 14 objective or the map the others agree with "
-                        f"(default {d.pick})")
+                   help=f"winning candidate: lowest eq. 14 objective, or the map the others agree with "
+                        f"(needs 3+ candidates; default {d.pick})")
     g.add_argument("--orientation-weight", type=float, default=d.orientation_weight,
                    help=f"weight of the orientation-preserving term, 0 = off (default {d.orientation_weight})")
     g.add_argument("--orientation-functions", type=int, default=d.orientation_functions,

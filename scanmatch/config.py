@@ -67,7 +67,8 @@ class MatchConfig(_Section):
     coarse_ks: list[Annotated[int, Field(ge=2)]] = Field(list(MatchOptions.coarse_ks),
                                  description="also start every seed from these coarse basis sizes")
     pick: Literal["objective", "consensus"] = Field(
-        MatchOptions.pick, description="the winning candidate: lowest eq. 14 objective, or the medoid map")
+        MatchOptions.pick, description="the winning candidate: lowest eq. 14 objective, or the medoid map "
+                                       "(3+ candidates; between 2 the objective decides)")
     refine_rounds: int = Field(MatchOptions.refine_rounds, ge=0)
     refine_iter: int = Field(MatchOptions.refine_iter, ge=1)
     icp_rounds: int = Field(MatchOptions.icp_rounds, ge=0)

@@ -82,6 +82,9 @@ def medoid_candidate(images: np.ndarray) -> int:
         others: when most candidates agree, one of them, whatever the energy
         of a lone outlier (a part laid on its mirror image can score lower).
     """
+    images = np.asarray(images, dtype=np.float64)
+    if images.ndim != 3 or images.shape[0] == 0 or images.shape[1] == 0 or not np.isfinite(images).all():
+        raise ValueError(f"medoid_candidate needs finite (c, s, 3) images with c, s >= 1, got shape {images.shape}")
     c = len(images)
     disagreement = np.zeros((c, c))
     for a in range(c):

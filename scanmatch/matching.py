@@ -9,6 +9,7 @@ optional eigenbasis cache.
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,7 +46,8 @@ class MatchOptions:
     refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
     refine_keep: float = 0.9
     refine_iter: int = 40            # MADMM iterations per refinement round
-    pick: str = "objective"          # winner: "objective" (lowest eq. 14) | "consensus" (the medoid map)
+    pick: str = "objective"          # winner: "objective" (lowest eq. 14) | "consensus" (the medoid map;
+                                     # needs 3+ candidates, the objective decides between 2)
     icp_rounds: int = 0
     heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
     orientation_weight: float = 2.0  # orientation-preserving term (Ren et al. 2018); 0 = off
@@ -66,7 +68,8 @@ class MatchOptions:
             raise InputError("refine_rounds must be >= 0, starts, max_iter and refine_iter >= 1")
         if not 0 < self.refine_fraction <= 1 or not 0 < self.refine_keep <= 1:
             raise InputError("refine_fraction and refine_keep must be in (0, 1]")
-        if any(int(size) != size or size < 2 for size in self.coarse_ks):
+        if any(isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 2
+               for size in self.coarse_ks):
             raise InputError(f"coarse_ks must be basis sizes >= 2, got {list(self.coarse_ks)}")
         if self.pick not in ("objective", "consensus"):
             raise InputError(f"pick must be 'objective' or 'consensus', got {self.pick!r}")
@@ -218,7 +221,8 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
 
     Raises:
         InputError: on empty, NaN, zero-area, disconnected or otherwise
-            unusable meshes, or bad options.
+            unusable meshes, shapes in different units (a part area outside
+            :data:`PART_AREA_BOUNDS` times the full one), or bad options.
     """
     opts = options or MatchOptions()
     opts.validate()

@@ -28,6 +28,7 @@ from . import __version__
 from . import io
 from .config import PipelineConfig
 from .errors import InputError, ScanmatchError
+from .matching import PART_AREA_BOUNDS
 from .mesh import Mesh
 
 STAGES = ("load", "clean", "normals", "reconstruct", "remesh", "match", "export")
@@ -270,8 +271,9 @@ class ScanJob:
     force: set[str] = field(default_factory=set)
 
 
-#: Scan extent / template extent outside these bounds means different units (mm against m is 1000).
-UNIT_RATIO_BOUNDS = (0.1, 10.0)
+#: Scan extent / template extent outside these bounds means different units (mm against m is 1000):
+#: the square roots of the matcher's area bounds, so a scan that passes here is not refused there.
+UNIT_RATIO_BOUNDS = tuple(float(np.sqrt(b)) for b in PART_AREA_BOUNDS)
 
 
 def _robust_extent(points: np.ndarray) -> float:
@@ -285,12 +287,13 @@ def _check_common_units(points: np.ndarray, template: Mesh) -> None:
 
     The matcher takes both in one unit (the template's area sets it), so a
     scan in millimetres against a template in metres would give a garbage
-    map without any error. A partial scan is smaller than the template, but
-    not ten times smaller across, and never ten times larger.
+    map without any error, after the costly stages. The bounds follow the
+    matcher's own area bounds (:data:`~scanmatch.matching.PART_AREA_BOUNDS`).
     """
     ratio = _robust_extent(points) / _robust_extent(template.vertices)
     if not UNIT_RATIO_BOUNDS[0] <= ratio <= UNIT_RATIO_BOUNDS[1]:
-        raise InputError(f"stage clean: the cleaned scan is {ratio:.3g} x the template's size across; scan and "
+        raise InputError(f"stage clean: the cleaned scan is {ratio:.3g} x the template's size across "
+                         f"(accepted: {UNIT_RATIO_BOUNDS[0]:.3g}-{UNIT_RATIO_BOUNDS[1]:.3g}); scan and "
                          f"template must share units (millimetres against metres gives 1000)")
 
 
@@ -341,11 +344,11 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     load, k_load = stage("load", {"scan": file_digest(job.scan)}, "", lambda: _stage_load(job.scan))
     clean_params = cfg.clean.model_dump()
     clean, k_clean = stage("clean", clean_params, k_load, lambda: _stage_clean(load, clean_params))
+    points = load["points"][clean["kept_index"]]
+    _check_common_units(points, template)
     normal_params = cfg.normals.model_dump()
     normals, k_normals = stage("normals", normal_params, k_clean, lambda: _stage_normals(load, clean, normal_params))
     rec_params = cfg.reconstruct.model_dump()
-    points = load["points"][clean["kept_index"]]
-    _check_common_units(points, template)
     recon, k_recon = stage("reconstruct", rec_params, k_normals,
                            lambda: _stage_reconstruct(points, normals["normals"], rec_params))
     remesh_params = cfg.remesh.model_dump()

@@ -1,6 +1,7 @@
 """Map recovery pieces: nearest neighbours in the embedding, refinement anchors, the consensus pick."""
 
 import numpy as np
+import pytest
 
 from scanmatch.correspondence import medoid_candidate, nearest_rows, select_anchors
 
@@ -31,3 +32,6 @@ def test_medoid_candidate_ignores_a_lone_outlier():
     images = np.stack([truth + 0.01 * rng.standard_normal(truth.shape) for _ in range(4)] + [mirror])
     assert medoid_candidate(images) in range(4)
     assert medoid_candidate(images[[4, 0, 1]]) in (1, 2)  # order does not matter
+    for bad in (images[:0], images[:, :0], np.full((3, 5, 3), np.nan)):
+        with pytest.raises(ValueError, match="medoid_candidate"):
+            medoid_candidate(bad)

@@ -120,3 +120,6 @@ def test_consensus_pick_takes_the_medoid_candidate(bumpy, bumpy_part):
     assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
     with pytest.raises(InputError, match="pick"):
         MatchOptions(pick="vote").validate()
+    for sizes in ((20.0,), (1,), (True,)):
+        with pytest.raises(InputError, match="coarse_ks"):
+            MatchOptions(coarse_ks=sizes).validate()
