@@ -118,7 +118,7 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
                "error": float(np.nanmean(err)), "error_direct": float(np.nanmean(err_direct)),
                "error_sym": float(np.nanmean(err_sym)), "used_sym": used_sym,
                "error_first_start": candidate_errors[0], "error_oracle": min(candidate_errors),
-               "chosen_candidate": int(np.argmin(result.candidate_objectives)),
+               "chosen_candidate": result.chosen,
                "under_0.05": float(np.nanmean(err[~np.isnan(err)] <= 0.05)),
                "under_0.10": float(np.nanmean(err[~np.isnan(err)] <= 0.10))}
         row.update({f"t_{k}": round(result.timings.get(k, 0.0), 4) for k in TIMING_KEYS})

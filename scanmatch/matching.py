@@ -93,7 +93,7 @@ class MatchResult:
             refine, map, total).
         candidates, candidate_objectives: every candidate's final Q, in the
             order seeds at k, then seeds at each coarse size, and its
-            objective (for diagnosing the pick).
+            objective (for diagnosing the pick); ``chosen`` indexes the winner.
     """
 
     map: np.ndarray
@@ -108,6 +108,7 @@ class MatchResult:
     full: "PreparedShape | None" = None
     candidates: np.ndarray | None = None            # (c, k, r) every candidate's final Q
     candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (the lowest wins by default)
+    chosen: int | None = None                       # index of the winner in candidates (either pick)
 
     def report(self) -> dict:
         return {"k": self.k, "rank": self.rank, "iterations": self.iterations,
@@ -316,7 +317,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
                        refine_iterations=refine_iterations, objective=float(objectives[best]), timings=timings,
-                       candidates=Qs, candidate_objectives=objectives)
+                       candidates=Qs, candidate_objectives=objectives, chosen=best)
 
 
 def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:

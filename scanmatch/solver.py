@@ -7,17 +7,17 @@ Solves, over the Stiefel manifold ``St(k, r) = {Q in R^{k x r}: Q^T Q = I}``::
 with MADMM (Kovnatsky, Glashoff & Bronstein 2016): split ``Z = A_r - Q^T B``;
 the Q-step is a smooth problem on the manifold solved by a few Riemannian
 gradient steps (Barzilai-Borwein step, Armijo backtracking by quadratic
-interpolation, polar retraction in r x r form); the Z-step is the exact proximal map of the l2,1 norm (column
-shrinkage). The penalty rho adapts by residual balancing and the loop stops
+interpolation, polar retraction in r x r form); the Z-step is the exact
+proximal map of the l2,1 norm (column shrinkage). The penalty rho adapts by residual balancing and the loop stops
 on primal and dual residuals. An optional orientation-preserving term
 (:class:`OrientationTerm`, Ren et al. 2018) joins the smooth Q-step, so the
 solver itself prefers a map over its left/right mirror.
 
 An outer iteration costs O(k r q) for the data residual and O((1 + m) k^2 r)
 per inner gradient step, with k ~ 50, q descriptor channels and m
-orientation functions: nothing depends on the number of vertices. :func:`solve_partial_batch`
-runs several starts through the same matrix products. Arrays in, arrays
-out; no I/O.
+orientation functions: nothing depends on the number of vertices.
+:func:`solve_partial_batch` runs several starts through the same matrix
+products. Arrays in, arrays out; no I/O.
 """
 
 from __future__ import annotations
