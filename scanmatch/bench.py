@@ -184,7 +184,10 @@ def run_speed(data: str | None, out: str, repeats: int = 5) -> int:
     Alternates the two measurements in one run so machine load hits both
     alike; reports medians and their ratio, per pair.
     """
-    from .laplacian import cotangent_laplacian, eigenbasis
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    from .laplacian import cotangent_laplacian, spectral_shift
 
     if not data:
         raise InputError("--data is required for speed (SHREC'16 partial folder)")
@@ -200,7 +203,9 @@ def run_speed(data: str | None, out: str, repeats: int = 5) -> int:
             t0 = time.perf_counter()
             L, mass = cotangent_laplacian(full.vertices, full.faces)
             t1 = time.perf_counter()
-            eigenbasis(L, mass, 50)
+            # The reference is scipy's eigsh as it comes (its own LU, tol = 0), not the
+            # matcher's tuned call, so a faster eigenbasis does not move the yardstick.
+            sla.eigsh(L.tocsc(), k=50, M=sp.diags(mass).tocsc(), sigma=spectral_shift(L, mass), which="LM")
             eig_times.append(time.perf_counter() - t1)
             report = out_dir / f"report_{partial_path.stem}.json"
             t0 = time.perf_counter()
