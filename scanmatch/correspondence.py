@@ -111,10 +111,14 @@ def farthest_point_sampling(points: np.ndarray, count: int, first: int = 0) -> n
         return np.zeros(0, dtype=np.int64)
     chosen = np.empty(count, dtype=np.int64)
     chosen[0] = first
-    dist = np.linalg.norm(points - points[first], axis=1)
+    # Squared distances pick the same points and skip a square root per point and step.
+    points = np.asarray(points, dtype=np.float64)
+    diff = points - points[first]
+    dist = np.einsum("ij,ij->i", diff, diff)
     for i in range(1, count):
         chosen[i] = int(np.argmax(dist))
-        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[i]], axis=1))
+        np.subtract(points, points[chosen[i]], out=diff)
+        np.minimum(dist, np.einsum("ij,ij->i", diff, diff), out=dist)
     return chosen
 
 
