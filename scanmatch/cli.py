@@ -47,6 +47,9 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--shot-radius", type=float, default=d.shot_radius,
                    help="SHOT radius relative to sqrt(full area) (default: area and resolution rule)")
     g.add_argument("--seed", type=int, default=d.seed)
+    g.add_argument("--workers", type=int, choices=[0, 1, 2], default=d.workers,
+                   help="processes preparing the two shapes (eigenbasis, SHOT): 0 = auto (2 on a multi-core "
+                        "machine, 1 inside a batch worker)")
     g.add_argument("--no-cache", action="store_true", help="do not read or write the eigenbasis cache")
     g.add_argument("--allow-disconnected", action="store_true",
                    help="accept meshes with several components (each gets its own spectrum)")
@@ -62,7 +65,7 @@ def _match_options(args: argparse.Namespace):
                         orientation_weight=args.orientation_weight,
                         orientation_functions=args.orientation_functions,
                         shot_radius=args.shot_radius, seed=args.seed, cache=not args.no_cache,
-                        allow_disconnected=args.allow_disconnected)
+                        allow_disconnected=args.allow_disconnected, workers=args.workers)
 
 
 def _cmd_match(args: argparse.Namespace) -> int:

@@ -56,6 +56,8 @@ class MatchOptions:
     cache: bool = True
     cache_dir: str | None = None
     allow_disconnected: bool = False
+    workers: int = 0                 # processes preparing the two shapes: 1 or 2; 0 = 2 on a multi-core
+                                     # machine unless this process is itself a multiprocessing worker
 
     def validate(self) -> None:
         if self.k < 2:
@@ -75,6 +77,9 @@ class MatchOptions:
             raise InputError(f"pick must be 'objective' or 'consensus', got {self.pick!r}")
         if self.orientation_weight < 0 or self.orientation_functions < 1:
             raise InputError("orientation_weight must be >= 0 and orientation_functions >= 1")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, numbers.Integral) or \
+                not 0 <= self.workers <= 2:
+            raise InputError(f"workers must be 0 (auto), 1 or 2, got {self.workers!r}")
 
 
 @dataclass
@@ -178,20 +183,120 @@ def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
         full shape, which the rank and heat kernels rely on).
     """
     timings = {} if timings is None else timings
+    _check_shape(mesh, options)
+    points = canonical_coordinates(mesh.vertices, unit)
+    basis = _shape_basis(points, mesh.faces, options, timings)
+    return _prepared(mesh, points, basis, _shape_descriptors(points, mesh.faces, radius, timings))
+
+
+def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float, radius: float,
+                   timings: dict | None = None) -> tuple[PreparedShape, PreparedShape]:
+    """:func:`prepare_shape` for both shapes of a match, on two cores when
+    ``options.workers`` allows.
+
+    The four jobs (two eigenbases, two SHOT fields) are independent and most
+    of the matcher's vertex-sized work. A forked child computes the part's
+    eigenbasis and the full shape's SHOT while this process does the other
+    two, which splits the work about evenly (the full shape's eigenbasis
+    alone would leave the child idle half the time).
+
+    Returns:
+        (prepared part, prepared full shape), the same bits either way;
+        ``timings`` receives the stages summed over both shapes (CPU seconds,
+        not wall time).
+    """
+    timings = {} if timings is None else timings
+    _check_shape(partial, options)
+    _check_shape(full, options)
+    if _worker_count(options) < 2:
+        return (prepare_shape(partial, options, unit, radius, timings),
+                prepare_shape(full, options, unit, radius, timings))
+    import multiprocessing as mp
+
+    part_points, full_points = canonical_coordinates(partial.vertices, unit), canonical_coordinates(full.vertices, unit)
+    ctx = mp.get_context("fork")  # the child shares the loaded modules and meshes: no start-up cost
+    reader, writer = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_child_jobs, daemon=True,
+                        args=(writer, (part_points, partial.faces), (full_points, full.faces), options, radius))
+    child.start()
+    writer.close()
+    try:
+        full_basis = _shape_basis(full_points, full.faces, options, timings)
+        partial_descriptors = _shape_descriptors(part_points, partial.faces, radius, timings)
+        try:
+            ok, payload, child_timings = reader.recv()
+        except EOFError:
+            child.join()
+            raise RuntimeError(f"the process preparing {partial.name} and {full.name} died "
+                               f"(exit code {child.exitcode})") from None
+    except BaseException:
+        child.kill()  # failed here (or interrupted): the child's half is not needed
+        raise
+    finally:
+        reader.close()
+        child.join()
+    if not ok:
+        raise payload
+    partial_basis, full_descriptors = payload
+    for key, value in child_timings.items():
+        timings[key] = timings.get(key, 0.0) + value
+    return (_prepared(partial, part_points, partial_basis, partial_descriptors),
+            _prepared(full, full_points, full_basis, full_descriptors))
+
+
+def _check_shape(mesh: Mesh, options: MatchOptions) -> None:
     validate_mesh(mesh, allow_disconnected=options.allow_disconnected)
     if mesh.n_vertices <= options.k + 1:
         raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {options.k}")
+
+
+def _shape_basis(points: np.ndarray, faces: np.ndarray, options: MatchOptions, timings: dict) -> Eigenbasis:
+    """The eigenbasis of a shape in canonical coordinates (from the cache when allowed)."""
     cache_dir = (Path(options.cache_dir) if options.cache_dir else None) if options.cache else False
     t: dict = {}
-    vertices = canonical_coordinates(mesh.vertices, unit)
     with threadpool_limits(limits=1, user_api="blas"):
-        basis = cached_eigenbasis(vertices, mesh.faces, options.k, options.laplacian, cache_dir, t)
-        t0 = time.perf_counter()
-        descriptors = shot(vertices, mesh.faces, radius)
-    for key, value in (("laplacian", t["laplacian"]), ("eigen", t["eigen"]),
-                       ("descriptors", time.perf_counter() - t0)):
-        timings[key] = timings.get(key, 0.0) + value
-    return PreparedShape(mesh, basis, surface_area(vertices, mesh.faces), descriptors, points=vertices)
+        basis = cached_eigenbasis(points, faces, options.k, options.laplacian, cache_dir, t)
+    for key in ("laplacian", "eigen"):
+        timings[key] = timings.get(key, 0.0) + t[key]
+    return basis
+
+
+def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, timings: dict) -> np.ndarray:
+    """(n, 352) SHOT field of a shape in canonical coordinates."""
+    t0 = time.perf_counter()
+    with threadpool_limits(limits=1, user_api="blas"):
+        descriptors = shot(points, faces, radius)
+    timings["descriptors"] = timings.get("descriptors", 0.0) + time.perf_counter() - t0
+    return descriptors
+
+
+def _prepared(mesh: Mesh, points: np.ndarray, basis: Eigenbasis, descriptors: np.ndarray) -> PreparedShape:
+    return PreparedShape(mesh, basis, surface_area(points, mesh.faces), descriptors, points=points)
+
+
+def _worker_count(options: MatchOptions) -> int:
+    if options.workers:
+        return options.workers
+    import multiprocessing as mp
+    import os
+
+    nested = mp.parent_process() is not None  # a batch worker already has its core
+    return 1 if nested or (os.cpu_count() or 1) < 2 else 2
+
+
+def _child_jobs(conn, part: tuple, full: tuple, options: MatchOptions, radius: float) -> None:
+    """Body of the child of :func:`prepare_shapes`: the part's eigenbasis and the full
+    shape's SHOT (each shape as ``(points, faces)``), or the error, down the pipe."""
+    timings: dict = {}
+    try:
+        result = (_shape_basis(*part, options, timings), _shape_descriptors(*full, radius, timings))
+        conn.send((True, result, timings))
+    except InputError as exc:
+        conn.send((False, exc, None))
+    except Exception as exc:  # noqa: BLE001 - reported by the parent as its own failure
+        conn.send((False, RuntimeError(f"preparing the shapes: {type(exc).__name__}: {exc}"), None))
+    finally:
+        conn.close()
 
 
 def common_unit(full: Mesh) -> float:
@@ -237,8 +342,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
         raise InputError(f"{partial.name}: its area is {area_ratio:.3g} x that of {full.name}; both shapes must "
                          f"share units (millimetres against metres gives 1e6)")
     unit, radius = common_unit(full), descriptor_radius(full, opts)
-    prepared_partial = prepare_shape(partial, opts, unit, radius, timings)
-    prepared_full = prepare_shape(full, opts, unit, radius, timings)
+    prepared_partial, prepared_full = prepare_shapes(partial, full, opts, unit, radius, timings)
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}

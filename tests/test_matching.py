@@ -123,3 +123,41 @@ def test_consensus_pick_takes_the_medoid_candidate(bumpy, bumpy_part):
     for sizes in ((20.0,), (1,), (True,)):
         with pytest.raises(InputError, match="coarse_ks"):
             MatchOptions(coarse_ks=sizes).validate()
+
+
+def test_parallel_preparation_matches_serial(bumpy, bumpy_part):
+    from scanmatch.matching import common_unit, descriptor_radius, prepare_shapes
+
+    serial_opts, parallel_opts = MatchOptions(**FAST, workers=1), MatchOptions(**FAST, workers=2)
+    unit, radius = common_unit(bumpy), descriptor_radius(bumpy, serial_opts)
+    serial_t, parallel_t = {}, {}
+    serial = prepare_shapes(bumpy_part, bumpy, serial_opts, unit, radius, serial_t)
+    parallel = prepare_shapes(bumpy_part, bumpy, parallel_opts, unit, radius, parallel_t)
+    for a, b in zip(serial, parallel):  # the part comes back from the child process bit for bit
+        np.testing.assert_array_equal(a.basis.evecs, b.basis.evecs)
+        np.testing.assert_array_equal(a.descriptors, b.descriptors)
+        assert a.area == b.area
+    assert set(parallel_t) == set(serial_t) and parallel_t["eigen"] > 0  # both shapes' stages counted
+    np.testing.assert_array_equal(match_partial(bumpy_part, bumpy, parallel_opts).map,
+                                  match_partial(bumpy_part, bumpy, serial_opts).map)
+    for bad in (3, -1, 1.5, True):
+        with pytest.raises(InputError, match="workers"):
+            MatchOptions(workers=bad).validate()
+
+
+@pytest.mark.parametrize("error", [InputError, ZeroDivisionError])
+def test_parallel_preparation_reports_a_failure_in_the_child(bumpy, bumpy_part, monkeypatch, error):
+    from scanmatch import matching
+
+    real = matching._shape_basis
+
+    def failing_for_the_part(points, faces, options, timings):  # the part's eigenbasis runs in the child
+        if len(points) == bumpy_part.n_vertices:
+            raise error("eigen-decomposition failed")
+        return real(points, faces, options, timings)
+
+    monkeypatch.setattr(matching, "_shape_basis", failing_for_the_part)
+    opts = MatchOptions(**FAST, workers=2)
+    with pytest.raises(InputError if error is InputError else RuntimeError, match="eigen-decomposition failed"):
+        matching.prepare_shapes(bumpy_part, bumpy, opts, matching.common_unit(bumpy),
+                                matching.descriptor_radius(bumpy, opts))
