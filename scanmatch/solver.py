@@ -42,6 +42,7 @@ class SolverOptions:
     tol_rel: float = 1e-4
     adapt_rho: bool = True
     orientation_weight: float = 0.0  # weight of the orientation term (needs operators)
+    keep_history: bool = False       # record the objective at every iteration (diagnostics; costs ~5 %)
 
 
 @dataclass
@@ -117,7 +118,7 @@ class SolverResult:
         iterations: outer MADMM iterations run.
         converged: True when the residual test stopped the loop.
         objective: final value of the (non-smooth) objective.
-        history: objective per outer iteration.
+        history: objective per outer iteration (with ``keep_history``, else empty).
     """
 
     Q: np.ndarray
@@ -290,18 +291,19 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
         return f, g
 
     def cost_grad(X, sel, fixed_at_X=None):
+        # sel: the starts X belongs to (None: all of them, no gathering copies)
         f0, g0 = fixed_terms(X) if fixed_at_X is None else fixed_at_X
-        BX = (BBt if shared_B else BBt[sel]) @ X
-        C = BCt[sel]
-        f = f0 + 0.5 * rho[sel] * _inner(X, BX - 2.0 * C)
-        return f, g0 + rho[sel, None, None] * (BX - C), (f0, g0)
+        BX = (BBt if shared_B or sel is None else BBt[sel]) @ X
+        C, rho_sel = (BCt, rho) if sel is None else (BCt[sel], rho[sel])
+        f = f0 + 0.5 * rho_sel * _inner(X, BX - 2.0 * C)
+        return f, g0 + rho_sel[:, None, None] * (BX - C), (f0, g0)
 
     def riemannian(X, G):
         XtG = np.swapaxes(X, 1, 2) @ G
         return G - X @ (0.5 * (XtG + np.swapaxes(XtG, 1, 2)))
 
-    everyone = np.arange(len(Q))
-    f, g, (f0, g0) = cost_grad(Q, everyone, fixed)
+    b = len(Q)
+    f, g, (f0, g0) = cost_grad(Q, None, fixed)
     Q, f0, g0, step = Q.copy(), f0.copy(), g0.copy(), step.copy()
     rg = riemannian(Q, g)
     stepping = np.ones(len(Q), dtype=bool)
@@ -316,10 +318,19 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
             if not len(pending):
                 break
             tp = t[pending, None, None]
-            Xp = tangent_retraction(Q[pending] - tp * rg[pending],
-                                    QtQ[pending] - tp * S2[pending] + (tp * tp) * GtG[pending])
-            fp, gp, (fp0, gp0) = cost_grad(Xp, pending)
+            if len(pending) == b:  # the common case: every start on its first trial
+                Xp = tangent_retraction(Q - tp * rg, QtQ - tp * S2 + (tp * tp) * GtG)
+                fp, gp, (fp0, gp0) = cost_grad(Xp, None)
+            else:
+                Xp = tangent_retraction(Q[pending] - tp * rg[pending],
+                                        QtQ[pending] - tp * S2[pending] + (tp * tp) * GtG[pending])
+                fp, gp, (fp0, gp0) = cost_grad(Xp, pending)
             ok = fp <= f[pending] - 1e-4 * t[pending] * gnorm2[pending]
+            if ok.all():
+                accepted.append(pending)
+                new.append((Xp, fp, gp, fp0, gp0))
+                pending = pending[:0]
+                break
             if ok.any():
                 accepted.append(pending[ok])
                 new.append((Xp[ok], fp[ok], gp[ok], fp0[ok], gp0[ok]))
@@ -341,7 +352,10 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
             sy, yy = np.abs(_inner(s_, y_)), _inner(y_, y_)
             bb = sy / np.where(yy > 1e-30, yy, 1.0)
             step[idx] = np.clip(np.where((sy > 1e-30) & (yy > 1e-30), bb, t[idx] * 2.0), 1e-8, 1e8)
-            Q[idx], f[idx], rg[idx], f0[idx], g0[idx] = Xn, fn, rgn, fn0, gn0
+            if len(idx) == b:  # all accepted at once: take the new arrays as they are
+                Q, f, rg, f0, g0 = Xn, fn, rgn, fn0, gn0
+            else:
+                Q[idx], f[idx], rg[idx], f0[idx], g0[idx] = Xn, fn, rgn, fn0, gn0
     return Q, step, (f0, g0)
 
 
@@ -451,7 +465,8 @@ def solve_partial_batch(
         U = U + primal
         r_norm = _frobenius(primal)
         s_norm = rho * _frobenius(Z - Z_old)
-        history[it - 1] = off_diagonal_energy(Q, evals) + mu * l21_norm(R)
+        if opts.keep_history:
+            history[it - 1] = off_diagonal_energy(Q, evals) + mu * l21_norm(R)
         eps_pri = opts.tol_abs * scale + opts.tol_rel * np.maximum(_frobenius(R), _frobenius(Z))
         eps_dual = opts.tol_abs * scale + opts.tol_rel * rho * _frobenius(U)
         newly = (done_at == 0) & (r_norm < eps_pri) & (s_norm < eps_dual) & (it > 5)
@@ -472,5 +487,5 @@ def solve_partial_batch(
         A_i, B_i = A_r[min(i, len(A_r) - 1)], B3[min(i, len(B3) - 1)]
         results.append(SolverResult(Q=Q_i.copy(), iterations=n_iter, converged=converged,
                                     objective=objective(Q_i, evals, A_i, B_i, mu),
-                                    history=list(history[:n_iter, i])))
+                                    history=list(history[:n_iter, i]) if opts.keep_history else []))
     return results

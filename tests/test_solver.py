@@ -76,9 +76,11 @@ def test_l21_ignores_corrupted_descriptor_channels():
 
 def test_stiefel_constraint_is_kept_and_objective_decreases():
     evals, A, B, _ = _planted_problem(seed=4)
-    res = solve_partial(evals, A, B, 20, options=SolverOptions(max_iter=100), seed=1)
+    res = solve_partial(evals, A, B, 20, options=SolverOptions(max_iter=100, keep_history=True), seed=1)
     np.testing.assert_allclose(res.Q.T @ res.Q, np.eye(20), atol=1e-10)
-    assert res.history[-1] < res.history[0]
+    assert len(res.history) == res.iterations and res.history[-1] < res.history[0]
+    assert res.history[-1] == pytest.approx(res.objective)
+    assert solve_partial(evals, A, B, 20, options=SolverOptions(max_iter=100), seed=1).history == []
 
 
 def test_solver_is_deterministic_given_seed():
