@@ -71,6 +71,8 @@ class MatchConfig(_Section):
                                        "(3+ candidates; between 2 the objective decides)")
     refine_rounds: int = Field(MatchOptions.refine_rounds, ge=0)
     refine_iter: int = Field(MatchOptions.refine_iter, ge=1)
+    refine_orientation: bool = Field(MatchOptions.refine_orientation,
+                                     description="the orientation term in the refinement rounds too")
     icp_rounds: int = Field(MatchOptions.icp_rounds, ge=0)
     seed: int = MatchOptions.seed
     orientation_weight: float = Field(MatchOptions.orientation_weight, ge=0,

@@ -38,14 +38,16 @@ class MatchOptions:
     mu: float = 1.0
     max_iter: int = 150
     inner_iter: int = 4
-    starts: int = 3                  # solver seeds
+    starts: int = 3                  # solver starts: the descriptor fit, then seeded random points
     coarse_ks: tuple = ()            # also start every seed from these coarse sizes (>= k adds nothing; pipelines: 30)
     coarse_rounds: int = 2           # refinement rounds of coarse candidates before lifting them to k
     refine_rounds: int = 5
     refine_fraction: float = 0.1
     refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
     refine_keep: float = 0.9
-    refine_iter: int = 40            # MADMM iterations per refinement round
+    refine_iter: int = 25            # MADMM iterations per refinement round
+    refine_orientation: bool = False  # the orientation term in the refinement rounds too (the descriptor
+                                      # solve sets the orientation; heat-kernel anchors keep it)
     pick: str = "objective"          # winner: "objective" (lowest eq. 14) | "consensus" (the medoid map;
                                      # needs 3+ candidates, the objective decides between 2)
     icp_rounds: int = 0
@@ -378,7 +380,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             evals0 = psi0.evals / psi0.evals[-1]
             r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
             t0 = time.perf_counter()
-            starts = np.stack([random_stiefel(k0, r0, seed) for seed in seeds])
+            starts = np.stack([descriptor_start(A[:r0], B[:k0])] +
+                              [random_stiefel(k0, r0, seed) for seed in seeds[1:]])
             results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, starts, options=solver_opts,
                                           orientation=orientation)
             timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
@@ -422,6 +425,23 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
                        refine_iterations=refine_iterations, objective=float(objectives[best]), timings=timings,
                        candidates=Qs, candidate_objectives=objectives, chosen=best)
+
+
+def descriptor_start(A_r: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The Stiefel point whose map best fits the descriptors in the least-squares sense.
+
+    ``argmin_{Q^T Q = I} ||Q^T B - A_r||_F``: the polar factor of ``B A_r^T``
+    (Procrustes). It ignores the off-diagonal term and the robust l2,1 norm,
+    but starts the solver in the descriptors' basin; on SHREC'16 it lowered
+    holes errors over two seed sets (see the README).
+
+    Args:
+        A_r: (r, q) float part coefficients (first r rows); B: (k, q) float full ones.
+
+    Returns:
+        (k, r) float with orthonormal columns.
+    """
+    return corr.procrustes_stiefel(B.T, A_r.T, np.ones(B.shape[1]))
 
 
 def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:
@@ -540,7 +560,7 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray,
             A_h.append(corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat))
             B_h.append(corr.heat_kernel_coefficients(psi.evecs, psi.evals, reference[sample_match[anchors]], t_heat))
         results = solve_partial_batch(evals, np.stack(A_h), np.stack(B_h), r, Qs, options=refine_opts,
-                                      orientation=orientation)
+                                      orientation=orientation if opts.refine_orientation else None)
         iterations += [res.iterations for res in results]
         Qs = np.stack([res.Q for res in results])
     return Qs, iterations

@@ -85,3 +85,15 @@ def test_console_script_runs_as_a_process(pair, tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "nope.off" in proc.stderr
+
+
+def test_match_process_prepares_on_two_cores_with_the_same_map(pair, capsys, tmp_path):
+    # As a process, `match` prepares the shapes on two cores (a forked child); in-process
+    # with --workers 1 everything runs here. The maps must agree bit for bit.
+    args = [pair / "part.ply", pair / "full.off", "--k", "20", "--no-cache"]
+    proc = subprocess.run([sys.executable, "-m", "scanmatch.cli", "match", *map(str, args),
+                           "--out", str(tmp_path / "two.map")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    code, _, _ = _run(["match", *args, "--out", tmp_path / "one.map", "--workers", "1"], capsys)
+    assert code == 0
+    assert (tmp_path / "two.map").read_text() == (tmp_path / "one.map").read_text()
