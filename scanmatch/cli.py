@@ -36,6 +36,9 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--coarse-k", type=int, action="append", dest="coarse_ks", metavar="K",
                    help="also start every seed from a K-function basis, refined and lifted to k "
                         "(repeatable; default none)")
+    g.add_argument("--agreement", type=float, default=d.agreement,
+                   help=f"with the objective pick, starts beyond two only if the first two maps differ by more "
+                        f"than this (units of sqrt(full area); 0 = always every start; default {d.agreement})")
     g.add_argument("--pick", choices=["objective", "consensus"], default=d.pick,
                    help=f"winning candidate: lowest eq. 14 objective, or the map the others agree with "
                         f"(needs 3+ candidates; default {d.pick})")
@@ -60,7 +63,7 @@ def _match_options(args: argparse.Namespace):
 
     return MatchOptions(k=args.k, laplacian=args.laplacian, rank_rule=args.rank_rule, mu=args.mu,
                         max_iter=args.max_iter, starts=args.starts, coarse_ks=tuple(args.coarse_ks or ()),
-                        pick=args.pick,
+                        pick=args.pick, agreement=args.agreement,
                         refine_rounds=args.refine_rounds,
                         orientation_weight=args.orientation_weight,
                         orientation_functions=args.orientation_functions,
@@ -188,10 +191,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .errors import ScanmatchError
-
     parser = build_parser()
     args = parser.parse_args(argv)
+    code = _run_command(args)
+    if argv is None and getattr(args, "func", None) is _cmd_match:
+        # A `match` process is done once its files are closed and renamed: skip the
+        # interpreter's teardown of numpy/scipy state (~0.1 s of a ~2 s run).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _run_command(args: argparse.Namespace) -> int:
+    from .errors import ScanmatchError
+
     try:
         return int(args.func(args) or 0)
     except ScanmatchError as exc:

@@ -69,10 +69,15 @@ class MatchConfig(_Section):
     pick: Literal["objective", "consensus"] = Field(
         MatchOptions.pick, description="the winning candidate: lowest eq. 14 objective, or the medoid map "
                                        "(3+ candidates; between 2 the objective decides)")
+    agreement: float = Field(MatchOptions.agreement, ge=0,
+                             description="objective pick: starts beyond two only if the first two maps differ "
+                                         "by more (units of sqrt(full area); 0 = every start)")
     refine_rounds: int = Field(MatchOptions.refine_rounds, ge=0)
     refine_iter: int = Field(MatchOptions.refine_iter, ge=1)
     refine_orientation: bool = Field(MatchOptions.refine_orientation,
                                      description="the orientation term in the refinement rounds too")
+    workers: int = Field(MatchOptions.workers, ge=0, le=2,
+                         description="processes preparing the two shapes (0 = 2 unless in a batch worker)")
     icp_rounds: int = Field(MatchOptions.icp_rounds, ge=0)
     seed: int = MatchOptions.seed
     orientation_weight: float = Field(MatchOptions.orientation_weight, ge=0,

@@ -46,6 +46,8 @@ class MatchOptions:
     refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
     refine_keep: float = 0.9
     refine_iter: int = 25            # MADMM iterations per refinement round
+    agreement: float = 0.05          # starts beyond two only if the first two maps differ by more (mean
+                                     # distance of the samples' images, units of sqrt(full area); 0 = all)
     refine_orientation: bool = False  # the orientation term in the refinement rounds too (the descriptor
                                       # solve sets the orientation; heat-kernel anchors keep it)
     pick: str = "objective"          # winner: "objective" (lowest eq. 14) | "consensus" (the medoid map;
@@ -75,6 +77,8 @@ class MatchOptions:
         if any(isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 2
                for size in self.coarse_ks):
             raise InputError(f"coarse_ks must be basis sizes >= 2, got {list(self.coarse_ks)}")
+        if not self.agreement >= 0:
+            raise InputError(f"agreement must be >= 0, got {self.agreement}")
         if self.pick not in ("objective", "consensus"):
             raise InputError(f"pick must be 'objective' or 'consensus', got {self.pick!r}")
         if self.orientation_weight < 0 or self.orientation_functions < 1:
@@ -344,7 +348,9 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
         raise InputError(f"{partial.name}: its area is {area_ratio:.3g} x that of {full.name}; both shapes must "
                          f"share units (millimetres against metres gives 1e6)")
     unit, radius = common_unit(full), descriptor_radius(full, opts)
+    t0 = time.perf_counter()
     prepared_partial, prepared_full = prepare_shapes(partial, full, opts, unit, radius, timings)
+    timings["prepare"] = time.perf_counter() - t0  # wall time; the stages above are summed over both shapes
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
@@ -359,55 +365,24 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     with threadpool_limits(limits=1, user_api="blas"):
         phi, psi = partial.basis, full.basis  # both already in the common unit
         evals, A, B, r = spectral_problem(partial, full, opts)
-        solver_opts = _solver_options(opts, opts.max_iter)
         t0 = time.perf_counter()
         orientation = orientation_term(partial, full, A, B, r, opts)
         timings["orientation"] = time.perf_counter() - t0
         samples = refinement_samples(partial, opts)
-        # Candidates: several seeds, each solved at the full k and, with coarse_ks,
-        # from coarse bases (the seeds of one basis size as one batch). The coarse ones
-        # take their first rounds of refinement at their own size and are then
-        # lifted to the full basis; all candidates finish the refinement side
-        # by side, and the one with the lowest eq. 14 objective (the problem's
-        # own energy, with the descriptor data term) wins, or with pick="consensus"
-        # the one whose map the others agree with.
+        problem = (evals, A, B, r, samples, orientation)
         seeds = list(range(opts.seed, opts.seed + opts.starts))
-        sizes = list(dict.fromkeys(min(size or opts.k, opts.k) for size in [None, *opts.coarse_ks]))
-        coarse_rounds = min(opts.coarse_rounds, opts.refine_rounds)
-        first_results, lifted, refine_iterations = [], [], 0
-        for k0 in sizes:
-            phi0, psi0 = _truncate(phi, k0), _truncate(psi, k0)
-            evals0 = psi0.evals / psi0.evals[-1]
-            r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
-            t0 = time.perf_counter()
-            starts = np.stack([descriptor_start(A[:r0], B[:k0])] +
-                              [random_stiefel(k0, r0, seed) for seed in seeds[1:]])
-            results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, starts, options=solver_opts,
-                                          orientation=orientation)
-            timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
-            first_results += results
-            t0 = time.perf_counter()
-            # The first rounds at the candidate's own size, so that all have had as
-            # many when they join one batch at k for the rest.
-            Qs, n_iter = _refine(phi0, psi0, evals0, np.stack([res.Q for res in results]), r0, samples, opts,
-                                 coarse_rounds, orientation)
-            refine_iterations += int(n_iter.sum())
-            if k0 < opts.k:
-                # Coarse to fine: each coarse map initialises the full basis (Procrustes).
-                fine = []
-                for Q in Qs:
-                    sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
-                    fine.append(corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r],
-                                                        np.ones(len(samples))))
-                Qs = np.stack(fine)
-            lifted.append(Qs)
-            timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+        # With the objective pick, the first two candidates decide whether more starts
+        # are needed: when their maps agree, a third one has (on SHREC'16, scored
+        # offline) not changed the result; when they disagree it is solved as well.
+        adaptive = opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
+        Qs, first_results, refine_iterations = _candidates(partial, full, opts, problem,
+                                                           seeds[:2] if adaptive else seeds, timings)
+        if adaptive and _map_disagreement(phi, psi, full.positions, Qs[:2], samples) > opts.agreement:
+            more, more_results, more_iterations = _candidates(partial, full, opts, problem, seeds[2:], timings,
+                                                              descriptor_first=False)
+            Qs, first_results = np.concatenate([Qs, more]), first_results + more_results
+            refine_iterations += more_iterations
         t0 = time.perf_counter()
-        # Every candidate finishes: pruning to the 2 or 3 lowest objectives after
-        # the coarse rounds measured clearly worse on SHREC'16 cuts.
-        Qs, n_iter = _refine(phi, psi, evals, np.concatenate(lifted), r, samples, opts,
-                             opts.refine_rounds - coarse_rounds, orientation)
-        refine_iterations += int(n_iter.sum())
         objectives = objective(Qs, evals, A[:r], B, opts.mu)
         best = int(np.argmin(objectives))
         if opts.pick == "consensus" and len(Qs) > 2:  # two candidates have no medoid
@@ -425,6 +400,60 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
                        refine_iterations=refine_iterations, objective=float(objectives[best]), timings=timings,
                        candidates=Qs, candidate_objectives=objectives, chosen=best)
+
+
+def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: tuple, seeds: list,
+                timings: dict, descriptor_first: bool = True) -> tuple[np.ndarray, list, int]:
+    """Solve and refine one candidate per seed: (Qs (c, k, r), solver results, refinement iterations).
+
+    Each seed is solved at the full k and, with coarse_ks, from coarse bases
+    (the seeds of one basis size as one batch). The coarse ones take their
+    first rounds of refinement at their own size and are then lifted to the
+    full basis; all candidates finish the refinement side by side. With
+    ``descriptor_first`` the first seed's start is :func:`descriptor_start`.
+    Batching does not change a candidate: each start runs as it would alone.
+    """
+    evals, A, B, r, samples, orientation = problem
+    phi, psi = partial.basis, full.basis
+    solver_opts = _solver_options(opts, opts.max_iter)
+    sizes = list(dict.fromkeys(min(size or opts.k, opts.k) for size in [None, *opts.coarse_ks]))
+    coarse_rounds = min(opts.coarse_rounds, opts.refine_rounds)
+    first_results, lifted, refine_iterations = [], [], 0
+    for k0 in sizes:
+        phi0, psi0 = _truncate(phi, k0), _truncate(psi, k0)
+        evals0 = psi0.evals / psi0.evals[-1]
+        r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
+        t0 = time.perf_counter()
+        starts = [random_stiefel(k0, r0, seed) for seed in seeds]
+        if descriptor_first:
+            starts[0] = descriptor_start(A[:r0], B[:k0])
+        results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, np.stack(starts), options=solver_opts,
+                                      orientation=orientation)
+        timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
+        first_results += results
+        t0 = time.perf_counter()
+        # The first rounds at the candidate's own size, so that all have had as
+        # many when they join one batch at k for the rest.
+        Qs, n_iter = _refine(phi0, psi0, evals0, np.stack([res.Q for res in results]), r0, samples, opts,
+                             coarse_rounds, orientation)
+        refine_iterations += int(n_iter.sum())
+        if k0 < opts.k:
+            # Coarse to fine: each coarse map initialises the full basis (Procrustes).
+            fine = []
+            for Q in Qs:
+                sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
+                fine.append(corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r],
+                                                    np.ones(len(samples))))
+            Qs = np.stack(fine)
+        lifted.append(Qs)
+        timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+    t0 = time.perf_counter()
+    # Every candidate finishes: pruning to the 2 or 3 lowest objectives after
+    # the coarse rounds measured clearly worse on SHREC'16 cuts.
+    Qs, n_iter = _refine(phi, psi, evals, np.concatenate(lifted), r, samples, opts,
+                         opts.refine_rounds - coarse_rounds, orientation)
+    timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
+    return Qs, first_results, refine_iterations + int(n_iter.sum())
 
 
 def descriptor_start(A_r: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -520,11 +549,23 @@ REFINE_REFERENCE = 10000
 def _consensus_pick(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
                     samples: np.ndarray) -> int:
     """Index of the candidate (b, k, r) whose map of the samples the others agree with (the medoid)."""
+    return corr.medoid_candidate(_sample_images(phi, psi, full_positions, Qs, samples))
+
+
+def _map_disagreement(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
+                      samples: np.ndarray) -> float:
+    """Mean distance between where two candidates (2, k, r) send the samples (full-shape units)."""
+    first, second = _sample_images(phi, psi, full_positions, Qs, samples)
+    return float(np.linalg.norm(first - second, axis=1).mean())
+
+
+def _sample_images(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
+                   samples: np.ndarray) -> np.ndarray:
+    """(c, s, 3) positions on the full shape where each candidate sends the s samples."""
     reference = _reference_rows(psi.evecs.shape[0])
     psi_reference = psi.evecs[reference]
-    images = np.stack([full_positions[reference[corr.spectral_map(phi.evecs, psi_reference, Q, rows=samples)[0]]]
-                       for Q in Qs])
-    return corr.medoid_candidate(images)
+    return np.stack([full_positions[reference[corr.spectral_map(phi.evecs, psi_reference, Q, rows=samples)[0]]]
+                     for Q in Qs])
 
 
 def _reference_rows(n_full: int) -> np.ndarray:

@@ -161,3 +161,20 @@ def test_parallel_preparation_reports_a_failure_in_the_child(bumpy, bumpy_part, 
     with pytest.raises(InputError if error is InputError else RuntimeError, match="eigen-decomposition failed"):
         matching.prepare_shapes(bumpy_part, bumpy, opts, matching.common_unit(bumpy),
                                 matching.descriptor_radius(bumpy, opts))
+
+
+def test_third_start_only_when_the_first_two_disagree(bumpy, bumpy_part):
+    from scanmatch.matching import _map_disagreement, refinement_samples
+
+    three = {**FAST, "starts": 3}
+    agreeing = match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=1e9))
+    assert agreeing.candidates.shape[0] == 2  # any two maps "agree": no third solve
+    gap = _map_disagreement(agreeing.partial.basis, agreeing.full.basis, agreeing.full.positions,
+                            agreeing.candidates, refinement_samples(agreeing.partial, MatchOptions(**three)))
+    strict = match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=gap / 2))
+    assert strict.candidates.shape[0] == 3  # the two differ by `gap` > the bound: the third is solved
+    assert match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=0)).candidates.shape[0] == 3
+    assert match_partial(bumpy_part, bumpy, MatchOptions(**three, pick="consensus")).candidates.shape[0] == 3
+    assert _mean_euclidean_error(bumpy, agreeing.map, _part_truth(bumpy, bumpy_part)) < 0.05
+    with pytest.raises(InputError, match="agreement"):
+        MatchOptions(agreement=-0.1).validate()
