@@ -39,6 +39,7 @@ match:
   coarse_ks: [30]         # each seed also from a 30-function basis: 6 candidates (matcher default: none)
   pick: consensus         # the candidate the others agree with (matcher default: lowest objective)
   orientation_weight: 2.0 # orientation-preserving solver term: keeps left and right apart (0 = off)
+  refine_orientation: true  # keep that term in the refinement rounds too (FAUST default pairs 5.41 against 5.74 without)
   orientation: auto       # then a mirror test and limb-swap repair against inputs.template_symmetry when given
 
 export:

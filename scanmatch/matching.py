@@ -372,8 +372,9 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         problem = (evals, A, B, r, samples, orientation)
         seeds = list(range(opts.seed, opts.seed + opts.starts))
         # With the objective pick, the first two candidates decide whether more starts
-        # are needed: when their maps agree, a third one has (on SHREC'16, scored
-        # offline) not changed the result; when they disagree it is solved as well.
+        # are needed: when their maps agree a third rarely wins, when they disagree it
+        # is solved too (SHREC'16, two seed sets: 3.43 / 6.89 and 3.74 / 6.36, against
+        # 3.45 / 6.43 and 3.78 / 6.13 with every start, at ~75 % of the solver time).
         adaptive = opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
         Qs, first_results, refine_iterations = _candidates(partial, full, opts, problem,
                                                            seeds[:2] if adaptive else seeds, timings)
@@ -411,7 +412,7 @@ def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
     first rounds of refinement at their own size and are then lifted to the
     full basis; all candidates finish the refinement side by side. With
     ``descriptor_first`` the first seed's start is :func:`descriptor_start`.
-    Batching does not change a candidate: each start runs as it would alone.
+    Each start takes its own steps; its batch mates change only round-off.
     """
     evals, A, B, r, samples, orientation = problem
     phi, psi = partial.basis, full.basis
