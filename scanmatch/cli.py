@@ -191,21 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    code = _run_command(args)
-    if argv is None and getattr(args, "func", None) is _cmd_match:
-        # A `match` process is done once its files are closed and renamed: skip the
-        # interpreter's teardown of numpy/scipy state (~0.1 s of a ~2 s run).
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
-    return code
-
-
-def _run_command(args: argparse.Namespace) -> int:
     from .errors import ScanmatchError
 
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ScanmatchError as exc:
