@@ -281,11 +281,13 @@ def _prepared(mesh: Mesh, points: np.ndarray, basis: Eigenbasis, descriptors: np
 
 
 def _worker_count(options: MatchOptions) -> int:
-    if options.workers:
-        return options.workers
     import multiprocessing as mp
     import os
 
+    if "fork" not in mp.get_all_start_methods():  # e.g. Windows: no cheap child with the loaded state
+        return 1
+    if options.workers:
+        return options.workers
     nested = mp.parent_process() is not None  # a batch worker already has its core
     return 1 if nested or (os.cpu_count() or 1) < 2 else 2
 
