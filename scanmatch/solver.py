@@ -212,6 +212,11 @@ def tangent_retraction(Y: np.ndarray, A: np.ndarray) -> np.ndarray:
 
     Args:
         Y: (b, k, r) points off the manifold; A: (b, r, r) ``Y^T Y``.
+
+    When the r x r iteration stalls or diverges it hands ``Y M`` to
+    :func:`polar_retraction`, whose (k, r) iteration recovers some of those
+    cases before its SVD fallback; writing that function through this one
+    would skip them and change maps.
     """
     r = Y.shape[-1]
     E = A.copy()
