@@ -70,27 +70,43 @@ def spectral_map(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray,
     return nearest_rows(query, psi_full @ Q)
 
 
-def medoid_candidate(images: np.ndarray) -> int:
-    """The candidate map that agrees best with the others (their medoid).
+def map_disagreement(images: np.ndarray) -> np.ndarray:
+    """Mean distance between where every two candidate maps send the same samples.
 
     Args:
         images: (c, s, 3) float, where c candidate maps send the same s part
             samples on the full shape.
 
     Returns:
-        Index of the candidate with the least summed mean distance to the
-        others: when most candidates agree, one of them, whatever the energy
-        of a lone outlier (a part laid on its mirror image can score lower).
+        (c, c) float, symmetric with a zero diagonal, in the units of ``images``.
+
+    Raises:
+        ValueError: empty or non-finite images.
     """
     images = np.asarray(images, dtype=np.float64)
     if images.ndim != 3 or images.shape[0] == 0 or images.shape[1] == 0 or not np.isfinite(images).all():
-        raise ValueError(f"medoid_candidate needs finite (c, s, 3) images with c, s >= 1, got shape {images.shape}")
+        raise ValueError(f"candidate images (map_disagreement, medoid_candidate) must be finite (c, s, 3) "
+                         f"with c, s >= 1, got shape {images.shape}")
     c = len(images)
     disagreement = np.zeros((c, c))
     for a in range(c):
         for b in range(a + 1, c):
             disagreement[a, b] = disagreement[b, a] = np.linalg.norm(images[a] - images[b], axis=1).mean()
-    return int(np.argmin(disagreement.sum(axis=1)))
+    return disagreement
+
+
+def medoid_candidate(images: np.ndarray) -> int:
+    """The candidate map that agrees best with the others (their medoid).
+
+    Args:
+        images: (c, s, 3) float, as for :func:`map_disagreement`.
+
+    Returns:
+        Index of the candidate with the least summed mean distance to the
+        others: when most candidates agree, one of them, whatever the energy
+        of a lone outlier (a part laid on its mirror image can score lower).
+    """
+    return int(np.argmin(map_disagreement(images).sum(axis=1)))
 
 
 def farthest_point_sampling(points: np.ndarray, count: int, first: int = 0) -> np.ndarray:

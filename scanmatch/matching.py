@@ -190,9 +190,7 @@ def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
     """
     timings = {} if timings is None else timings
     _check_shape(mesh, options)
-    points = canonical_coordinates(mesh.vertices, unit)
-    basis = _shape_basis(points, mesh.faces, options, timings)
-    return _prepared(mesh, points, basis, _shape_descriptors(points, mesh.faces, radius, timings))
+    return _prepare_checked(mesh, options, unit, radius, timings)
 
 
 def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float, radius: float,
@@ -211,12 +209,19 @@ def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float
         ``timings`` receives the stages summed over both shapes (CPU seconds,
         not wall time).
     """
-    timings = {} if timings is None else timings
-    _check_shape(partial, options)
-    _check_shape(full, options)
+    for mesh in (partial, full):
+        validate_mesh(mesh, allow_disconnected=options.allow_disconnected)
+    return _prepare_validated_pair(partial, full, options, unit, radius, {} if timings is None else timings)
+
+
+def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, unit: float, radius: float,
+                            timings: dict) -> tuple[PreparedShape, PreparedShape]:
+    """:func:`prepare_shapes` of two meshes that passed ``validate_mesh``."""
+    _check_size(partial, options)
+    _check_size(full, options)
     if _worker_count(options) < 2:
-        return (prepare_shape(partial, options, unit, radius, timings),
-                prepare_shape(full, options, unit, radius, timings))
+        return (_prepare_checked(partial, options, unit, radius, timings),
+                _prepare_checked(full, options, unit, radius, timings))
     import multiprocessing as mp
 
     part_points, full_points = canonical_coordinates(partial.vertices, unit), canonical_coordinates(full.vertices, unit)
@@ -250,8 +255,19 @@ def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float
             _prepared(full, full_points, full_basis, full_descriptors))
 
 
+def _prepare_checked(mesh: Mesh, options: MatchOptions, unit: float, radius: float, timings: dict) -> PreparedShape:
+    """:func:`prepare_shape` of a mesh that passed :func:`_check_shape`."""
+    points = canonical_coordinates(mesh.vertices, unit)
+    basis = _shape_basis(points, mesh.faces, options, timings)
+    return _prepared(mesh, points, basis, _shape_descriptors(points, mesh.faces, radius, timings))
+
+
 def _check_shape(mesh: Mesh, options: MatchOptions) -> None:
     validate_mesh(mesh, allow_disconnected=options.allow_disconnected)
+    _check_size(mesh, options)
+
+
+def _check_size(mesh: Mesh, options: MatchOptions) -> None:
     if mesh.n_vertices <= options.k + 1:
         raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {options.k}")
 
@@ -351,7 +367,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
                          f"share units (millimetres against metres gives 1e6)")
     unit, radius = common_unit(full), descriptor_radius(full, opts)
     t0 = time.perf_counter()
-    prepared_partial, prepared_full = prepare_shapes(partial, full, opts, unit, radius, timings)
+    prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
     timings["prepare"] = time.perf_counter() - t0  # wall time; the stages above are summed over both shapes
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
@@ -427,9 +443,8 @@ def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
         evals0 = psi0.evals / psi0.evals[-1]
         r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
         t0 = time.perf_counter()
-        starts = [random_stiefel(k0, r0, seed) for seed in seeds]
-        if descriptor_first:
-            starts[0] = descriptor_start(A[:r0], B[:k0])
+        starts = ([descriptor_start(A[:r0], B[:k0])] if descriptor_first else []) + \
+            [random_stiefel(k0, r0, seed) for seed in seeds[int(descriptor_first):]]
         results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, np.stack(starts), options=solver_opts,
                                       orientation=orientation)
         timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
@@ -558,8 +573,7 @@ def _consensus_pick(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray
 def _map_disagreement(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
                       samples: np.ndarray) -> float:
     """Mean distance between where two candidates (2, k, r) send the samples (full-shape units)."""
-    first, second = _sample_images(phi, psi, full_positions, Qs, samples)
-    return float(np.linalg.norm(first - second, axis=1).mean())
+    return float(corr.map_disagreement(_sample_images(phi, psi, full_positions, Qs, samples))[0, 1])
 
 
 def _sample_images(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
