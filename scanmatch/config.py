@@ -77,7 +77,8 @@ class MatchConfig(_Section):
     refine_orientation: bool = Field(MatchOptions.refine_orientation,
                                      description="the orientation term in the refinement rounds too")
     workers: int = Field(MatchOptions.workers, ge=0, le=2,
-                         description="processes preparing the two shapes (0 = 2 unless in a batch worker)")
+                         description="processes per match: 2 prepares the shapes and solves the third "
+                                     "start on two cores (0 = 2 unless in a batch worker)")
     icp_rounds: int = Field(MatchOptions.icp_rounds, ge=0)
     seed: int = MatchOptions.seed
     orientation_weight: float = Field(MatchOptions.orientation_weight, ge=0,

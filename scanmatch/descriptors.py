@@ -415,7 +415,7 @@ def shot_lrf(vertices: np.ndarray, radius: float, min_neighbors: int = 5) -> Loc
 
 def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
          normals: np.ndarray | None = None, min_neighbors: int = 5, *,
-         return_valid: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+         return_valid: bool = False, out: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """SHOT descriptor of every vertex, with all mesh vertices as support.
 
     Args:
@@ -429,9 +429,11 @@ def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
         min_neighbors: a vertex with fewer neighbours in ``(0, R]`` is
             degenerate (no reliable frame).
         return_valid: also return the validity mask.
+        out: optional (n, 352) float64 C-contiguous array to write the
+            descriptors into (e.g. memory shared with another process).
 
     Returns:
-        (n, 352) float64 descriptors, each valid row with unit L2 norm;
+        (n, 352) float64 descriptors (``out`` when given), each valid row with unit L2 norm;
         degenerate rows are all zeros (never a silent fake descriptor: use
         ``return_valid=True`` or ``np.any(desc, axis=1)`` to find them).
         With ``return_valid``: ``(descriptors, valid)``, valid (n,) bool.
@@ -441,13 +443,14 @@ def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
         ValueError: non-positive/non-finite radius, min_neighbors < 2.
     """
     desc, valid = multiscale_shot(vertices, faces, [radius], normals, min_neighbors,
-                                  return_valid=True)
+                                  return_valid=True, out=out)
     return (desc, valid) if return_valid else desc
 
 
 def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Sequence[float],
                     normals: np.ndarray | None = None, min_neighbors: int = 5, *,
-                    return_valid: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                    return_valid: bool = False, out: np.ndarray | None = None,
+                    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """SHOT at several radii, concatenated: (n, 352 * len(radii)).
 
     One neighbour query at the largest radius per chunk of points, filtered
@@ -460,9 +463,11 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
         radii: one or more radii > 0.
         return_valid: also return the (n,) bool mask of rows valid at every
             radius.
+        out: optional (n, 352 * len(radii)) float64 C-contiguous array to
+            write the descriptors into.
 
     Returns:
-        (n, 352 * len(radii)) float64, or ``(descriptors, valid)``.
+        (n, 352 * len(radii)) float64 (``out`` when given), or ``(descriptors, valid)``.
     """
     v = _check_vertices(vertices)
     rs = [_check_radius(r) for r in np.atleast_1d(np.asarray(radii, dtype=object))]
@@ -472,7 +477,14 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
     nrm = _unit_normals(v, faces, normals)
     normal_ok = np.any(nrm != 0, axis=1)
     n = len(v)
-    out = np.zeros((n, SHOT_DIM * len(rs)))
+    shape = (n, SHOT_DIM * len(rs))
+    if out is None:
+        out = np.zeros(shape)
+    elif out.shape != shape or out.dtype != np.float64 or not out.flags.c_contiguous or not out.flags.writeable:
+        raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape}, "
+                         f"got {out.dtype} {out.shape}")
+    else:
+        out[...] = 0.0  # degenerate rows stay zero
     valid = np.ones(n, dtype=bool)
     rmax = max(rs)
     for start, stop, i, j, d in _pair_chunks(v, rmax):

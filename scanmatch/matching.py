@@ -9,6 +9,7 @@ optional eigenbasis cache.
 
 from __future__ import annotations
 
+import contextlib
 import numbers
 import time
 from dataclasses import dataclass, field
@@ -18,11 +19,12 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from . import correspondence as corr
-from .descriptors import shot, shot_radius
+from .descriptors import SHOT_DIM, shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
 from .orientation import orientation_operators
+from .parallel import SideJob, shared_array, side_jobs_allowed
 from .solver import OrientationTerm, SolverOptions, objective, random_stiefel, solve_partial, solve_partial_batch
 
 
@@ -60,8 +62,9 @@ class MatchOptions:
     cache: bool = True
     cache_dir: str | None = None
     allow_disconnected: bool = False
-    workers: int = 0                 # processes preparing the two shapes: 1 or 2; 0 = 2 on a multi-core
-                                     # machine unless this process is itself a multiprocessing worker
+    workers: int = 0                 # processes per match: 1, or 2 (a forked child prepares half of the
+                                     # shapes and solves the third start while the first two are solved);
+                                     # 0 = 2 on a multi-core machine unless this is a multiprocessing worker
 
     def validate(self) -> None:
         if self.k < 2:
@@ -219,36 +222,16 @@ def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, un
     """:func:`prepare_shapes` of two meshes that passed ``validate_mesh``."""
     _check_size(partial, options)
     _check_size(full, options)
-    if _worker_count(options) < 2:
+    if not side_jobs_allowed(options.workers):
         return (_prepare_checked(partial, options, unit, radius, timings),
                 _prepare_checked(full, options, unit, radius, timings))
-    import multiprocessing as mp
-
     part_points, full_points = canonical_coordinates(partial.vertices, unit), canonical_coordinates(full.vertices, unit)
-    ctx = mp.get_context("fork")  # the child shares the loaded modules and meshes: no start-up cost
-    reader, writer = ctx.Pipe(duplex=False)
-    child = ctx.Process(target=_child_jobs, daemon=True,
-                        args=(writer, (part_points, partial.faces), (full_points, full.faces), options, radius))
-    child.start()
-    writer.close()
-    try:
+    full_descriptors = shared_array((full.n_vertices, SHOT_DIM))  # the child writes the full SHOT field here
+    with SideJob(f"preparing {partial.name} and {full.name}", _child_jobs, (part_points, partial.faces),
+                 (full_points, full.faces), options, radius, full_descriptors) as child:
         full_basis = _shape_basis(full_points, full.faces, options, timings)
         partial_descriptors = _shape_descriptors(part_points, partial.faces, radius, timings)
-        try:
-            ok, payload, child_timings = reader.recv()
-        except EOFError:
-            child.join()
-            raise RuntimeError(f"the process preparing {partial.name} and {full.name} died "
-                               f"(exit code {child.exitcode})") from None
-    except BaseException:
-        child.kill()  # failed here (or interrupted): the child's half is not needed
-        raise
-    finally:
-        reader.close()
-        child.join()
-    if not ok:
-        raise payload
-    partial_basis, full_descriptors = payload
+        partial_basis, child_timings = child.result()
     for key, value in child_timings.items():
         timings[key] = timings.get(key, 0.0) + value
     return (_prepared(partial, part_points, partial_basis, partial_descriptors),
@@ -283,11 +266,12 @@ def _shape_basis(points: np.ndarray, faces: np.ndarray, options: MatchOptions, t
     return basis
 
 
-def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, timings: dict) -> np.ndarray:
-    """(n, 352) SHOT field of a shape in canonical coordinates."""
+def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, timings: dict,
+                       out: np.ndarray | None = None) -> np.ndarray:
+    """(n, 352) SHOT field of a shape in canonical coordinates (written into ``out`` when given)."""
     t0 = time.perf_counter()
     with threadpool_limits(limits=1, user_api="blas"):
-        descriptors = shot(points, faces, radius)
+        descriptors = shot(points, faces, radius, out=out)
     timings["descriptors"] = timings.get("descriptors", 0.0) + time.perf_counter() - t0
     return descriptors
 
@@ -296,31 +280,15 @@ def _prepared(mesh: Mesh, points: np.ndarray, basis: Eigenbasis, descriptors: np
     return PreparedShape(mesh, basis, surface_area(points, mesh.faces), descriptors, points=points)
 
 
-def _worker_count(options: MatchOptions) -> int:
-    import multiprocessing as mp
-    import os
-
-    if "fork" not in mp.get_all_start_methods():  # e.g. Windows: no cheap child with the loaded state
-        return 1
-    if options.workers:
-        return options.workers
-    nested = mp.parent_process() is not None  # a batch worker already has its core
-    return 1 if nested or (os.cpu_count() or 1) < 2 else 2
-
-
-def _child_jobs(conn, part: tuple, full: tuple, options: MatchOptions, radius: float) -> None:
-    """Body of the child of :func:`prepare_shapes`: the part's eigenbasis and the full
-    shape's SHOT (each shape as ``(points, faces)``), or the error, down the pipe."""
+def _child_jobs(part: tuple, full: tuple, options: MatchOptions, radius: float,
+                full_descriptors: np.ndarray) -> tuple[Eigenbasis, dict]:
+    """The child's half of :func:`prepare_shapes` (each shape as ``(points, faces)``): the
+    part's eigenbasis (returned, with the child's timings) and the full shape's SHOT field
+    (written into the shared ``full_descriptors``)."""
     timings: dict = {}
-    try:
-        result = (_shape_basis(*part, options, timings), _shape_descriptors(*full, radius, timings))
-        conn.send((True, result, timings))
-    except InputError as exc:
-        conn.send((False, exc, None))
-    except Exception as exc:  # noqa: BLE001 - reported by the parent as its own failure
-        conn.send((False, RuntimeError(f"preparing the shapes: {type(exc).__name__}: {exc}"), None))
-    finally:
-        conn.close()
+    basis = _shape_basis(*part, options, timings)
+    _shape_descriptors(*full, radius, timings, out=full_descriptors)
+    return basis, timings
 
 
 def common_unit(full: Mesh) -> float:
@@ -394,13 +362,21 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         # is solved too (SHREC'16, two seed sets: 3.43 / 6.89 and 3.74 / 6.36, against
         # 3.45 / 6.43 and 3.78 / 6.13 with every start, at ~75 % of the solver time).
         adaptive = opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
-        Qs, first_results, refine_iterations = _candidates(partial, full, opts, problem,
-                                                           seeds[:2] if adaptive else seeds, timings)
-        if adaptive and _map_disagreement(phi, psi, full.positions, Qs[:2], samples) > opts.agreement:
-            more, more_results, more_iterations = _candidates(partial, full, opts, problem, seeds[2:], timings,
-                                                              descriptor_first=False)
-            Qs, first_results = np.concatenate([Qs, more]), first_results + more_results
-            refine_iterations += more_iterations
+        with contextlib.ExitStack() as stack:
+            # The further starts begin at once on the second core, in case the first two disagree
+            # (the same bits as solving them afterwards here; the child is killed when they agree).
+            further = stack.enter_context(SideJob("solving the further starts", _further_candidates, partial, full,
+                                                  opts, problem, seeds[2:])) \
+                if adaptive and side_jobs_allowed(opts.workers) else None
+            Qs, first_results, refine_iterations = _candidates(partial, full, opts, problem,
+                                                               seeds[:2] if adaptive else seeds, timings)
+            if adaptive and _map_disagreement(phi, psi, full.positions, Qs[:2], samples) > opts.agreement:
+                more, more_results, more_iterations, more_timings = \
+                    further.result() if further else _further_candidates(partial, full, opts, problem, seeds[2:])
+                Qs, first_results = np.concatenate([Qs, more]), first_results + more_results
+                refine_iterations += more_iterations
+                for key, value in more_timings.items():  # summed over both processes, like preparation
+                    timings[key] = timings.get(key, 0.0) + value
         t0 = time.perf_counter()
         objectives = objective(Qs, evals, A[:r], B, opts.mu)
         best = int(np.argmin(objectives))
@@ -472,6 +448,14 @@ def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
                          opts.refine_rounds - coarse_rounds, orientation)
     timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
     return Qs, first_results, refine_iterations + int(n_iter.sum())
+
+
+def _further_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: tuple,
+                        seeds: list) -> tuple[np.ndarray, list, int, dict]:
+    """:func:`_candidates` of the starts beyond the first two (random ones), with their own timings."""
+    timings: dict = {}
+    with threadpool_limits(limits=1, user_api="blas"):
+        return (*_candidates(partial, full, opts, problem, seeds, timings, descriptor_first=False), timings)
 
 
 def descriptor_start(A_r: np.ndarray, B: np.ndarray) -> np.ndarray:

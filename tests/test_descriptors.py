@@ -154,6 +154,10 @@ def test_shape_dtype_and_unit_norm(bumpy):
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-12)
     # Without return_valid: just the array, identical values.
     np.testing.assert_array_equal(shot(v, f, radius), desc)
+    # Into a given array (stale values are overwritten): the same values, in place.
+    out = np.full_like(desc, 5.0)
+    assert shot(v, f, radius, out=out) is out
+    np.testing.assert_array_equal(out, desc)
 
 
 @pytest.mark.parametrize("subdiv, scale", [(3, 1.0), (4, 0.3)])
@@ -333,8 +337,11 @@ def test_bad_arrays_raise_input_error(bumpy, call):
     lambda v, f: shot_lrf(v, 0.0),
     lambda v, f: shot_radius(v, f, 0.0),
     lambda v, f: shot_radius(v, f, reference_area=-1.0),
+    lambda v, f: shot(v, f, 0.1, out=np.zeros((len(v), SHOT_DIM), dtype=np.float32)),
+    lambda v, f: shot(v, f, 0.1, out=np.zeros((len(v) - 1, SHOT_DIM))),
+    lambda v, f: shot(v, f, 0.1, out=np.zeros((SHOT_DIM, len(v))).T),
 ], ids=["r0", "r-neg", "r-nan", "r-inf", "min-nb", "radii-empty", "radii-neg", "lrf-r0",
-        "rel0", "ref-area"])
+        "rel0", "ref-area", "out-dtype", "out-shape", "out-order"])
 def test_bad_parameters_raise_value_error(bumpy, call):
     v, f = bumpy
     with pytest.raises(ValueError):

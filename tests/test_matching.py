@@ -171,8 +171,12 @@ def test_third_start_only_when_the_first_two_disagree(bumpy, bumpy_part):
     assert agreeing.candidates.shape[0] == 2  # any two maps "agree": no third solve
     gap = _map_disagreement(agreeing.partial.basis, agreeing.full.basis, agreeing.full.positions,
                             agreeing.candidates, refinement_samples(agreeing.partial, MatchOptions(**three)))
-    strict = match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=gap / 2))
+    strict = match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=gap / 2, workers=2))
     assert strict.candidates.shape[0] == 3  # the two differ by `gap` > the bound: the third is solved
+    # With workers=2 the third start ran in a child while the first two were solved; the same bits here.
+    serial = match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=gap / 2, workers=1))
+    np.testing.assert_array_equal(strict.candidates, serial.candidates)
+    np.testing.assert_array_equal(strict.map, serial.map)
     assert match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=0)).candidates.shape[0] == 3
     assert match_partial(bumpy_part, bumpy, MatchOptions(**three, pick="consensus")).candidates.shape[0] == 3
     assert _mean_euclidean_error(bumpy, agreeing.map, _part_truth(bumpy, bumpy_part)) < 0.05

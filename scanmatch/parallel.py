@@ -1,0 +1,106 @@
+"""Side jobs on the second core: one function in a forked child while this process goes on.
+
+A match has independent pieces of work (the two shapes' eigenbases and SHOT
+fields; a third solver start that may not be needed). A forked child
+inherits the loaded modules and every input array (copy on write), so it
+starts in milliseconds; small results come back through a pipe, large arrays
+through :func:`shared_array` memory the child writes into (a 10k x 352 SHOT
+field through the pipe cost ~0.1 s of pickling and copying). Results are
+the same bits as running the function here.
+"""
+
+from __future__ import annotations
+
+import mmap
+import multiprocessing as mp
+import os
+from typing import Any, Callable
+
+import numpy as np
+
+from .errors import InputError
+
+
+def side_jobs_allowed(workers: int) -> bool:
+    """Whether to run side jobs: ``workers`` 2 asks for them, 1 forbids them,
+    0 (auto) allows them on a multi-core machine unless this process is
+    itself a multiprocessing worker (a batch run already uses every core).
+    Never without ``fork`` (e.g. Windows), where a child would start from
+    scratch."""
+    if "fork" not in mp.get_all_start_methods():
+        return False
+    if workers:
+        return workers >= 2
+    return mp.parent_process() is None and (os.cpu_count() or 1) >= 2
+
+
+def shared_array(shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
+    """A zeroed array in anonymous shared memory: what a forked child writes
+    into it, this process sees (no pickling, no copy)."""
+    dtype = np.dtype(dtype)
+    count = int(np.prod(shape))
+    buffer = mmap.mmap(-1, max(1, count * dtype.itemsize))  # MAP_SHARED | MAP_ANONYMOUS
+    return np.frombuffer(buffer, dtype=dtype, count=count).reshape(shape)
+
+
+class SideJob:
+    """``fn(*args)`` in a forked child; :meth:`result` waits for its value.
+
+    An :class:`InputError` in the child is raised again here as it was; any
+    other error becomes a ``RuntimeError`` naming the job (``what``, e.g.
+    "preparing scan.ply"). Leaving a ``with`` block, or :meth:`cancel`,
+    kills a child whose result was not collected.
+    """
+
+    def __init__(self, what: str, fn: Callable, *args: Any):
+        self.what = what
+        ctx = mp.get_context("fork")
+        self._reader, writer = ctx.Pipe(duplex=False)
+        self._process = ctx.Process(target=_side_job_body, args=(writer, what, fn, args), daemon=True)
+        self._process.start()
+        writer.close()  # the child holds the only write end: its death reads as EOF
+        self._open = True
+
+    def result(self) -> Any:
+        """The function's return value (blocks until the child sends it)."""
+        if not self._open:
+            raise RuntimeError(f"the result of {self.what} was already collected or cancelled")
+        try:
+            ok, payload = self._reader.recv()
+        except EOFError:
+            self._process.join()
+            raise RuntimeError(f"the process {self.what} died (exit code {self._process.exitcode})") from None
+        finally:
+            self._close()
+        if not ok:
+            raise payload
+        return payload
+
+    def cancel(self) -> None:
+        """Stop the child if it still runs (its result is not needed)."""
+        if self._open:
+            self._process.kill()
+            self._close()
+
+    def _close(self) -> None:
+        self._open = False
+        self._reader.close()
+        self._process.join()
+
+    def __enter__(self) -> "SideJob":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.cancel()
+
+
+def _side_job_body(conn, what: str, fn: Callable, args: tuple) -> None:
+    """The child of :class:`SideJob`: the value or the error, down the pipe."""
+    try:
+        conn.send((True, fn(*args)))
+    except InputError as exc:
+        conn.send((False, exc))
+    except Exception as exc:  # noqa: BLE001 - reported by the parent as its own failure
+        conn.send((False, RuntimeError(f"{what}: {type(exc).__name__}: {exc}")))
+    finally:
+        conn.close()
