@@ -89,6 +89,9 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, evecs: np.nda
             f"got {evecs.shape} and {functions.shape}")
     G, normals, areas = face_gradient_operator(vertices, faces)
     normals = normals * outward_sign(vertices, faces)
+    # Sparse products take C-ordered dense operands; eigsh returns Fortran order, and
+    # scipy would copy the whole array for every block (a third of this function's time).
+    evecs, functions = np.ascontiguousarray(evecs), np.ascontiguousarray(functions)
     k, q = evecs.shape[1], functions.shape[1]
     out = np.zeros((q, k, k))
     for start in range(0, len(faces), block):
