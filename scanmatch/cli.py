@@ -51,8 +51,8 @@ def _add_match_options(p: argparse.ArgumentParser) -> None:
                    help="SHOT radius relative to sqrt(full area) (default: area and resolution rule)")
     g.add_argument("--seed", type=int, default=d.seed)
     g.add_argument("--workers", type=int, choices=[0, 1, 2], default=d.workers,
-                   help="processes preparing the two shapes (eigenbasis, SHOT): 0 = auto (2 on a multi-core "
-                        "machine, 1 inside a batch worker)")
+                   help="processes per match: 2 prepares the shapes on two cores and solves the third start "
+                        "beside the first two; 0 = auto (2 on a multi-core machine, 1 inside a batch worker)")
     g.add_argument("--no-cache", action="store_true", help="do not read or write the eigenbasis cache")
     g.add_argument("--allow-disconnected", action="store_true",
                    help="accept meshes with several components (each gets its own spectrum)")
@@ -211,5 +211,22 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def run() -> None:
+    """The console script (and ``python -m scanmatch.cli``): :func:`main`, then exit at once.
+
+    Every output is complete when main returns (files are written to a
+    temporary name and renamed; child processes are joined), so the
+    interpreter's teardown, which frees the run's arrays and modules one by
+    one (~0.14 s after a 10k-vertex match here), is skipped.
+    """
+    code = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed pipe or stream: nothing more can be reported
+        code = code or 1
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
