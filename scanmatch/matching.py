@@ -24,7 +24,7 @@ from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
 from .orientation import orientation_operators
-from .parallel import SideJob, shared_array, side_jobs_allowed
+from .parallel import SideJob, run_pair, shared_array, side_jobs_allowed
 from .solver import OrientationTerm, SolverOptions, objective, random_stiefel, solve_partial, solve_partial_batch
 
 
@@ -222,16 +222,22 @@ def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, un
     """:func:`prepare_shapes` of two meshes that passed ``validate_mesh``."""
     _check_size(partial, options)
     _check_size(full, options)
-    if not side_jobs_allowed(options.workers):
-        return (_prepare_checked(partial, options, unit, radius, timings),
-                _prepare_checked(full, options, unit, radius, timings))
     part_points, full_points = canonical_coordinates(partial.vertices, unit), canonical_coordinates(full.vertices, unit)
-    full_descriptors = shared_array((full.n_vertices, SHOT_DIM))  # the child writes the full SHOT field here
-    with SideJob(f"preparing {partial.name} and {full.name}", _child_jobs, (part_points, partial.faces),
-                 (full_points, full.faces), options, radius, full_descriptors) as child:
-        full_basis = _shape_basis(full_points, full.faces, options, timings)
-        partial_descriptors = _shape_descriptors(part_points, partial.faces, radius, timings)
-        partial_basis, child_timings = child.result()
+    side_jobs = side_jobs_allowed(options.workers)
+    # The full SHOT field is written in place: by a forked child, into shared memory (no pickling).
+    full_descriptors = (shared_array if side_jobs else np.empty)((full.n_vertices, SHOT_DIM))
+
+    def child_half() -> tuple[Eigenbasis, dict]:
+        child_timings: dict = {}
+        basis = _shape_basis(part_points, partial.faces, options, child_timings)
+        _shape_descriptors(full_points, full.faces, radius, child_timings, out=full_descriptors)
+        return basis, child_timings
+
+    (full_basis, partial_descriptors), (partial_basis, child_timings) = run_pair(
+        f"preparing {partial.name} and {full.name}",
+        lambda: (_shape_basis(full_points, full.faces, options, timings),
+                 _shape_descriptors(part_points, partial.faces, radius, timings)),
+        child_half, side_jobs)
     for key, value in child_timings.items():
         timings[key] = timings.get(key, 0.0) + value
     return (_prepared(partial, part_points, partial_basis, partial_descriptors),
@@ -278,17 +284,6 @@ def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, tim
 
 def _prepared(mesh: Mesh, points: np.ndarray, basis: Eigenbasis, descriptors: np.ndarray) -> PreparedShape:
     return PreparedShape(mesh, basis, surface_area(points, mesh.faces), descriptors, points=points)
-
-
-def _child_jobs(part: tuple, full: tuple, options: MatchOptions, radius: float,
-                full_descriptors: np.ndarray) -> tuple[Eigenbasis, dict]:
-    """The child's half of :func:`prepare_shapes` (each shape as ``(points, faces)``): the
-    part's eigenbasis (returned, with the child's timings) and the full shape's SHOT field
-    (written into the shared ``full_descriptors``)."""
-    timings: dict = {}
-    basis = _shape_basis(*part, options, timings)
-    _shape_descriptors(*full, radius, timings, out=full_descriptors)
-    return basis, timings
 
 
 def common_unit(full: Mesh) -> float:
@@ -501,6 +496,8 @@ def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray,
     full shape (right singular vectors of B), smoothed by the bases, so the
     part's and the full shape's functions correspond wherever the
     descriptors do. Both sets share one scale: the full operators' mean norm.
+    (Computing the part's operators in a forked child saved nothing: the two
+    processes slowed each other by ~25 %.)
     """
     if opts.orientation_weight <= 0:
         return None

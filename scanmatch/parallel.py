@@ -43,6 +43,17 @@ def shared_array(shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
     return np.frombuffer(buffer, dtype=dtype, count=count).reshape(shape)
 
 
+def run_pair(what: str, here: Callable[[], Any], there: Callable[[], Any], side_jobs: bool) -> tuple[Any, Any]:
+    """``(here(), there())``, with ``there`` in a forked child while ``here`` runs
+    in this process when ``side_jobs`` (see :func:`side_jobs_allowed`), else one
+    after the other. Failures are raised as by :meth:`SideJob.result`."""
+    if not side_jobs:
+        return here(), there()
+    with SideJob(what, there) as job:
+        mine = here()
+        return mine, job.result()
+
+
 class SideJob:
     """``fn(*args)`` in a forked child; :meth:`result` waits for its value.
 
