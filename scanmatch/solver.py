@@ -22,6 +22,7 @@ products. Arrays in, arrays out; no I/O.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -221,17 +222,25 @@ def tangent_retraction(Y: np.ndarray, A: np.ndarray) -> np.ndarray:
     r = Y.shape[-1]
     E = A.copy()
     E.reshape(-1, r * r)[:, :: r + 1] -= 1.0
-    M = np.eye(r)  # broadcasts over the batch until the first update
+    M = None  # the identity until the first update (I @ X is X exactly: skip those products)
     for _ in range(NS_STEPS):
         err = float(np.abs(E).max())
         if err < 1e-13:
-            return Y @ M
+            return Y if M is None else Y @ M
         if err > 0.3:
             break
-        M = M - 0.5 * (M @ E)
+        M = _identity(r) - 0.5 * E if M is None else M - 0.5 * (M @ E)
         E = M @ A @ M                                  # (Y M)^T (Y M) - I; M is symmetric
         E.reshape(-1, r * r)[:, :: r + 1] -= 1.0
-    return polar_retraction(Y @ M)
+    return polar_retraction(Y if M is None else Y @ M)
+
+
+@functools.lru_cache(maxsize=8)
+def _identity(r: int) -> np.ndarray:
+    """The (r, r) identity, built once per size (np.eye costs as much as an r x r product here)."""
+    eye = np.eye(r)
+    eye.flags.writeable = False
+    return eye
 
 
 def step_grams(Q: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
