@@ -383,10 +383,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
         timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
-        # The one large product of the spectral stage, on both cores when the side job's core is
-        # free again (OpenBLAS splits the output, not the sums: the same bits).
-        with threadpool_limits(limits=2 if side_jobs_allowed(opts.workers) else 1, user_api="blas"):
-            match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
+        match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
         timings["map"] = time.perf_counter() - t0
         iterations = sum(res.iterations for res in first_results)
     timings["total"] = time.perf_counter() - t_start
