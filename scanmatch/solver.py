@@ -358,15 +358,17 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
             pending = rejected
         stepping[pending] = False  # backtracking failed: this start stops for this Q-step
         for idx, (Xn, fn, gn, fn0, gn0) in zip(accepted, new):
+            everyone = len(idx) == b  # all accepted at once: no gathering copies
             rgn = riemannian(Xn, gn)
-            s_, y_ = Xn - Q[idx], rgn - rg[idx]
+            s_, y_ = (Xn - Q, rgn - rg) if everyone else (Xn - Q[idx], rgn - rg[idx])
             # The short Barzilai-Borwein step s.y / y.y: the long one, s.s / s.y, failed
             # the Armijo test on ~40 % of steps (the Q-step's function changes with Z and
             # U between calls); the short one passes ~97 % at no loss of objective.
             sy, yy = np.abs(_inner(s_, y_)), _inner(y_, y_)
             bb = sy / np.where(yy > 1e-30, yy, 1.0)
-            step[idx] = np.clip(np.where((sy > 1e-30) & (yy > 1e-30), bb, t[idx] * 2.0), 1e-8, 1e8)
-            if len(idx) == b:  # all accepted at once: take the new arrays as they are
+            trial = np.where((sy > 1e-30) & (yy > 1e-30), bb, (t if everyone else t[idx]) * 2.0)
+            step[idx] = np.minimum(np.maximum(trial, 1e-8), 1e8)  # np.clip costs ~3x more here
+            if everyone:
                 Q, f, rg, f0, g0 = Xn, fn, rgn, fn0, gn0
             else:
                 Q[idx], f[idx], rg[idx], f0[idx], g0[idx] = Xn, fn, rgn, fn0, gn0
