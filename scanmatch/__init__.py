@@ -11,6 +11,7 @@ processing around it. Modules, one concept each:
 - ``correspondence``: point-wise map recovery and refinement
 - ``evaluation``: geodesic errors (Princeton protocol)
 - ``matching``: the end-to-end matcher gluing the above
+- ``parallel``: side jobs in a forked child (the matcher's second core)
 - ``cli``: the ``scanmatch`` command
 """
 
