@@ -358,11 +358,12 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         # 3.45 / 6.43 and 3.78 / 6.13 with every start, at ~75 % of the solver time).
         adaptive = opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
         with contextlib.ExitStack() as stack:
-            # The further starts begin at once on the second core, in case the first two disagree
-            # (the same bits as solving them afterwards here; the child is killed when they agree).
-            further = stack.enter_context(SideJob("solving the further starts", _further_candidates, partial, full,
-                                                  opts, problem, seeds[2:])) \
-                if adaptive and side_jobs_allowed(opts.workers) else None
+            further = None
+            if adaptive and side_jobs_allowed(opts.workers):
+                # The further starts begin at once on the second core, in case the first two disagree
+                # (the same bits as solving them afterwards here; the child is killed when they agree).
+                further = stack.enter_context(SideJob("solving the further starts", _further_candidates,
+                                                      partial, full, opts, problem, seeds[2:]))
             Qs, first_results, refine_iterations = _candidates(partial, full, opts, problem,
                                                                seeds[:2] if adaptive else seeds, timings)
             if adaptive and _map_disagreement(phi, psi, full.positions, Qs[:2], samples) > opts.agreement:
