@@ -79,10 +79,12 @@ class SideJob:
         try:
             ok, payload = self._reader.recv()
         except EOFError:
-            self._process.join()
-            raise RuntimeError(f"the process {self.what} died (exit code {self._process.exitcode})") from None
-        finally:
             self._close()
+            raise RuntimeError(f"the process {self.what} died (exit code {self._process.exitcode})") from None
+        except BaseException:  # interrupted while waiting: do not wait for the child as well
+            self.cancel()
+            raise
+        self._close()
         if not ok:
             raise payload
         return payload
