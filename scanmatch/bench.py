@@ -270,7 +270,8 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
         part = _cut(base, v[:, 0] < 0.6 * v[:, 0].max())
         label = "generated ridged sphere and a cut of it"
     opts = MatchOptions(cache=False)
-    unit, radius = common_unit(base), descriptor_radius(base, opts)
+    unit = common_unit(base)
+    radius = descriptor_radius(base, opts, unit)
     coarse = [prepare_shape(m, opts, unit, radius) for m in (part, base)]
     samples = refinement_samples(coarse[0], opts)
     results = []

@@ -291,9 +291,11 @@ def common_unit(full: Mesh) -> float:
     return float(np.sqrt(surface_area(full.vertices, full.faces)))
 
 
-def descriptor_radius(full: Mesh, options: MatchOptions) -> float:
-    """SHOT radius in the common unit, from the full shape's area and resolution."""
-    radius = shot_radius(full.vertices / common_unit(full), full.faces, relative=options.shot_radius)
+def descriptor_radius(full: Mesh, options: MatchOptions, unit: float | None = None) -> float:
+    """SHOT radius in the common unit, from the full shape's area and resolution
+    (``unit``: :func:`common_unit` of ``full`` when already known)."""
+    unit = common_unit(full) if unit is None else unit
+    radius = shot_radius(full.vertices / unit, full.faces, relative=options.shot_radius)
     return round(radius, 10)  # the same bits whatever the input units
 
 
@@ -328,7 +330,8 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
         # A part ten times the full shape's area, or a thousandth of it, means other units (mm against m: 1e6).
         raise InputError(f"{partial.name}: its area is {area_ratio:.3g} x that of {full.name}; both shapes must "
                          f"share units (millimetres against metres gives 1e6)")
-    unit, radius = common_unit(full), descriptor_radius(full, opts)
+    unit = common_unit(full)
+    radius = descriptor_radius(full, opts, unit)
     t0 = time.perf_counter()
     prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
     timings["prepare"] = time.perf_counter() - t0  # wall time; the stages above are summed over both shapes
