@@ -270,6 +270,11 @@ def _validate(evals: np.ndarray, A: np.ndarray, B: np.ndarray, r: int) -> None:
             raise InputError(f"solver input {name} contains NaN or infinite values")
 
 
+def _rows(a: np.ndarray, sel: np.ndarray | None) -> np.ndarray:
+    """``a[sel]``, or ``a`` itself for ``sel=None`` (every start: no gathering copy)."""
+    return a if sel is None else a[sel]
+
+
 def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
     """A few Riemannian gradient steps on off(Q^T L Q) + rho/2 ||Q^T B - C||^2
     (+ the weighted orientation term when ``orient`` is its energy function),
@@ -307,8 +312,8 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
     def cost_grad(X, sel, fixed_at_X=None):
         # sel: the starts X belongs to (None: all of them, no gathering copies)
         f0, g0 = fixed_terms(X) if fixed_at_X is None else fixed_at_X
-        BX = (BBt if shared_B or sel is None else BBt[sel]) @ X
-        C, rho_sel = (BCt, rho) if sel is None else (BCt[sel], rho[sel])
+        BX = (BBt if shared_B else _rows(BBt, sel)) @ X
+        C, rho_sel = _rows(BCt, sel), _rows(rho, sel)
         f = f0 + 0.5 * rho_sel * _inner(X, BX - 2.0 * C)
         return f, g0 + rho_sel[:, None, None] * (BX - C), (f0, g0)
 
@@ -331,14 +336,11 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
         for _ in range(20):  # Armijo backtracking, per start
             if not len(pending):
                 break
-            tp = t[pending, None, None]
-            if len(pending) == b:  # the common case: every start on its first trial
-                Xp = tangent_retraction(Q - tp * rg, QtQ - tp * S2 + (tp * tp) * GtG)
-                fp, gp, (fp0, gp0) = cost_grad(Xp, None)
-            else:
-                Xp = tangent_retraction(Q[pending] - tp * rg[pending],
-                                        QtQ[pending] - tp * S2[pending] + (tp * tp) * GtG[pending])
-                fp, gp, (fp0, gp0) = cost_grad(Xp, pending)
+            sel = None if len(pending) == b else pending  # the common case: every start on its first trial
+            tp = _rows(t, sel)[:, None, None]
+            Xp = tangent_retraction(_rows(Q, sel) - tp * _rows(rg, sel),
+                                    _rows(QtQ, sel) - tp * _rows(S2, sel) + (tp * tp) * _rows(GtG, sel))
+            fp, gp, (fp0, gp0) = cost_grad(Xp, sel)
             ok = fp <= f[pending] - 1e-4 * t[pending] * gnorm2[pending]
             if ok.all():
                 accepted.append(pending)
@@ -358,17 +360,17 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
             pending = rejected
         stepping[pending] = False  # backtracking failed: this start stops for this Q-step
         for idx, (Xn, fn, gn, fn0, gn0) in zip(accepted, new):
-            everyone = len(idx) == b  # all accepted at once: no gathering copies
+            sel = None if len(idx) == b else idx  # all accepted at once: no gathering copies
             rgn = riemannian(Xn, gn)
-            s_, y_ = (Xn - Q, rgn - rg) if everyone else (Xn - Q[idx], rgn - rg[idx])
+            s_, y_ = Xn - _rows(Q, sel), rgn - _rows(rg, sel)
             # The short Barzilai-Borwein step s.y / y.y: the long one, s.s / s.y, failed
             # the Armijo test on ~40 % of steps (the Q-step's function changes with Z and
             # U between calls); the short one passes ~97 % at no loss of objective.
             sy, yy = np.abs(_inner(s_, y_)), _inner(y_, y_)
             bb = sy / np.where(yy > 1e-30, yy, 1.0)
-            trial = np.where((sy > 1e-30) & (yy > 1e-30), bb, (t if everyone else t[idx]) * 2.0)
+            trial = np.where((sy > 1e-30) & (yy > 1e-30), bb, _rows(t, sel) * 2.0)
             step[idx] = np.minimum(np.maximum(trial, 1e-8), 1e8)  # np.clip costs ~3x more here
-            if everyone:
+            if sel is None:
                 Q, f, rg, f0, g0 = Xn, fn, rgn, fn0, gn0
             else:
                 Q[idx], f[idx], rg[idx], f0[idx], g0[idx] = Xn, fn, rgn, fn0, gn0
