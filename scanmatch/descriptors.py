@@ -235,6 +235,12 @@ def _pair_chunks(vertices: np.ndarray, radius: float,
                s["v"][keep])
 
 
+def _rows_of(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``a[index]`` for a narrow (n, 3) array: ``np.take`` copies such rows ~6x faster
+    than fancy indexing does (numpy 2.4; the same values)."""
+    return np.take(a, index, axis=0)
+
+
 def _lrf(diff: np.ndarray, d: np.ndarray, i: np.ndarray, m: int, radius: float,
          min_neighbors: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """SHOT LRF of ``m`` points from their pairs.
@@ -267,7 +273,7 @@ def _lrf(diff: np.ndarray, d: np.ndarray, i: np.ndarray, m: int, radius: float,
     # the 5 neighbours around the median distance instead).
     local = []
     for axis in (x, z):
-        proj = np.einsum("pk,pk->p", diff, axis[i])
+        proj = np.einsum("pk,pk->p", diff, _rows_of(axis, i))
         score = 2 * np.bincount(i, weights=proj >= 0, minlength=m) - count
         tie = np.bincount(i, weights=w * proj, minlength=m)
         flip = (score < 0) | ((score == 0) & (tie < 0))
@@ -363,13 +369,13 @@ def _shot_block(vertices: np.ndarray, normals: np.ndarray, normal_ok: np.ndarray
                 radius: float, min_neighbors: int) -> tuple[np.ndarray, np.ndarray]:
     """Normalised descriptors (m, 352) and validity (m,) of points ``start..stop-1``."""
     m = stop - start
-    diff = vertices[j] - vertices[start + i]
+    diff = _rows_of(vertices, j) - _rows_of(vertices, start + i)
     frames, _, valid, lx, lz = _lrf(diff, d, i, m, radius, min_neighbors)
     use = valid[i] & normal_ok[j]  # neighbours without a normal cannot vote
     if not use.all():
         diff, d, i, j, lx, lz = diff[use], d[use], i[use], j[use], lx[use], lz[use]
-    ly = np.einsum("pk,pk->p", diff, frames[i, 1])
-    cos = np.einsum("pk,pk->p", normals[j], frames[i, 2])
+    ly = np.einsum("pk,pk->p", diff, _rows_of(frames[:, 1], i))
+    cos = np.einsum("pk,pk->p", _rows_of(normals, j), _rows_of(frames[:, 2], i))
     hist = _histograms(lx, ly, lz, d, cos, i, m, radius)
     norm = np.linalg.norm(hist, axis=1)
     valid &= norm > 0
@@ -406,7 +412,7 @@ def shot_lrf(vertices: np.ndarray, radius: float, min_neighbors: int = 5) -> Loc
     evals = np.full((n, 3), np.nan)
     valid = np.zeros(n, dtype=bool)
     for start, stop, i, j, d in _pair_chunks(v, r):
-        f, e, ok, _, _ = _lrf(v[j] - v[start + i], d, i, stop - start, r, k)
+        f, e, ok, _, _ = _lrf(_rows_of(v, j) - _rows_of(v, start + i), d, i, stop - start, r, k)
         f[~ok] = np.nan
         e[~ok] = np.nan
         frames[start:stop], evals[start:stop], valid[start:stop] = f, e, ok
