@@ -34,7 +34,7 @@ match:
   k: 50
   refine_rounds: 5
   max_iter: 300           # descriptor solves: reconstructed scans need longer ones than SHREC'16 (150)
-  refine_iter: 60         # per refinement round (SHREC'16: 40); 150 / 40 here measured 10.2 against 6.2 on FAUST
+  refine_iter: 60         # per refinement round (SHREC'16: 15); 150 / 40 here measured 10.2 against 6.2 on FAUST
   starts: 3               # solver seeds, one candidate each (winner: see pick)
   coarse_ks: [30]         # each seed also from a 30-function basis: 6 candidates (matcher default: none)
   pick: consensus         # the candidate the others agree with (matcher default: lowest objective)

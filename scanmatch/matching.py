@@ -47,7 +47,7 @@ class MatchOptions:
     refine_fraction: float = 0.1
     refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
     refine_keep: float = 0.9
-    refine_iter: int = 25            # MADMM iterations per refinement round
+    refine_iter: int = 15            # MADMM iterations per refinement round
     agreement: float = 0.05          # starts beyond two only if the first two maps differ by more (mean
                                      # distance of the samples' images, units of sqrt(full area); 0 = all)
     refine_orientation: bool = False  # the orientation term in the refinement rounds too (the descriptor

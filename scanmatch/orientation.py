@@ -100,9 +100,8 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, evecs: np.nda
         grad_basis = (G[rows] @ evecs).reshape(-1, 3, k)          # (b, 3, k)
         grad_f = (G[rows] @ functions).reshape(-1, 3, q)          # (b, 3, q)
         # (n x grad f) . grad phi_b, weighted by the face area.
-        # (b, q, 3): with the summed axis last einsum's loop is ~30 % faster (the same sums)
         turned = np.cross(normals[sl, :, None], grad_f, axisa=1, axisb=1, axisc=2) * areas[sl, None, None]
-        face_values = np.einsum("tqc,tck->tqk", turned, grad_basis)  # (b, q, k)
+        face_values = turned @ grad_basis  # (b, q, 3) @ (b, 3, k): ~4x faster than einsum's loop
         face_basis = evecs[faces[sl]].mean(axis=1)                      # (b, k): phi_a on the face
         out += (face_basis.T @ face_values.reshape(len(face_basis), q * k)).reshape(k, q, k).transpose(1, 0, 2)
     return out
