@@ -10,6 +10,8 @@ data term. Arrays in, arrays out.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -233,27 +235,23 @@ def spectral_icp(phi_partial: np.ndarray, mass_partial: np.ndarray, psi_full: np
     return Q, match, residual
 
 
-def orientation_signs(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
-                      full_faces: np.ndarray, match: np.ndarray, samples: int = 400,
-                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Per test triangle, +1 if the map keeps its winding, -1 if it mirrors it.
+def orientation_scorer(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
+                       full_faces: np.ndarray, samples: int = 400, seed: int = 0) -> Callable[[np.ndarray], float]:
+    """A function ``match -> score`` in [-1, 1]: how orientation-preserving a map is.
 
     Intrinsic quantities cannot tell a body from its mirror image: a
     left/right flip is as good as the true map for the spectral energy.
     Orientation can: small triangles spread over the part, wound
     counter-clockwise around the part's outward normal, are pushed through
     the map; on an orientation-preserving map their images wind
-    counter-clockwise around the full shape's normal as well, on a mirrored
-    one clockwise.
+    counter-clockwise around the full shape's normal as well (+1), on a
+    mirrored one clockwise (-1). The score is their mean. The triangles and
+    normals are built once, so scoring many maps of the same shapes is cheap.
 
     Args:
         part_vertices: (p, 3) float; part_faces: (f, 3) int, outward wound.
         full_vertices: (n, 3) float; full_faces: (g, 3) int, outward wound.
-        match: (p,) int full vertex per part vertex.
         samples: about this many test triangles per 1/4 of the part's vertices.
-
-    Returns:
-        corner (t,) int part vertex of each test triangle, sign (t,) float in {-1, 0, 1}.
     """
     from .mesh import vertex_normals
 
@@ -270,17 +268,22 @@ def orientation_signs(part_vertices: np.ndarray, part_faces: np.ndarray, full_ve
     pv, fv = part_vertices, full_vertices
     wind = np.einsum("ij,ij->i", np.cross(pv[b] - pv[a], pv[c] - pv[a]), part_n[a])
     b, c = np.where(wind > 0, b, c), np.where(wind > 0, c, b)
-    ma, mb, mc = match[a], match[b], match[c]
-    image = np.einsum("ij,ij->i", np.cross(fv[mb] - fv[ma], fv[mc] - fv[ma]), full_n[ma] + full_n[mb] + full_n[mc])
-    valid = (wind != 0) & (ma != mb) & (mb != mc) & (ma != mc)
-    return a, np.where(valid, np.sign(image), 0.0)
+    usable = wind != 0
+
+    def score(match: np.ndarray) -> float:
+        ma, mb, mc = match[a], match[b], match[c]
+        image = np.einsum("ij,ij->i", np.cross(fv[mb] - fv[ma], fv[mc] - fv[ma]),
+                          full_n[ma] + full_n[mb] + full_n[mc])
+        valid = usable & (ma != mb) & (mb != mc) & (ma != mc)
+        return float(np.where(valid, np.sign(image), 0.0).mean()) if len(a) else 0.0
+
+    return score
 
 
 def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
                       full_faces: np.ndarray, match: np.ndarray, samples: int = 400, seed: int = 0) -> float:
-    """How orientation-preserving a map is, in [-1, 1] (the mean of :func:`orientation_signs`)."""
-    _, signs = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, match, samples, seed)
-    return float(signs.mean()) if len(signs) else 0.0
+    """How orientation-preserving one map is, in [-1, 1] (see :func:`orientation_scorer`)."""
+    return orientation_scorer(part_vertices, part_faces, full_vertices, full_faces, samples, seed)(match)
 
 
 def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
@@ -296,8 +299,8 @@ def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_
         The chosen (p,) map and figures for the report.
     """
     mirrored = symmetry[match]
-    kept = orientation_score(part_vertices, part_faces, full_vertices, full_faces, match)
-    flipped = orientation_score(part_vertices, part_faces, full_vertices, full_faces, mirrored)
+    score = orientation_scorer(part_vertices, part_faces, full_vertices, full_faces)
+    kept, flipped = score(match), score(mirrored)
     info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept)}
     return (mirrored if flipped > kept else match), info
 
@@ -320,9 +323,15 @@ def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, 
     return float(diff[finite].mean()) if finite.any() else float("inf")
 
 
+#: The orientation score a swap repair may give up (see :func:`repair_symmetric_swaps`).
+ORIENTATION_SLACK = 0.1
+
+
 def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray, sources: np.ndarray,
                            full_distance_rows, match: np.ndarray, symmetry: np.ndarray,
-                           granularities: tuple[int, ...] = (6, 12, 24, 48, 96)) -> tuple[np.ndarray, dict]:
+                           granularities: tuple[int, ...] = (6, 12, 24, 48, 96),
+                           orientation: Callable[[np.ndarray], float] | None = None,
+                           orientation_slack: float = ORIENTATION_SLACK) -> tuple[np.ndarray, dict]:
     """Undo limb swaps: mirror a region of the map wherever that lowers geodesic distortion.
 
     A body part laid on its mirror part (left leg on the right leg) keeps
@@ -334,6 +343,16 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
     lowers :func:`geodesic_distortion`. Regions holding most of the part are
     left alone: a global mirror is isometric, so only orientation can judge it.
 
+    Nor may the regions add up to one: with ``orientation`` (an
+    :func:`orientation_scorer`), a mirror is refused when it would leave the
+    map's orientation score more than ``orientation_slack`` below the
+    starting map's, the one the whole-body test chose. Mirroring a correctly
+    mapped region reverses its triangles, so the score falls by about twice
+    the region's share of them times the score; undoing a real swap leaves
+    it about level or raises it (on 70 FAUST scans, real repairs moved it by
+    at most 0.03, while one run that mirrored five regions in turn took it
+    from 0.53 to 0.12 and ended at 25.7 direct error).
+
     Args:
         part_vertices: (p, 3) float.
         part_distances: (s, p) float geodesics on the part from ``sources``.
@@ -342,9 +361,12 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
         match: (p,) int current map.
         symmetry: (n,) int the full shape's left/right self-map.
         granularities: region counts tried, in order.
+        orientation: optional ``match -> score`` of the same shapes.
+        orientation_slack: the largest fall of that score allowed.
 
     Returns:
-        The repaired (p,) map and figures (distortion before/after, regions mirrored).
+        The repaired (p,) map and figures (distortion before/after, regions
+        mirrored, mirrors refused for orientation).
     """
     rows: dict[int, np.ndarray] = {}
 
@@ -357,7 +379,8 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
 
     current = match.copy()
     best = before = distortion(current)
-    mirrored = 0
+    floor = orientation(current) - orientation_slack if orientation is not None else -np.inf
+    mirrored = refused = 0
     for count in granularities:
         seeds = farthest_point_sampling(part_vertices, min(count, len(part_vertices)))
         _, region = cKDTree(part_vertices[seeds]).query(part_vertices)
@@ -369,6 +392,9 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
             trial[inside] = symmetry[current[inside]]
             value = distortion(trial)
             if value < best * 0.995:
+                if orientation is not None and orientation(trial) < floor:
+                    refused += 1
+                    continue
                 current, best, mirrored = trial, value, mirrored + 1
     return current, {"distortion_before": round(before, 6), "distortion_after": round(best, 6),
-                     "regions_mirrored": mirrored}
+                     "regions_mirrored": mirrored, "mirrors_refused": refused}

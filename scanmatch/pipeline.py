@@ -236,7 +236,7 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
 
 
 def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
-    from .correspondence import repair_symmetric_swaps, resolve_orientation
+    from .correspondence import orientation_scorer, repair_symmetric_swaps, resolve_orientation
     from .matching import MatchOptions, geodesic_solver, match_partial, part_geodesics
 
     params = dict(params)
@@ -254,7 +254,8 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
                                           match, symmetry)
         match, swaps = repair_symmetric_swaps(
             mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
-            match, symmetry)
+            match, symmetry, orientation=orientation_scorer(mesh.vertices, mesh.faces, template.vertices,
+                                                            template.faces))
         figures["orientation"] = {**info, **swaps}
     return {"map": match}, figures
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from scanmatch.correspondence import (farthest_point_sampling, orientation_score, repair_symmetric_swaps)
+from scanmatch.correspondence import (farthest_point_sampling, orientation_score, orientation_scorer,
+                                      repair_symmetric_swaps)
 from scanmatch.evaluation import heat_distance_solver
 
 
@@ -23,7 +24,9 @@ def test_orientation_tells_a_map_from_its_mirror(body):
     assert orientation_score(v, f, v, f, sym) < -0.8
 
 
-def test_swapped_limbs_are_mirrored_back(body):
+@pytest.fixture(scope="module")
+def swapped_limbs(body):
+    """The body's map with its left leg and right arm on their mirror limbs, and geodesics to repair it."""
     mesh, skeleton, sym = body
     truth = np.arange(mesh.n_vertices)
     leg = skeleton.part_mask("left_hip", "left_knee", "left_ankle", "left_toe")
@@ -33,10 +36,36 @@ def test_swapped_limbs_are_mirrored_back(body):
     solver = heat_distance_solver(mesh.vertices, mesh.faces)
     sources = farthest_point_sampling(mesh.vertices, 32)
     part_d = np.array([solver.compute_distance(int(s)) for s in sources])
-    repaired, info = repair_symmetric_swaps(mesh.vertices, part_d, sources,
-                                            lambda vs: [solver.compute_distance(int(x)) for x in vs], swapped, sym)
+
+    def repair(**kwargs):
+        return repair_symmetric_swaps(mesh.vertices, part_d, sources,
+                                      lambda vs: [solver.compute_distance(int(x)) for x in vs], swapped, sym,
+                                      **kwargs)
+    return truth, swapped, repair
+
+
+def test_swapped_limbs_are_mirrored_back(body, swapped_limbs):
+    _, _, sym = body
+    truth, swapped, repair = swapped_limbs
+    repaired, info = repair()
     assert info["distortion_after"] < info["distortion_before"]
     # Up to a global mirror (isometric too; the orientation test settles that one).
     agree = lambda m: max(np.mean(m == truth), np.mean(m == sym))  # noqa: E731
     assert agree(swapped) < 0.75
     assert agree(repaired) > 0.82
+
+
+def test_swap_repair_keeps_the_orientation(body, swapped_limbs):
+    mesh, _, sym = body
+    truth, swapped, repair = swapped_limbs
+    v, f = mesh.vertices, mesh.faces
+    score = orientation_scorer(v, f, v, f)
+    # Undoing mirrored limbs raises the orientation score: the guard lets it through,
+    # and the repair can no longer drift towards the global mirror.
+    repaired, info = repair(orientation=score)
+    assert np.mean(repaired == truth) > 0.82
+    assert score(repaired) > score(swapped)
+    # A guard that sees every mirror as a loss of orientation refuses them all.
+    untouched, info = repair(orientation=lambda m: -float(np.mean(m != swapped)), orientation_slack=0.0)
+    assert info["regions_mirrored"] == 0 and info["mirrors_refused"] > 0
+    assert np.array_equal(untouched, swapped)
