@@ -287,19 +287,22 @@ def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_ve
 
 
 def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
-                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray) -> tuple[np.ndarray, dict]:
+                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray,
+                        score: Callable[[np.ndarray], float] | None = None) -> tuple[np.ndarray, dict]:
     """Keep ``match`` or its whole-body mirror ``symmetry[match]``, whichever preserves orientation.
 
     Local swaps (one limb on its mirror limb) are :func:`repair_symmetric_swaps`'s job.
 
     Args:
         symmetry: (n,) int the full shape's left/right self-map.
+        score: the :func:`orientation_scorer` of these shapes, when already built.
 
     Returns:
         The chosen (p,) map and figures for the report.
     """
     mirrored = symmetry[match]
-    score = orientation_scorer(part_vertices, part_faces, full_vertices, full_faces)
+    if score is None:
+        score = orientation_scorer(part_vertices, part_faces, full_vertices, full_faces)
     kept, flipped = score(match), score(mirrored)
     info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept)}
     return (mirrored if flipped > kept else match), info
