@@ -485,12 +485,10 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
     n = len(v)
     shape = (n, SHOT_DIM * len(rs))
     if out is None:
-        out = np.zeros(shape)
+        out = np.empty(shape)  # every row is written below (degenerate ones as zeros)
     elif out.shape != shape or out.dtype != np.float64 or not out.flags.c_contiguous or not out.flags.writeable:
         raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape}, "
                          f"got {out.dtype} {out.shape}")
-    else:
-        out[...] = 0.0  # degenerate rows stay zero
     valid = np.ones(n, dtype=bool)
     rmax = max(rs)
     for start, stop, i, j, d in _pair_chunks(v, rmax):
