@@ -192,8 +192,11 @@ def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
         full shape, which the rank and heat kernels rely on).
     """
     timings = {} if timings is None else timings
-    _check_shape(mesh, options)
-    return _prepare_checked(mesh, options, unit, radius, timings)
+    validate_mesh(mesh, allow_disconnected=options.allow_disconnected)
+    _check_size(mesh, options)
+    points = canonical_coordinates(mesh.vertices, unit)
+    basis = _shape_basis(points, mesh.faces, options, timings)
+    return _prepared(mesh, points, basis, _shape_descriptors(points, mesh.faces, radius, timings))
 
 
 def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float, radius: float,
@@ -242,18 +245,6 @@ def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, un
         timings[key] = timings.get(key, 0.0) + value
     return (_prepared(partial, part_points, partial_basis, partial_descriptors),
             _prepared(full, full_points, full_basis, full_descriptors))
-
-
-def _prepare_checked(mesh: Mesh, options: MatchOptions, unit: float, radius: float, timings: dict) -> PreparedShape:
-    """:func:`prepare_shape` of a mesh that passed :func:`_check_shape`."""
-    points = canonical_coordinates(mesh.vertices, unit)
-    basis = _shape_basis(points, mesh.faces, options, timings)
-    return _prepared(mesh, points, basis, _shape_descriptors(points, mesh.faces, radius, timings))
-
-
-def _check_shape(mesh: Mesh, options: MatchOptions) -> None:
-    validate_mesh(mesh, allow_disconnected=options.allow_disconnected)
-    _check_size(mesh, options)
 
 
 def _check_size(mesh: Mesh, options: MatchOptions) -> None:
