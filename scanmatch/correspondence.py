@@ -286,23 +286,21 @@ def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_ve
     return orientation_scorer(part_vertices, part_faces, full_vertices, full_faces, samples, seed)(match)
 
 
-def resolve_orientation(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
-                        full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray,
-                        score: Callable[[np.ndarray], float] | None = None) -> tuple[np.ndarray, dict]:
+def resolve_orientation(match: np.ndarray, symmetry: np.ndarray,
+                        score: Callable[[np.ndarray], float]) -> tuple[np.ndarray, dict]:
     """Keep ``match`` or its whole-body mirror ``symmetry[match]``, whichever preserves orientation.
 
     Local swaps (one limb on its mirror limb) are :func:`repair_symmetric_swaps`'s job.
 
     Args:
+        match: (p,) int full vertex per part vertex.
         symmetry: (n,) int the full shape's left/right self-map.
-        score: the :func:`orientation_scorer` of these shapes, when already built.
+        score: the :func:`orientation_scorer` of the two shapes.
 
     Returns:
         The chosen (p,) map and figures for the report.
     """
     mirrored = symmetry[match]
-    if score is None:
-        score = orientation_scorer(part_vertices, part_faces, full_vertices, full_faces)
     kept, flipped = score(match), score(mirrored)
     info = {"score": round(kept, 4), "mirrored_score": round(flipped, 4), "flipped": bool(flipped > kept)}
     return (mirrored if flipped > kept else match), info

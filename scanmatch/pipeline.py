@@ -251,8 +251,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         part_d, sources = part_geodesics(result.partial, 32)
         full_solver = geodesic_solver(result.full)
         score = orientation_scorer(mesh.vertices, mesh.faces, template.vertices, template.faces)
-        match, info = resolve_orientation(mesh.vertices, mesh.faces, template.vertices, template.faces,
-                                          match, symmetry, score)
+        match, info = resolve_orientation(match, symmetry, score)
         match, swaps = repair_symmetric_swaps(
             mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
             match, symmetry, orientation=score)
