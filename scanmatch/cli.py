@@ -11,6 +11,8 @@ import argparse
 import os
 import sys
 import time
+import typing
+from typing import Any
 
 
 class _Parser(argparse.ArgumentParser):
@@ -20,66 +22,87 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"scanmatch: error: {message} (see `{self.prog} --help`)\n")
 
 
-def _add_match_options(p: argparse.ArgumentParser) -> None:
-    from .matching import MatchOptions
+def _flag(f) -> str:
+    return f.metadata.get("cli") or "--" + f.name.replace("_", "-")
 
-    d = MatchOptions()
-    g = p.add_argument_group("matcher options")
-    g.add_argument("--k", type=int, default=d.k, help=f"eigenbasis size (default {d.k})")
-    g.add_argument("--laplacian", choices=["cotangent", "robust"], default=d.laplacian,
-                   help="robust: tufted Laplacian for non-manifold meshes")
-    g.add_argument("--rank-rule", choices=["area", "eigenvalues", "full"], default=d.rank_rule)
-    g.add_argument("--mu", type=float, default=d.mu, help=f"data-term weight (default {d.mu})")
-    g.add_argument("--max-iter", type=int, default=d.max_iter, help="MADMM iterations (descriptor solve)")
-    g.add_argument("--starts", type=int, default=d.starts,
-                   help=f"solver seeds, one candidate each (default {d.starts}); see --pick")
-    g.add_argument("--coarse-k", type=int, action="append", dest="coarse_ks", metavar="K",
-                   help="also start every seed from a K-function basis, refined and lifted to k "
-                        "(repeatable; default none)")
-    g.add_argument("--agreement", type=float, default=d.agreement,
-                   help=f"with the objective pick, starts beyond two only if the first two maps differ by more "
-                        f"than this (units of sqrt(full area); 0 = always every start; default {d.agreement})")
-    g.add_argument("--pick", choices=["objective", "consensus"], default=d.pick,
-                   help=f"winning candidate: lowest eq. 14 objective, or the map the others agree with "
-                        f"(needs 3+ candidates; default {d.pick})")
-    g.add_argument("--orientation-weight", type=float, default=d.orientation_weight,
-                   help=f"weight of the orientation-preserving term, 0 = off (default {d.orientation_weight})")
-    g.add_argument("--orientation-functions", type=int, default=d.orientation_functions,
-                   help=f"descriptor directions the orientation term uses (default {d.orientation_functions})")
-    g.add_argument("--refine-rounds", type=int, default=d.refine_rounds)
-    g.add_argument("--shot-radius", type=float, default=d.shot_radius,
-                   help="SHOT radius relative to sqrt(full area) (default: area and resolution rule)")
-    g.add_argument("--seed", type=int, default=d.seed)
-    g.add_argument("--workers", type=int, choices=[0, 1, 2], default=d.workers,
-                   help="processes per match: 2 prepares the shapes on two cores and solves the third start "
-                        "beside the first two; 0 = auto (2 on a multi-core machine, 1 inside a batch worker)")
-    g.add_argument("--no-cache", action="store_true", help="do not read or write the eigenbasis cache")
-    g.add_argument("--allow-disconnected", action="store_true",
-                   help="accept meshes with several components (each gets its own spectrum)")
+
+def add_option_flags(parser: argparse.ArgumentParser, options_class: type, title: str,
+                     overrides: dict[str, Any] | None = None) -> None:
+    """One flag per field of an options dataclass (see :mod:`scanmatch.options`).
+
+    Flags are ``--name-with-dashes`` unless the field names another; a
+    boolean that defaults to true gets its ``--no-...`` flag; a tuple option
+    is a repeatable flag. Fields whose ``cli`` metadata is ``""`` get none.
+    Values are checked after parsing, by :func:`options_from_args`, with the
+    library's own rules.
+    """
+    from .options import defaults, option_fields
+
+    values = defaults(options_class, overrides)
+    group = parser.add_argument_group(title)
+    for f, hint in option_fields(options_class):
+        if f.metadata.get("cli") == "":
+            continue
+        default = values[f.name]
+        help_text = f.metadata["help"].replace("%", "%%")
+        shown = ", ".join(map(str, default)) or "none" if isinstance(default, tuple) else default
+        kwargs: dict[str, Any] = {"dest": f.name, "help": f"{help_text} (default: {shown})"}
+        if hint is bool:
+            kwargs.update(action="store_false" if default else "store_true",
+                          help=f"turn off: {help_text}" if default else help_text)
+        elif isinstance(default, tuple):
+            kwargs.update(action="append", type=typing.get_args(hint)[0], metavar="N",
+                          help=f"{help_text} (repeatable; default: {shown})")
+        else:
+            base = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+            kwargs.update(type=base, metavar={int: "N", float: "X"}.get(base, "S"))
+            if f.metadata.get("choices"):
+                kwargs.update(choices=f.metadata["choices"], metavar=None)
+        group.add_argument(_flag(f), **kwargs)
+    parser.set_defaults(**{f.name: None for f, _ in option_fields(options_class)
+                           if isinstance(values[f.name], tuple)})
+
+
+def options_from_args(options_class: type, args: argparse.Namespace, overrides: dict[str, Any] | None = None):
+    """The options dataclass from parsed flags (defaults where a flag was not given), validated.
+
+    Raises:
+        InputError: naming the first option outside its range (exit code 2).
+    """
+    from .options import check_options, defaults
+
+    values = defaults(options_class, overrides)
+    for name in values:
+        given = getattr(args, name, None)
+        if given is not None:
+            values[name] = tuple(given) if isinstance(values[name], tuple) else given
+    options = options_class(**values)
+    check_options(options)
+    return options
 
 
 def _match_options(args: argparse.Namespace):
-    from .matching import MatchOptions
+    from .options import COMMAND_DEFAULTS, MatchOptions
 
-    return MatchOptions(k=args.k, laplacian=args.laplacian, rank_rule=args.rank_rule, mu=args.mu,
-                        max_iter=args.max_iter, starts=args.starts, coarse_ks=tuple(args.coarse_ks or ()),
-                        pick=args.pick, agreement=args.agreement,
-                        refine_rounds=args.refine_rounds,
-                        orientation_weight=args.orientation_weight,
-                        orientation_functions=args.orientation_functions,
-                        shot_radius=args.shot_radius, seed=args.seed, cache=not args.no_cache,
-                        allow_disconnected=args.allow_disconnected, workers=args.workers)
+    return options_from_args(MatchOptions, args, COMMAND_DEFAULTS)
+
+
+def _add_match_options(parser: argparse.ArgumentParser) -> None:
+    from .options import COMMAND_DEFAULTS, MatchOptions
+
+    add_option_flags(parser, MatchOptions, "matcher options", COMMAND_DEFAULTS)
 
 
 def _cmd_match(args: argparse.Namespace) -> int:
     from . import io
     from .matching import match_partial
 
+    options = _match_options(args)  # bad options fail before any file is read
     t0 = time.perf_counter()
     partial = io.read_mesh(args.partial)
     full = io.read_mesh(args.full)
     t_read = time.perf_counter() - t0
-    result = match_partial(partial, full, _match_options(args))
+    result = match_partial(partial, full, options)
     t1 = time.perf_counter()
     io.write_map(args.out, result.map)
     if args.corr:
@@ -105,8 +128,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "scaling":
         return bench.run_scaling(args.out, data=args.data, repeats=args.repeats)
     if args.suite == "faust-scans":
-        return bench.run_faust_scans(args.data, args.out, pairs=args.pairs, seed=args.pose_seed,
-                                     overrides=args.set, pose_shift=args.pose_shift)
+        return bench.run_faust_scans(args.data, args.out, overrides=args.set)
     if args.suite == "speed":
         return bench.run_speed(args.data, args.out, repeats=args.repeats)
     raise AssertionError(args.suite)
@@ -119,6 +141,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .pipeline import plan, run_pipeline
 
     config = load_pipeline(args.pipeline, args.set)
+    if args.print_config:
+        import yaml
+
+        print(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), end="")
+        return 0
     out = Path(args.out or config.run.out or "out/run")
     if args.dry_run:
         for row in plan(config, out):
@@ -126,7 +153,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"{row['scan']} -> {row['out']}: {state}")
         print(f"pipeline {args.pipeline} is valid")
         return 0
-    results = run_pipeline(config, out, set(args.force or []))
+    results = run_pipeline(config, out, force=set(args.force or []), show_progress=sys.stderr.isatty())
     failed = 0
     for scan, report, error in results:
         if error:
@@ -165,25 +192,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks on real data")
     b.add_argument("suite", choices=["shrec16-partial", "faust-scans", "scaling", "speed"])
-    b.add_argument("--data", help="dataset folder (shrec16-partial: holds cuts/, holes/, null/)")
+    b.add_argument("--data", help="dataset folder (shrec16-partial, speed, scaling: the SHREC'16 folder with "
+                                  "cuts/, holes/, null/; faust-scans: pair folders made by data_tools.faust_scans)")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None, help="at most this many shapes per set (quick runs)")
     b.add_argument("--pose-seed", type=int, default=0, help="seed of the rigid motion applied to partial shapes")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
-    b.add_argument("--pairs", type=int, default=10, help="faust-scans: number of FAUST pairs")
-    b.add_argument("--pose-shift", type=int, default=0,
-                   help="faust-scans: scan other poses of the same people (hold-out pairs)")
     b.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
                    help="faust-scans: pipeline overrides (as in `scanmatch run`)")
     _add_match_options(b)
     b.set_defaults(func=_cmd_bench)
 
     r = sub.add_parser("run", help="run a YAML pipeline (raw scan -> mesh -> map to template)")
-    r.add_argument("pipeline", help="pipeline file, e.g. pipelines/scan_to_template.yaml")
+    r.add_argument("pipeline", help="pipeline file, or the name of a shipped one (scan_to_template)")
     r.add_argument("--set", action="append", metavar="KEY.PATH=VALUE", help="override any config key")
     r.add_argument("--out", help="output folder (one sub-folder per scan in a batch)")
     r.add_argument("--dry-run", action="store_true", help="validate and show the plan, run nothing")
+    r.add_argument("--print-config", action="store_true",
+                   help="print the full effective configuration (every key, defaults included) as YAML and exit")
     r.add_argument("--force", action="append", metavar="STAGE", help="recompute STAGE and everything after it")
     r.set_defaults(func=_cmd_run)
 
@@ -194,7 +221,10 @@ def main(argv: list[str] | None = None) -> int:
     from .errors import ScanmatchError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a usage error already printed in one line
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         return int(args.func(args) or 0)
     except ScanmatchError as exc:

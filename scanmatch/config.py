@@ -1,19 +1,33 @@
 """The pipeline file schema: every key a YAML pipeline may hold, validated.
 
-pydantic gives typed defaults, rejects unknown keys and reports the key path
-of any mistake; :func:`load_pipeline` turns that into one readable line.
+The stage sections are derived from the options dataclasses of
+:mod:`scanmatch.options` (the one home of every default); pydantic rejects
+unknown keys and reports the key path of any mistake, and
+:func:`load_pipeline` turns that into one readable line.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
 
 from .errors import InputError
-from .matching import MatchOptions
+from .options import (
+    PIPELINE_MATCH_DEFAULTS,
+    CleanOptions,
+    MatchOptions,
+    NormalsOptions,
+    ReconstructOptions,
+    RemeshOptions,
+    check_value,
+    defaults,
+    option_fields,
+)
 
 
 class _Section(BaseModel):
@@ -29,61 +43,43 @@ class InputsConfig(_Section):
     template_symmetry: str | None = Field(None, description="optional left/right symmetry map of the template")
 
 
-class CleanConfig(_Section):
-    nb_neighbors: int = Field(20, ge=3)
-    std_ratio: float = Field(2.0, gt=0)
-    radius_factor: float = Field(4.0, gt=0, description="radius outlier search radius in point spacings")
-    voxel_factor: float = Field(0.0, ge=0, description="voxel size in point spacings (0 = no downsampling)")
-    keep_largest: bool = True
+def _section(options_class: type, overrides: dict[str, Any] | None = None) -> type[BaseModel]:
+    """A pipeline section whose keys, defaults and checks are those of an options dataclass.
+
+    Types come from the dataclass' hints (pydantic coerces YAML's 3 to 3.0
+    and lists to tuples); ranges and choices are checked by the same
+    :func:`~scanmatch.options.check_value` the library and the CLI use, so
+    the three accept exactly the same values.
+    """
+    values = defaults(options_class, overrides)
+    fields: dict[str, Any] = {}
+    for f, hint in option_fields(options_class):
+        meta = f.metadata
+        typed = Literal[meta["choices"]] if meta.get("choices") else hint  # choices shown in the schema
+        check = AfterValidator(functools.partial(_checked, f.name, meta, hint))
+        fields[f.name] = (Annotated[typed, check], Field(values[f.name], description=meta["help"]))
+    name = options_class.__name__.replace("Options", "Config")
+    return create_model(name, __base__=_Section, __doc__=f"The ``{name}`` section: see "
+                        f":class:`scanmatch.options.{options_class.__name__}`.", **fields)
 
 
-class NormalsConfig(_Section):
-    k: int = Field(30, ge=5)
-    orient: Literal["outward", "keep"] = "outward"
+def _checked(name: str, meta: dict, hint: Any, value: Any) -> Any:
+    try:
+        check_value(name, value, meta, hint)
+    except InputError as exc:
+        raise ValueError(str(exc)) from None  # pydantic reports ValueErrors with the key path
+    return value
 
 
-class ReconstructConfig(_Section):
-    method: Literal["poisson", "ball_pivoting"] = "poisson"
-    depth: int = Field(8, ge=5, le=12)
-    density_quantile: float = Field(0.02, ge=0, lt=1)
+CleanConfig = _section(CleanOptions)
+NormalsConfig = _section(NormalsOptions)
+ReconstructConfig = _section(ReconstructOptions)
+RemeshConfig = _section(RemeshOptions)
 
 
-class RemeshConfig(_Section):
-    target_vertices: int = Field(8000, ge=500)
-    method: Literal["isotropic", "decimate"] = "isotropic"
+class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
+    """The matcher's options (with the pipeline's own defaults) and the pipeline's mirror handling."""
 
-
-class MatchConfig(_Section):
-    """The matcher's options; defaults come from :class:`~scanmatch.matching.MatchOptions` (one home)."""
-
-    k: int = Field(MatchOptions.k, ge=5, le=300)
-    laplacian: Literal["cotangent", "robust"] = MatchOptions.laplacian
-    rank_rule: Literal["area", "eigenvalues", "full"] = MatchOptions.rank_rule
-    rank_cap: float = Field(MatchOptions.rank_cap, gt=0, le=1)
-    shot_radius: float | None = Field(MatchOptions.shot_radius, gt=0)
-    mu: float = Field(MatchOptions.mu, gt=0)
-    max_iter: int = Field(MatchOptions.max_iter, ge=1)
-    starts: int = Field(MatchOptions.starts, ge=1)
-    coarse_ks: list[Annotated[int, Field(ge=2)]] = Field(list(MatchOptions.coarse_ks),
-                                 description="also start every seed from these coarse basis sizes")
-    pick: Literal["objective", "consensus"] = Field(
-        MatchOptions.pick, description="the winning candidate: lowest eq. 14 objective, or the medoid map "
-                                       "(3+ candidates; between 2 the objective decides)")
-    agreement: float = Field(MatchOptions.agreement, ge=0,
-                             description="objective pick: starts beyond two only if the first two maps differ "
-                                         "by more (units of sqrt(full area); 0 = every start)")
-    refine_rounds: int = Field(MatchOptions.refine_rounds, ge=0)
-    refine_iter: int = Field(MatchOptions.refine_iter, ge=1)
-    refine_orientation: bool = Field(MatchOptions.refine_orientation,
-                                     description="the orientation term in the refinement rounds too")
-    workers: int = Field(MatchOptions.workers, ge=0, le=2,
-                         description="processes per match: 2 prepares the shapes and solves the third "
-                                     "start on two cores (0 = 2 unless in a batch worker)")
-    icp_rounds: int = Field(MatchOptions.icp_rounds, ge=0)
-    seed: int = MatchOptions.seed
-    orientation_weight: float = Field(MatchOptions.orientation_weight, ge=0,
-                                      description="orientation-preserving solver term (0 = off)")
-    orientation_functions: int = Field(MatchOptions.orientation_functions, ge=1)
     orientation: Literal["auto", "off"] = Field(
         "auto", description="resolve left/right flips with the template's symmetry map when available")
 
@@ -151,30 +147,62 @@ def _format_error(source: str, exc: ValidationError) -> str:
     if err["type"] == "extra_forbidden":
         return f"{source}: unknown key '{path}'"
     more = f" (+{len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
-    return f"{source}: key '{path}': {err['msg']}{more}"
+    message = err["msg"].removeprefix("Value error, ")
+    return f"{source}: key '{path}': {message}{more}"
+
+
+def shipped_pipelines() -> dict[str, Path]:
+    """The pipelines installed with the package, by name (``scan_to_template``: its file)."""
+    folder = importlib.resources.files("scanmatch") / "pipelines"
+    return {Path(entry.name).stem: Path(str(entry)) for entry in folder.iterdir() if entry.name.endswith(".yaml")}
+
+
+def resolve_pipeline(spec: str | Path) -> Path:
+    """A pipeline file: ``spec`` itself when it is a file, else the shipped pipeline of that name.
+
+    Raises:
+        InputError: neither a file nor a shipped pipeline's name.
+    """
+    path = Path(spec)
+    if path.is_file():
+        return path
+    shipped = shipped_pipelines()
+    if str(spec) in shipped:
+        return shipped[str(spec)]
+    if path.exists():
+        raise InputError(f"{path}: not a pipeline file (a directory?)")
+    raise InputError(f"{path}: no such pipeline file, nor a shipped pipeline (shipped: {', '.join(sorted(shipped))})")
 
 
 def load_pipeline(path: str | Path, overrides: list[str] | None = None) -> PipelineConfig:
-    """Read, override and validate a pipeline file; relative input paths are
-    resolved against the current directory (as a user typing them expects).
+    """Read, override and validate a pipeline file (or a shipped pipeline, by name); relative
+    input paths are resolved against the current directory (as a user typing them expects).
 
     Raises:
         InputError: missing file, bad YAML, unknown key or wrong value, with
             the file name and key path in one line.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such pipeline file")
+    path = resolve_pipeline(path)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark else ""
         raise InputError(f"{path}:{where} invalid YAML ({getattr(exc, 'problem', exc)})") from None
     if not isinstance(data, dict):
         raise InputError(f"{path}: a pipeline file must be a mapping of sections, got {type(data).__name__}")
-    apply_overrides(data, overrides or [])
+    return validate_config(apply_overrides(data, overrides or []), str(path))
+
+
+def validate_config(data: dict, source: str = "pipeline") -> PipelineConfig:
+    """A raw configuration dict validated (``source`` names it in errors).
+
+    Raises:
+        InputError: unknown key or wrong value, with the key path, in one line.
+    """
     try:
         return PipelineConfig.model_validate(data)
     except ValidationError as exc:
-        raise InputError(_format_error(str(path), exc)) from None
+        raise InputError(_format_error(source, exc)) from None
