@@ -19,11 +19,13 @@ from scipy.spatial import cKDTree
 def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean nearest neighbour of each query row among reference rows.
 
-    Up to ~20k x 20k rows: brute force in float32 matrix products, so the
-    cost is predictable (a KD-tree in 20-50 dimensions is faster on
+    Up to 4e8 query x reference pairs (20k x 20k rows): brute force in
+    float32 matrix products, so the cost is predictable whatever the
+    alignment (a KD-tree in the embedding's 20-50 dimensions is faster on
     well-aligned embeddings but several times slower on poorly aligned ones,
-    measured on SHREC'16); float32 can only confuse near-ties, whose
-    distances differ by ~1e-6. Beyond that: an exact KD-tree query.
+    as SHREC'16 showed); float32 can only confuse near-ties, whose distances
+    differ in the last digits float32 keeps. Beyond that: an exact KD-tree
+    query.
 
     Args:
         query: (p, d) float.
@@ -40,7 +42,7 @@ def nearest_rows(query: np.ndarray, reference: np.ndarray, chunk: int = 256) -> 
     half_sq = 0.5 * np.einsum("ij,ij->i", ref32, ref32)
     query32 = np.asarray(query, dtype=np.float32)
     idx = np.empty(len(query), dtype=np.int64)
-    # Small chunks keep the (chunk, n) score block in cache: ~4x faster than 2048 rows here.
+    # Small chunks keep the (chunk, n) score block in cache; large ones spill it to memory.
     block = np.empty((min(chunk, len(query)), len(ref32)), dtype=np.float32)
     for start in range(0, len(query), chunk):
         qb = query32[start:start + chunk]
@@ -130,8 +132,8 @@ def farthest_point_sampling(points: np.ndarray, count: int, first: int = 0) -> n
     chosen = np.empty(count, dtype=np.int64)
     chosen[0] = first
     # Squared distances pick the same points and skip a square root per point and step;
-    # one contiguous array per coordinate and preallocated buffers make a step ~4x
-    # cheaper than an (p, d) difference array (the same sums, in the same order).
+    # one contiguous array per coordinate and preallocated buffers spare each step the
+    # allocation of a (p, d) difference array (the same sums, in the same order).
     coords = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)  # (d, p)
     dist, step, scratch = np.empty(coords.shape[1]), np.empty(coords.shape[1]), np.empty(coords.shape[1])
     _squared_distances_to(coords, first, dist, scratch)
@@ -205,34 +207,6 @@ def procrustes_stiefel(X: np.ndarray, Y: np.ndarray, weights: np.ndarray) -> np.
     """
     U, _, Vt = np.linalg.svd(X.T @ (weights[:, None] * Y), full_matrices=False)
     return U @ Vt
-
-
-def spectral_icp(phi_partial: np.ndarray, mass_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray,
-                 ranks: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Progressive spectral ICP (ZoomOut-style, in the FSPM parametrisation).
-
-    Alternates the point-wise map (nearest neighbour of ``Phi_M[x, :r]`` among
-    rows of ``Psi_N Q``) and the best Stiefel ``Q`` for that map
-    (weighted Procrustes), with the rank r growing along ``ranks``: a small
-    rank first fixes the coarse layout, larger ranks add detail.
-
-    Args:
-        phi_partial: (p, k) float partial eigenvectors.
-        mass_partial: (p,) float partial vertex areas.
-        psi_full: (n, k) float full eigenvectors.
-        Q: (k, r0) float starting transform; its first columns seed the
-            first rank of the schedule.
-        ranks: non-decreasing ranks, each <= k.
-
-    Returns:
-        Q (k, ranks[-1]), match (p,) int64, residual (p,) float embedding distance.
-    """
-    k = psi_full.shape[1]
-    match, residual = spectral_map(phi_partial, psi_full, Q)
-    for r in ranks:
-        Q = procrustes_stiefel(psi_full[match, :k], phi_partial[:, :r], mass_partial)
-        match, residual = spectral_map(phi_partial, psi_full, Q)
-    return Q, match, residual
 
 
 def orientation_scorer(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
@@ -350,9 +324,10 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
     starting map's, the one the whole-body test chose. Mirroring a correctly
     mapped region reverses its triangles, so the score falls by about twice
     the region's share of them times the score; undoing a real swap leaves
-    it about level or raises it (on 70 FAUST scans, real repairs moved it by
-    at most 0.03, while one run that mirrored five regions in turn took it
-    from 0.53 to 0.12 and ended at 25.7 direct error).
+    it about level or raises it. Without the floor, mirrors of correctly
+    mapped regions can follow each other, each lowering the distortion a
+    little, until the map is largely mirrored; on FAUST scans real repairs
+    stayed well inside the slack while such a run fell far below it.
 
     Args:
         part_vertices: (p, 3) float.

@@ -58,8 +58,8 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr
     v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
     n = len(vertices)
     rows, cols, vals = [], [], []
-    # The cotangent of the angle at corner c weights the opposite edge (a, b).
-    for (a, b, c, pa, pb, pc) in ((1, 2, 0, v1, v2, v0), (2, 0, 1, v2, v0, v1), (0, 1, 2, v0, v1, v2)):
+    # The cotangent of the angle at corner c (position pc) weights the opposite edge (a, b).
+    for a, b, pa, pb, pc in ((1, 2, v1, v2, v0), (2, 0, v2, v0, v1), (0, 1, v0, v1, v2)):
         u, w = pa - pc, pb - pc
         cross = np.linalg.norm(np.cross(u, w), axis=1)
         cot = np.einsum("ij,ij->i", u, w) / np.maximum(cross, 1e-300)
@@ -121,11 +121,12 @@ def eigenbasis(L: sp.spmatrix, mass: np.ndarray, k: int) -> Eigenbasis:
     rng = np.random.default_rng(0)
     v0 = rng.standard_normal(n)
     try:
-        # L - sigma M is symmetric positive definite: a symmetric fill-reducing
-        # ordering without pivoting gives ~40 % sparser factors than eigsh's own
-        # LU (COLAMD), and a 1e-10 tolerance stops ARPACK ~20 % sooner while the
-        # eigenvectors agree with tol = 0 to ~1e-12; together ~35 % faster
-        # (0.25-0.26 s against 0.38-0.41 s on the 10k-vertex SHREC'16 null shapes).
+        # L - sigma M is symmetric positive definite, so it needs no pivoting: a
+        # symmetric fill-reducing ordering gives much sparser factors than eigsh's
+        # own LU (COLAMD, built for unsymmetric matrices), hence cheaper solves per
+        # Lanczos step; and a 1e-10 tolerance stops ARPACK sooner than machine
+        # precision would, while the eigenvectors still agree with those of
+        # tol = 0 to near round-off.
         lu = sla.splu((L - sigma * M).tocsc(), permc_spec="MMD_AT_PLUS_A",
                       options={"SymmetricMode": True, "DiagPivotThresh": 0.0})
         inverse = sla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)

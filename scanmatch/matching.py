@@ -5,13 +5,19 @@ map -> refinement) and owns the choices that make one default work across
 shapes: a common scale for both shapes, normalised eigenvalues and
 descriptor coefficients, and the rank rule. No file I/O except the
 optional eigenbasis cache.
+
+The spectral part of a match reads top-down: :func:`spectral_problem` does
+the vertex-sized work once (a :class:`SpectralProblem`);
+:func:`_all_candidates` schedules the solver starts (which seeds, whether
+further starts run speculatively on the second core); :func:`_candidates`
+solves and refines one candidate per seed; :func:`_pick` chooses the winner.
 """
 
 from __future__ import annotations
 
 import contextlib
-import numbers
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,72 +29,37 @@ from .descriptors import SHOT_DIM, shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
+from .options import MatchOptions
 from .orientation import orientation_operators
 from .parallel import SideJob, run_pair, shared_array, side_jobs_allowed
-from .solver import OrientationTerm, SolverOptions, objective, random_stiefel, solve_partial, solve_partial_batch
+from .solver import (
+    OrientationTerm,
+    SolverOptions,
+    SolverResult,
+    objective,
+    random_stiefel,
+    solve_partial,
+    solve_partial_batch,
+)
 
 
-@dataclass
-class MatchOptions:
-    """Every knob of :func:`match_partial`, with defaults measured on SHREC'16."""
+@contextlib.contextmanager
+def timed(timings: dict[str, float], key: str) -> Iterator[None]:
+    """Add the seconds the ``with`` block takes to ``timings[key]``.
 
-    k: int = 50
-    laplacian: str = "cotangent"
-    rank_rule: str = "area"          # "area" | "eigenvalues" | "full"
-    rank_cap: float = 0.9            # r <= rank_cap * k: the area ratio may exceed 1
-    shot_radius: float | None = None  # relative to sqrt(full area); None = area+resolution rule
-    mu: float = 1.0
-    max_iter: int = 150
-    inner_iter: int = 4
-    starts: int = 3                  # solver starts: the descriptor fit, then seeded random points
-    coarse_ks: tuple = ()            # also start every seed from these coarse sizes (>= k adds nothing; pipelines: 30)
-    coarse_rounds: int = 2           # refinement rounds of coarse candidates before lifting them to k
-    refine_rounds: int = 5
-    refine_fraction: float = 0.1
-    refine_max_anchors: int = 1000   # caps the data term, so refinement cost does not grow with the mesh
-    refine_keep: float = 0.9
-    refine_iter: int = 15            # MADMM iterations per refinement round
-    agreement: float = 0.05          # starts beyond two only if the first two maps differ by more (mean
-                                     # distance of the samples' images, units of sqrt(full area); 0 = all)
-    refine_orientation: bool = False  # the orientation term in the refinement rounds too (the descriptor
-                                      # solve sets the orientation; heat-kernel anchors keep it)
-    pick: str = "objective"          # winner: "objective" (lowest eq. 14) | "consensus" (the medoid map;
-                                     # needs 3+ candidates, the objective decides between 2)
-    icp_rounds: int = 0
-    heat_time: float = 3.0           # in units of 1 / (largest full eigenvalue)
-    orientation_weight: float = 2.0  # orientation-preserving term (Ren et al. 2018); 0 = off
-    orientation_functions: int = 8   # descriptor directions whose operators it uses
-    seed: int = 0
-    cache: bool = True
-    cache_dir: str | None = None
-    allow_disconnected: bool = False
-    workers: int = 0                 # processes per match: 1, or 2 (a forked child prepares half of the
-                                     # shapes and solves the third start while the first two are solved);
-                                     # 0 = 2 on a multi-core machine unless this is a multiprocessing worker
+    A stage that runs several times (both shapes, every basis size, the
+    speculative child's share) thus reports its sum.
+    """
+    t0 = time.perf_counter()
+    yield
+    add_timings(timings, {key: time.perf_counter() - t0})
 
-    def validate(self) -> None:
-        if self.k < 2:
-            raise InputError(f"k must be >= 2, got {self.k}")
-        if self.rank_rule not in ("area", "eigenvalues", "full"):
-            raise InputError(f"rank_rule must be 'area', 'eigenvalues' or 'full', got {self.rank_rule!r}")
-        if not 0 < self.rank_cap <= 1:
-            raise InputError(f"rank_cap must be in (0, 1], got {self.rank_cap}")
-        if self.refine_rounds < 0 or self.starts < 1 or self.max_iter < 1 or self.refine_iter < 1:
-            raise InputError("refine_rounds must be >= 0, starts, max_iter and refine_iter >= 1")
-        if not 0 < self.refine_fraction <= 1 or not 0 < self.refine_keep <= 1:
-            raise InputError("refine_fraction and refine_keep must be in (0, 1]")
-        if any(isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 2
-               for size in self.coarse_ks):
-            raise InputError(f"coarse_ks must be basis sizes >= 2, got {list(self.coarse_ks)}")
-        if not self.agreement >= 0:
-            raise InputError(f"agreement must be >= 0, got {self.agreement}")
-        if self.pick not in ("objective", "consensus"):
-            raise InputError(f"pick must be 'objective' or 'consensus', got {self.pick!r}")
-        if self.orientation_weight < 0 or self.orientation_functions < 1:
-            raise InputError("orientation_weight must be >= 0 and orientation_functions >= 1")
-        if isinstance(self.workers, bool) or not isinstance(self.workers, numbers.Integral) or \
-                not 0 <= self.workers <= 2:
-            raise InputError(f"workers must be 0 (auto), 1 or 2, got {self.workers!r}")
+
+def add_timings(into: dict[str, float], other: dict[str, float]) -> dict[str, float]:
+    """Add every stage of ``other`` to ``into`` (missing stages start at 0); returns ``into``."""
+    for key, seconds in other.items():
+        into[key] = into.get(key, 0.0) + seconds
+    return into
 
 
 @dataclass
@@ -103,8 +74,8 @@ class MatchResult:
         refine_iterations: MADMM iterations over all refinement rounds.
         objective: eq. 14 objective (descriptor data term) of the chosen
             candidate's final Q (the selection criterion of ``pick="objective"``).
-        timings: seconds per stage (laplacian, eigen, descriptors, solver,
-            refine, map, total).
+        timings: plain dict of seconds per stage (laplacian, eigen,
+            descriptors, prepare, orientation, solver, refine, map, total).
         candidates, candidate_objectives: every candidate's final Q, in the
             order seeds at k, then seeds at each coarse size, and its
             objective (for diagnosing the pick); ``chosen`` indexes the winner.
@@ -118,13 +89,14 @@ class MatchResult:
     refine_iterations: int
     objective: float
     timings: dict = field(default_factory=dict)
-    partial: "PreparedShape | None" = None  # the prepared shapes, reusable by callers
-    full: "PreparedShape | None" = None
+    partial: PreparedShape | None = None  # the prepared shapes, reusable by callers
+    full: PreparedShape | None = None
     candidates: np.ndarray | None = None            # (c, k, r) every candidate's final Q
     candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (the lowest wins by default)
     chosen: int | None = None                       # index of the winner in candidates (either pick)
 
     def report(self) -> dict:
+        """The scalar figures of the match, timings rounded to 0.1 ms (for JSON reports)."""
         return {"k": self.k, "rank": self.rank, "iterations": self.iterations,
                 "refine_iterations": self.refine_iterations, "objective": self.objective,
                 "timings": {key: round(v, 4) for key, v in self.timings.items()}}
@@ -174,7 +146,7 @@ class PreparedShape:
 
 
 def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
-                  timings: dict | None = None) -> PreparedShape:
+                  timings: dict[str, float] | None = None) -> PreparedShape:
     """Validate ``mesh``, compute (or load) its eigenbasis and its SHOT field.
 
     Args:
@@ -200,7 +172,7 @@ def prepare_shape(mesh: Mesh, options: MatchOptions, unit: float, radius: float,
 
 
 def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float, radius: float,
-                   timings: dict | None = None) -> tuple[PreparedShape, PreparedShape]:
+                   timings: dict[str, float] | None = None) -> tuple[PreparedShape, PreparedShape]:
     """:func:`prepare_shape` for both shapes of a match, on two cores when
     ``options.workers`` allows.
 
@@ -208,7 +180,7 @@ def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float
     of the matcher's vertex-sized work. A forked child computes the part's
     eigenbasis and the full shape's SHOT while this process does the other
     two, which splits the work about evenly (the full shape's eigenbasis
-    alone would leave the child idle half the time).
+    alone would leave the child idle much of the time).
 
     Returns:
         (prepared part, prepared full shape), the same bits either way;
@@ -221,7 +193,7 @@ def prepare_shapes(partial: Mesh, full: Mesh, options: MatchOptions, unit: float
 
 
 def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, unit: float, radius: float,
-                            timings: dict) -> tuple[PreparedShape, PreparedShape]:
+                            timings: dict[str, float]) -> tuple[PreparedShape, PreparedShape]:
     """:func:`prepare_shapes` of two meshes that passed ``validate_mesh``."""
     _check_size(partial, options)
     _check_size(full, options)
@@ -230,8 +202,8 @@ def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, un
     # The full SHOT field is written in place: by a forked child, into shared memory (no pickling).
     full_descriptors = (shared_array if side_jobs else np.empty)((full.n_vertices, SHOT_DIM))
 
-    def child_half() -> tuple[Eigenbasis, dict]:
-        child_timings: dict = {}
+    def child_half() -> tuple[Eigenbasis, dict[str, float]]:
+        child_timings: dict[str, float] = {}
         basis = _shape_basis(part_points, partial.faces, options, child_timings)
         _shape_descriptors(full_points, full.faces, radius, child_timings, out=full_descriptors)
         return basis, child_timings
@@ -241,8 +213,7 @@ def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, un
         lambda: (_shape_basis(full_points, full.faces, options, timings),
                  _shape_descriptors(part_points, partial.faces, radius, timings)),
         child_half, side_jobs)
-    for key, value in child_timings.items():
-        timings[key] = timings.get(key, 0.0) + value
+    add_timings(timings, child_timings)
     return (_prepared(partial, part_points, partial_basis, partial_descriptors),
             _prepared(full, full_points, full_basis, full_descriptors))
 
@@ -252,25 +223,22 @@ def _check_size(mesh: Mesh, options: MatchOptions) -> None:
         raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {options.k}")
 
 
-def _shape_basis(points: np.ndarray, faces: np.ndarray, options: MatchOptions, timings: dict) -> Eigenbasis:
+def _shape_basis(points: np.ndarray, faces: np.ndarray, options: MatchOptions,
+                 timings: dict[str, float]) -> Eigenbasis:
     """The eigenbasis of a shape in canonical coordinates (from the cache when allowed)."""
     cache_dir = (Path(options.cache_dir) if options.cache_dir else None) if options.cache else False
-    t: dict = {}
+    own: dict[str, float] = {}  # cached_eigenbasis sets its stages; this shape's are added to the others'
     with threadpool_limits(limits=1, user_api="blas"):
-        basis = cached_eigenbasis(points, faces, options.k, options.laplacian, cache_dir, t)
-    for key in ("laplacian", "eigen"):
-        timings[key] = timings.get(key, 0.0) + t[key]
+        basis = cached_eigenbasis(points, faces, options.k, options.laplacian, cache_dir, own)
+    add_timings(timings, own)
     return basis
 
 
-def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, timings: dict,
+def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, timings: dict[str, float],
                        out: np.ndarray | None = None) -> np.ndarray:
     """(n, 352) SHOT field of a shape in canonical coordinates (written into ``out`` when given)."""
-    t0 = time.perf_counter()
-    with threadpool_limits(limits=1, user_api="blas"):
-        descriptors = shot(points, faces, radius, out=out)
-    timings["descriptors"] = timings.get("descriptors", 0.0) + time.perf_counter() - t0
-    return descriptors
+    with timed(timings, "descriptors"), threadpool_limits(limits=1, user_api="blas"):
+        return shot(points, faces, radius, out=out)
 
 
 def _prepared(mesh: Mesh, points: np.ndarray, basis: Eigenbasis, descriptors: np.ndarray) -> PreparedShape:
@@ -313,7 +281,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     opts = options or MatchOptions()
     opts.validate()
     t_start = time.perf_counter()
-    timings: dict = {}
+    timings: dict[str, float] = {}
     validate_mesh(full, allow_disconnected=opts.allow_disconnected)
     validate_mesh(partial, allow_disconnected=opts.allow_disconnected)
     area_ratio = surface_area(partial.vertices, partial.faces) / surface_area(full.vertices, full.faces)
@@ -323,164 +291,64 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
                          f"share units (millimetres against metres gives 1e6)")
     unit = common_unit(full)
     radius = descriptor_radius(full, opts, unit)
-    t0 = time.perf_counter()
-    prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
-    timings["prepare"] = time.perf_counter() - t0  # wall time; the stages above are summed over both shapes
+    with timed(timings, "prepare"):  # wall time; the stages inside are summed over both shapes
+        prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
     return result
 
 
-def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOptions) -> MatchResult:
-    """The spectral part of the matcher: solve, map, refine (no vertex-sized solve)."""
-    opts = options
-    timings: dict = {}
-    t_start = time.perf_counter()
-    with threadpool_limits(limits=1, user_api="blas"):
-        phi, psi = partial.basis, full.basis  # both already in the common unit
-        evals, A, B, r = spectral_problem(partial, full, opts)
-        t0 = time.perf_counter()
-        orientation = orientation_term(partial, full, A, B, r, opts)
-        timings["orientation"] = time.perf_counter() - t0
-        samples = refinement_samples(partial, opts)
-        problem = (evals, A, B, r, samples, orientation)
-        seeds = list(range(opts.seed, opts.seed + opts.starts))
-        # With the objective pick, the first two candidates decide whether more starts
-        # are needed: when their maps agree a third rarely wins, when they disagree it
-        # is solved too (SHREC'16, two seed sets: 3.43 / 6.89 and 3.74 / 6.36, against
-        # 3.45 / 6.43 and 3.78 / 6.13 with every start, at ~75 % of the solver time).
-        adaptive = opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
-        with contextlib.ExitStack() as stack:
-            further = None
-            if adaptive and side_jobs_allowed(opts.workers):
-                # The further starts begin at once on the second core, in case the first two disagree
-                # (the same bits as solving them afterwards here; the child is killed when they agree).
-                further = stack.enter_context(SideJob("solving the further starts", _further_candidates,
-                                                      partial, full, opts, problem, seeds[2:]))
-            Qs, first_results, refine_iterations = _candidates(partial, full, opts, problem,
-                                                               seeds[:2] if adaptive else seeds, timings)
-            if adaptive and _map_disagreement(phi, psi, full.positions, Qs[:2], samples) > opts.agreement:
-                more, more_results, more_iterations, more_timings = \
-                    further.result() if further else _further_candidates(partial, full, opts, problem, seeds[2:])
-                Qs, first_results = np.concatenate([Qs, more]), first_results + more_results
-                refine_iterations += more_iterations
-                for key, value in more_timings.items():  # summed over both processes, like preparation
-                    timings[key] = timings.get(key, 0.0) + value
-        t0 = time.perf_counter()
-        objectives = objective(Qs, evals, A[:r], B, opts.mu)
-        best = int(np.argmin(objectives))
-        if opts.pick == "consensus" and len(Qs) > 2:  # two candidates have no medoid
-            best = _consensus_pick(phi, psi, full.positions, Qs, samples)
-        Q = Qs[best]
-        if opts.icp_rounds:
-            ranks = list(np.linspace(max(2, r // 2), r, opts.icp_rounds).round().astype(int))
-            Q, _, _ = corr.spectral_icp(phi.evecs, phi.mass, psi.evecs, Q, ranks)
-        timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
-        t0 = time.perf_counter()
-        match, _ = corr.spectral_map(phi.evecs, psi.evecs, Q)
-        timings["map"] = time.perf_counter() - t0
-        iterations = sum(res.iterations for res in first_results)
-    timings["total"] = time.perf_counter() - t_start
-    return MatchResult(map=match, Q=Q, k=opts.k, rank=r, iterations=iterations,
-                       refine_iterations=refine_iterations, objective=float(objectives[best]), timings=timings,
-                       candidates=Qs, candidate_objectives=objectives, chosen=best)
+@dataclass(frozen=True, eq=False)
+class SpectralProblem:
+    """The normalised eq. 14 inputs of one match: the vertex-sized work, done once.
 
+    Every start and every refinement round of the match reads it; the forked
+    child that solves further starts inherits it as it is.
 
-def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: tuple, seeds: list,
-                timings: dict, descriptor_first: bool = True) -> tuple[np.ndarray, list, int]:
-    """Solve and refine one candidate per seed: (Qs (c, k, r), solver results, refinement iterations).
-
-    Each seed is solved at the full k and, with coarse_ks, from coarse bases
-    (the seeds of one basis size as one batch). The coarse ones take their
-    first rounds of refinement at their own size and are then lifted to the
-    full basis; all candidates finish the refinement side by side. With
-    ``descriptor_first`` the first seed's start is :func:`descriptor_start`.
-    Each start takes its own steps; its batch mates change only round-off.
+    Attributes:
+        evals: (k,) float full-shape eigenvalues scaled to max 1.
+        A: (k, q) float part descriptor coefficients, divided by B's mean
+            column norm (so mu ~ 1 works at any size).
+        B: (k, q) float full-shape descriptor coefficients, same scale.
+        rank: the reduced rank r (the part's map uses its first r basis functions).
+        samples: (s,) int64 part vertices whose matches drive refinement
+            (:func:`refinement_samples`).
+        orientation: operators of the orientation term, or None when
+            ``orientation_weight`` is 0.
     """
-    evals, A, B, r, samples, orientation = problem
-    phi, psi = partial.basis, full.basis
-    solver_opts = _solver_options(opts, opts.max_iter)
-    sizes = list(dict.fromkeys(min(size or opts.k, opts.k) for size in [None, *opts.coarse_ks]))
-    coarse_rounds = min(opts.coarse_rounds, opts.refine_rounds)
-    first_results, lifted, refine_iterations = [], [], 0
-    for k0 in sizes:
-        phi0, psi0 = _truncate(phi, k0), _truncate(psi, k0)
-        evals0 = psi0.evals / psi0.evals[-1]
-        r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
-        t0 = time.perf_counter()
-        starts = ([descriptor_start(A[:r0], B[:k0])] if descriptor_first else []) + \
-            [random_stiefel(k0, r0, seed) for seed in seeds[int(descriptor_first):]]
-        results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, np.stack(starts), options=solver_opts,
-                                      orientation=orientation)
-        timings["solver"] = timings.get("solver", 0.0) + time.perf_counter() - t0
-        first_results += results
-        t0 = time.perf_counter()
-        # The first rounds at the candidate's own size, so that all have had as
-        # many when they join one batch at k for the rest.
-        Qs, n_iter = _refine(phi0, psi0, evals0, np.stack([res.Q for res in results]), r0, samples, opts,
-                             coarse_rounds, orientation)
-        refine_iterations += int(n_iter.sum())
-        if k0 < opts.k:
-            # Coarse to fine: each coarse map initialises the full basis (Procrustes).
-            fine = []
-            for Q in Qs:
-                sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
-                fine.append(corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r],
-                                                    np.ones(len(samples))))
-            Qs = np.stack(fine)
-        lifted.append(Qs)
-        timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
-    t0 = time.perf_counter()
-    # Every candidate finishes: pruning to the 2 or 3 lowest objectives after
-    # the coarse rounds measured clearly worse on SHREC'16 cuts.
-    Qs, n_iter = _refine(phi, psi, evals, np.concatenate(lifted), r, samples, opts,
-                         opts.refine_rounds - coarse_rounds, orientation)
-    timings["refine"] = timings.get("refine", 0.0) + time.perf_counter() - t0
-    return Qs, first_results, refine_iterations + int(n_iter.sum())
+
+    evals: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    rank: int
+    samples: np.ndarray
+    orientation: OrientationTerm | None
 
 
-def _further_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: tuple,
-                        seeds: list) -> tuple[np.ndarray, list, int, dict]:
-    """:func:`_candidates` of the starts beyond the first two (random ones), with their own timings."""
-    timings: dict = {}
-    with threadpool_limits(limits=1, user_api="blas"):
-        return (*_candidates(partial, full, opts, problem, seeds, timings, descriptor_first=False), timings)
-
-
-def descriptor_start(A_r: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """The Stiefel point whose map best fits the descriptors in the least-squares sense.
-
-    ``argmin_{Q^T Q = I} ||Q^T B - A_r||_F``: the polar factor of ``B A_r^T``
-    (Procrustes). It ignores the off-diagonal term and the robust l2,1 norm,
-    but starts the solver in the descriptors' basin; on SHREC'16 it lowered
-    holes errors over two seed sets (see the README).
+def spectral_problem(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
+                     samples: np.ndarray | None = None,
+                     timings: dict[str, float] | None = None) -> SpectralProblem:
+    """The :class:`SpectralProblem` of two prepared shapes.
 
     Args:
-        A_r: (r, q) float part coefficients (first r rows); B: (k, q) float full ones.
-
-    Returns:
-        (k, r) float with orthonormal columns.
+        partial, full: the prepared shapes (both in the common unit).
+        opts: matcher options (k, rank rule, orientation term, refinement samples).
+        samples: (s,) int part vertices for refinement; by default
+            :func:`refinement_samples` of ``partial``.
+        timings: receives the ``orientation`` seconds.
     """
-    return corr.procrustes_stiefel(B.T, A_r.T, np.ones(B.shape[1]))
-
-
-def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:
-    """The fixed, well-spread part vertices whose matches drive refinement."""
-    count = min(opts.refine_max_anchors, max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
-    return corr.farthest_point_sampling(partial.mesh.vertices, count)
-
-
-def spectral_problem(partial: PreparedShape, full: PreparedShape,
-                     opts: MatchOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """The normalised eq. 14 inputs: eigenvalues (k,) scaled to max 1, descriptor
-    coefficients A, B (k, q) divided by B's mean column norm (so mu ~ 1 works
-    at any size), and the rank r."""
     phi, psi = partial.basis, full.basis
     A, B = phi.project(partial.descriptors), psi.project(full.descriptors)
     norm = np.linalg.norm(B, axis=0).mean()
+    A, B = A / norm, B / norm
     r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
-    return psi.evals / psi.evals[-1], A / norm, B / norm, r
+    with timed({} if timings is None else timings, "orientation"):
+        orientation = orientation_term(partial, full, A, B, r, opts)
+    if samples is None:
+        samples = refinement_samples(partial, opts)
+    return SpectralProblem(evals=psi.evals / psi.evals[-1], A=A, B=B, rank=r, samples=samples,
+                           orientation=orientation)
 
 
 def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray, B: np.ndarray, r: int,
@@ -492,7 +360,15 @@ def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray,
     part's and the full shape's functions correspond wherever the
     descriptors do. Both sets share one scale: the full operators' mean norm.
     (Computing the part's operators in a forked child saved nothing: the two
-    processes slowed each other by ~25 %.)
+    processes slowed each other down by about as much as the split gained.)
+
+    Args:
+        A: (k, q) float normalised part coefficients; B: (k, q) float full ones.
+        r: the reduced rank (the part's operators act on its first r basis functions).
+
+    Returns:
+        OrientationTerm with full (m, k, k) and part (m, r, r) operators,
+        m = min(orientation_functions, q, k); None when the term is off.
     """
     if opts.orientation_weight <= 0:
         return None
@@ -507,22 +383,225 @@ def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray,
     return OrientationTerm(full=O_full / scale, part=O_part / scale)
 
 
-def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, samples: np.ndarray,
-                     problem: tuple, orientation: OrientationTerm | None = None) -> tuple[np.ndarray, int]:
-    """One start of the spectral part: the descriptor solve at k, then every refinement round.
+def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:
+    """The fixed, well-spread part vertices whose matches drive refinement: (s,) int64.
+
+    s is ``refine_fraction`` of the part's vertices, at most
+    ``refine_max_anchors`` (so that refinement costs the same on any mesh).
+    """
+    count = min(opts.refine_max_anchors, max(1, round(opts.refine_fraction * partial.mesh.n_vertices)))
+    return corr.farthest_point_sampling(partial.mesh.vertices, count)
+
+
+def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOptions) -> MatchResult:
+    """The spectral part of the matcher: solve, refine, pick, map (no vertex-sized solve).
+
+    Returns:
+        MatchResult without the prepared shapes; its timings hold the
+        orientation, solver, refine, map and total seconds.
+    """
+    opts = options
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    with threadpool_limits(limits=1, user_api="blas"):
+        problem = spectral_problem(partial, full, opts, timings=timings)
+        seeds = list(range(opts.seed, opts.seed + opts.starts))
+        found = _all_candidates(partial, full, opts, problem, seeds, timings)
+        with timed(timings, "refine"):  # the pick compares refined candidates: part of refinement
+            objectives, best = _pick(partial, full, opts, problem, found.Qs)
+        Q = found.Qs[best]
+        with timed(timings, "map"):
+            match, _ = corr.spectral_map(partial.basis.evecs, full.basis.evecs, Q)
+    timings["total"] = time.perf_counter() - t_start
+    return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
+                       refine_iterations=found.refine_iterations, objective=float(objectives[best]),
+                       timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best)
+
+
+@dataclass
+class _Candidates:
+    """Refined candidate maps of one match, in seed order (seeds at k, then at each coarse size).
+
+    Attributes:
+        Qs: (c, k, r) float final basis transforms.
+        results: the c descriptor solves (before refinement).
+        refine_iterations: MADMM iterations of all c over all refinement rounds.
+    """
+
+    Qs: np.ndarray
+    results: list[SolverResult]
+    refine_iterations: int
+
+    @property
+    def solver_iterations(self) -> int:
+        """MADMM iterations of the c descriptor solves."""
+        return sum(res.iterations for res in self.results)
+
+    def joined(self, later: _Candidates) -> _Candidates:
+        """These candidates followed by ``later``'s."""
+        return _Candidates(np.concatenate([self.Qs, later.Qs]), self.results + later.results,
+                           self.refine_iterations + later.refine_iterations)
+
+
+def _adaptive_starts(opts: MatchOptions) -> bool:
+    """Whether the first two candidates decide if the further starts are solved at all.
+
+    When the first two maps agree a further start rarely wins the objective
+    pick, so it is skipped; when they disagree it is solved too. On SHREC'16
+    that kept the errors close to those of solving every start for a good
+    part less solver time. Not for the consensus pick (a medoid needs every
+    candidate), nor with coarse bases (candidates are solved in batches per
+    basis size, not seed by seed), nor for two starts or fewer.
+    """
+    return opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
+
+
+def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
+                    seeds: list[int], timings: dict[str, float]) -> _Candidates:
+    """Every candidate the pick chooses from: the scheduling of :func:`_candidates`.
+
+    Without :func:`_adaptive_starts`, one candidate per seed. With it, the
+    first two seeds, then the rest only when those two maps disagree by more
+    than ``opts.agreement``; when side jobs are allowed the rest start at once
+    in a forked child, in case they are needed (the same bits as solving them
+    afterwards here; the child is killed when the first two agree).
+    """
+    if not _adaptive_starts(opts):
+        return _candidates(partial, full, opts, problem, seeds, timings)
+    with contextlib.ExitStack() as stack:
+        further = None
+        if side_jobs_allowed(opts.workers):
+            further = stack.enter_context(SideJob("solving the further starts", _further_candidates,
+                                                  partial, full, opts, problem, seeds[2:]))
+        first = _candidates(partial, full, opts, problem, seeds[:2], timings)
+        gap = _map_disagreement(partial.basis, full.basis, full.positions, first.Qs, problem.samples)
+        if not gap > opts.agreement:
+            return first
+        more, more_timings = (further.result() if further
+                              else _further_candidates(partial, full, opts, problem, seeds[2:]))
+    add_timings(timings, more_timings)  # summed over both processes, like preparation
+    return first.joined(more)
+
+
+def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
+          Qs: np.ndarray) -> tuple[np.ndarray, int]:
+    """The eq. 14 objectives (c,) of candidates Qs (c, k, r) and the index of the winner.
+
+    ``pick="objective"``: the lowest objective. ``pick="consensus"``: the
+    candidate whose map the others agree with (the medoid), because the
+    objective alone can prefer a part laid on its mirror image; two
+    candidates have no medoid, so there the objective decides.
+    """
+    objectives = objective(Qs, problem.evals, problem.A[:problem.rank], problem.B, opts.mu)
+    best = int(np.argmin(objectives))
+    if opts.pick == "consensus" and len(Qs) > 2:
+        best = _consensus_pick(partial.basis, full.basis, full.positions, Qs, problem.samples)
+    return objectives, best
+
+
+def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
+                seeds: list[int], timings: dict[str, float], descriptor_first: bool = True) -> _Candidates:
+    """Solve and refine one candidate per seed (per basis size).
+
+    Each seed is solved at the full k and, with coarse_ks, from coarse bases
+    (the seeds of one basis size as one batch). The coarse ones take their
+    first rounds of refinement at their own size and are then lifted to the
+    full basis; all candidates finish the refinement side by side. With
+    ``descriptor_first`` the first seed's start is :func:`descriptor_start`.
+    Each start takes its own steps; its batch mates change only round-off.
+
+    Returns:
+        _Candidates with Qs (len(seeds) * basis sizes, k, r); ``timings``
+        receives the solver and refine seconds.
+    """
+    A, B, samples, orientation = problem.A, problem.B, problem.samples, problem.orientation
+    phi, psi = partial.basis, full.basis
+    solver_opts = _solver_options(opts, opts.max_iter)
+    sizes = list(dict.fromkeys(min(size or opts.k, opts.k) for size in [None, *opts.coarse_ks]))
+    coarse_rounds = min(opts.coarse_rounds, opts.refine_rounds)
+    first_results, lifted, refine_iterations = [], [], 0
+    for k0 in sizes:
+        phi0, psi0 = _truncate(phi, k0), _truncate(psi, k0)
+        evals0 = psi0.evals / psi0.evals[-1]
+        r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
+        with timed(timings, "solver"):
+            starts = ([descriptor_start(A[:r0], B[:k0])] if descriptor_first else []) + \
+                [random_stiefel(k0, r0, seed) for seed in seeds[int(descriptor_first):]]
+            results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, np.stack(starts), options=solver_opts,
+                                          orientation=orientation)
+        first_results += results
+        with timed(timings, "refine"):
+            # The first rounds at the candidate's own size, so that all have had as
+            # many when they join one batch at k for the rest.
+            Qs, n_iter = _refine(phi0, psi0, evals0, np.stack([res.Q for res in results]), r0, samples, opts,
+                                 coarse_rounds, orientation)
+            refine_iterations += int(n_iter.sum())
+            if k0 < opts.k:
+                Qs = _lifted(phi0, psi0, phi, psi, Qs, samples, problem.rank)
+            lifted.append(Qs)
+    with timed(timings, "refine"):
+        # Every candidate finishes: pruning to the few lowest objectives after the
+        # coarse rounds measured clearly worse on SHREC'16 cuts (a coarse candidate's
+        # objective there does not yet tell which one ends best).
+        Qs, n_iter = _refine(phi, psi, problem.evals, np.concatenate(lifted), problem.rank, samples, opts,
+                             opts.refine_rounds - coarse_rounds, orientation)
+    return _Candidates(Qs, first_results, refine_iterations + int(n_iter.sum()))
+
+
+def _lifted(phi0: Eigenbasis, psi0: Eigenbasis, phi: Eigenbasis, psi: Eigenbasis, Qs: np.ndarray,
+            samples: np.ndarray, r: int) -> np.ndarray:
+    """Coarse to fine: the (b, k, r) transforms whose maps of the samples match those of
+    the coarse (b, k0, r0) ones (Procrustes on the samples' matches)."""
+    fine = []
+    for Q in Qs:
+        sample_match, _ = corr.spectral_map(phi0.evecs, psi0.evecs, Q, rows=samples)
+        fine.append(corr.procrustes_stiefel(psi.evecs[sample_match], phi.evecs[samples, :r],
+                                            np.ones(len(samples))))
+    return np.stack(fine)
+
+
+def _further_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
+                        seeds: list[int]) -> tuple[_Candidates, dict[str, float]]:
+    """:func:`_candidates` of the starts beyond the first two (random ones), with their own
+    timings (so that a forked child can send both back)."""
+    timings: dict[str, float] = {}
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _candidates(partial, full, opts, problem, seeds, timings, descriptor_first=False), timings
+
+
+def descriptor_start(A_r: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The Stiefel point whose map best fits the descriptors in the least-squares sense.
+
+    ``argmin_{Q^T Q = I} ||Q^T B - A_r||_F``: the polar factor of ``B A_r^T``
+    (Procrustes). It ignores the off-diagonal term and the robust l2,1 norm,
+    but starts the solver in the descriptors' basin instead of wherever a
+    random point lies, which lowered the errors on SHREC'16's holes shapes
+    for more than one seed set (see the README).
+
+    Args:
+        A_r: (r, q) float part coefficients (first r rows); B: (k, q) float full ones.
+
+    Returns:
+        (k, r) float with orthonormal columns.
+    """
+    return corr.procrustes_stiefel(B.T, A_r.T, np.ones(B.shape[1]))
+
+
+def solve_and_refine(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
+                     problem: SpectralProblem) -> tuple[np.ndarray, int]:
+    """One start of the spectral part: the descriptor solve at k from seed ``opts.seed``,
+    then every refinement round (driven by ``problem.samples``).
 
     Args:
         problem: ``spectral_problem(partial, full, opts)`` (vertex-sized work, done once).
-        orientation: ``orientation_term(...)`` of the same problem, or None.
 
     Returns:
         Q (k, r) and the MADMM iterations run in all.
     """
-    evals, A, B, r = problem
-    res = solve_partial(evals, A, B, r, seed=opts.seed, orientation=orientation,
-                        options=_solver_options(opts, opts.max_iter))
-    Qs, iterations = _refine(partial.basis, full.basis, evals, res.Q[None], r, samples, opts, opts.refine_rounds,
-                             orientation)
+    res = solve_partial(problem.evals, problem.A, problem.B, problem.rank, seed=opts.seed,
+                        orientation=problem.orientation, options=_solver_options(opts, opts.max_iter))
+    Qs, iterations = _refine(partial.basis, full.basis, problem.evals, res.Q[None], problem.rank, problem.samples,
+                             opts, opts.refine_rounds, problem.orientation)
     return Qs[0], res.iterations + int(iterations[0])
 
 
@@ -600,8 +679,9 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray,
     return Qs, iterations
 
 
-def geodesic_solver(shape: PreparedShape):
-    """The shape's prefactored heat-method distance solver, built once and kept."""
+def geodesic_solver(shape: PreparedShape) -> object:
+    """The shape's prefactored heat-method distance solver (``compute_distance(source) -> (n,)``),
+    built once and kept."""
     if shape.geodesic_solver is None:
         from .evaluation import heat_distance_solver
 
@@ -610,7 +690,7 @@ def geodesic_solver(shape: PreparedShape):
 
 
 def part_geodesics(shape: PreparedShape, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Geodesics on the part from ``count`` well-spread sources: (count, p), sources."""
+    """Geodesics on the part from ``count`` well-spread sources: (count, p) float, sources (count,) int64."""
     sources = corr.farthest_point_sampling(shape.mesh.vertices, count)
     solver = geodesic_solver(shape)
     return np.array([solver.compute_distance(int(s)) for s in sources]), sources

@@ -43,7 +43,8 @@ class SolverOptions:
     tol_rel: float = 1e-4
     adapt_rho: bool = True
     orientation_weight: float = 0.0  # weight of the orientation term (needs operators)
-    keep_history: bool = False       # record the objective at every iteration (diagnostics; costs ~5 %)
+    keep_history: bool = False       # record the objective at every iteration (diagnostics; costs one
+                                     # objective evaluation per iteration)
 
 
 @dataclass
@@ -185,8 +186,9 @@ def polar_retraction(X: np.ndarray) -> np.ndarray:
 
     After a small tangent step X^T X = I + O(t^2), where Newton-Schulz
     iterations ``X <- X (3I - X^T X) / 2`` converge quadratically using two
-    tiny matrix products each: ~30x cheaper than an SVD call at k ~ 50. Far
-    from the manifold it falls back to the SVD.
+    tiny matrix products each, far cheaper than an SVD call at the matcher's
+    sizes (k ~ 50), where a call's overhead dominates. Far from the manifold
+    it falls back to the SVD.
     """
     r = X.shape[-1]
     for _ in range(NS_STEPS):
@@ -363,13 +365,14 @@ def _q_step(Q, evals, BBt, BCt, rho, n_steps, step, orient=None, fixed=None):
             sel = None if len(idx) == b else idx  # all accepted at once: no gathering copies
             rgn = riemannian(Xn, gn)
             s_, y_ = Xn - _rows(Q, sel), rgn - _rows(rg, sel)
-            # The short Barzilai-Borwein step s.y / y.y: the long one, s.s / s.y, failed
-            # the Armijo test on ~40 % of steps (the Q-step's function changes with Z and
-            # U between calls); the short one passes ~97 % at no loss of objective.
+            # The short Barzilai-Borwein step s.y / y.y: the long one, s.s / s.y, often
+            # failed the Armijo test (the Q-step's function changes with Z and U between
+            # calls, so the last step overestimates the next); the short one nearly
+            # always passes, at no loss of objective, and saves the backtracking.
             sy, yy = np.abs(_inner(s_, y_)), _inner(y_, y_)
             bb = sy / np.where(yy > 1e-30, yy, 1.0)
             trial = np.where((sy > 1e-30) & (yy > 1e-30), bb, _rows(t, sel) * 2.0)
-            step[idx] = np.minimum(np.maximum(trial, 1e-8), 1e8)  # np.clip costs ~3x more here
+            step[idx] = np.minimum(np.maximum(trial, 1e-8), 1e8)  # np.clip's overhead is larger on tiny arrays
             if sel is None:
                 Q, f, rg, f0, g0 = Xn, fn, rgn, fn0, gn0
             else:

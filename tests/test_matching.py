@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 
-from data_tools.shapes import random_rigid_motion, ridged_sphere
+from data_tools.shapes import ridged_sphere
 from scanmatch import evaluation as ev
 from scanmatch import io
-from scanmatch.bench import _cut
 from scanmatch.errors import InputError
 from scanmatch.matching import MatchOptions, match_partial
-from scanmatch.mesh import Mesh, surface_area
+from scanmatch.mesh import Mesh, random_rigid_motion, submesh, surface_area
 
 FAST = dict(k=30, cache=False, refine_rounds=3, starts=2)
 
@@ -22,7 +21,7 @@ def bumpy():
 
 @pytest.fixture(scope="module")
 def bumpy_part(bumpy):
-    return _cut(bumpy, bumpy.vertices[:, 0] < 0.55)
+    return submesh(bumpy, bumpy.vertices[:, 0] < 0.55)
 
 
 def _mean_euclidean_error(full: Mesh, match: np.ndarray, truth: np.ndarray) -> float:
@@ -31,7 +30,7 @@ def _mean_euclidean_error(full: Mesh, match: np.ndarray, truth: np.ndarray) -> f
 
 
 def _part_truth(full: Mesh, part: Mesh) -> np.ndarray:
-    # _cut keeps vertex order, so part vertex i is the i-th kept full vertex.
+    # submesh keeps vertex order, so part vertex i is the i-th kept full vertex.
     lookup = {tuple(p): i for i, p in enumerate(full.vertices)}
     return np.array([lookup[tuple(p)] for p in part.vertices])
 
@@ -52,6 +51,10 @@ def test_partial_match_is_accurate(bumpy, bumpy_part):
     best = int(np.argmin(res.candidate_objectives))
     assert res.objective == res.candidate_objectives[best]
     np.testing.assert_array_equal(res.Q, res.candidates[best])
+    # Reports and benchmarks read the stages from a plain dict of seconds.
+    assert type(res.timings) is dict and all(type(v) is float and v >= 0 for v in res.timings.values())
+    assert set(res.timings) == {"laplacian", "eigen", "descriptors", "prepare", "orientation", "solver", "refine",
+                                "map", "total"}
 
 
 def test_map_invariant_to_rigid_motion_and_common_scale(bumpy, bumpy_part):
@@ -182,3 +185,53 @@ def test_third_start_only_when_the_first_two_disagree(bumpy, bumpy_part):
     assert _mean_euclidean_error(bumpy, agreeing.map, _part_truth(bumpy, bumpy_part)) < 0.05
     with pytest.raises(InputError, match="agreement"):
         MatchOptions(agreement=-0.1).validate()
+
+
+def test_timings_add_up_per_stage():
+    from scanmatch.matching import add_timings, timed
+
+    timings = {"solver": 1.0}
+    with timed(timings, "solver"):
+        pass
+    with timed(timings, "map"):
+        pass
+    assert list(timings) == ["solver", "map"] and timings["solver"] >= 1.0 and timings["map"] >= 0.0
+    assert add_timings(timings, {"solver": 2.0, "refine": 0.5}) is timings
+    assert timings["refine"] == 0.5 and timings["solver"] >= 3.0
+
+
+def test_one_start_from_a_spectral_problem(bumpy, bumpy_part):
+    import dataclasses
+
+    from scanmatch.matching import (
+        SpectralProblem,
+        common_unit,
+        descriptor_radius,
+        prepare_shapes,
+        refinement_samples,
+        solve_and_refine,
+        spectral_problem,
+    )
+
+    opts = MatchOptions(**FAST)
+    part, full = prepare_shapes(bumpy_part, bumpy, opts, common_unit(bumpy), descriptor_radius(bumpy, opts))
+    timings = {}
+    problem = spectral_problem(part, full, opts, timings=timings)
+    assert isinstance(problem, SpectralProblem) and set(timings) == {"orientation"}
+    k, q = opts.k, part.descriptors.shape[1]
+    assert problem.evals.shape == (k,) and problem.evals.max() == 1.0
+    assert problem.A.shape == problem.B.shape == (k, q) and 2 <= problem.rank < k
+    np.testing.assert_array_equal(problem.samples, refinement_samples(part, opts))
+    assert problem.orientation.full.shape[1:] == (k, k)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        problem.rank = 3  # shared by every start (and a forked child): not to be changed on the way
+    Q, iterations = solve_and_refine(part, full, opts, problem)
+    assert Q.shape == (k, problem.rank) and iterations > 0
+    np.testing.assert_allclose(Q.T @ Q, np.eye(problem.rank), atol=1e-10)
+    # The caller's own refinement samples (the scaling benchmark reuses a coarse mesh's).
+    fewer = spectral_problem(part, full, opts, samples=problem.samples[::2])
+    np.testing.assert_array_equal(fewer.samples, problem.samples[::2])
+    np.testing.assert_array_equal(fewer.A, problem.A)
+    off = MatchOptions(**{**FAST, "orientation_weight": 0.0})
+    unoriented = spectral_problem(part, full, off)
+    assert unoriented.orientation is None and solve_and_refine(part, full, off, unoriented)[1] > 0

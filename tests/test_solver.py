@@ -4,9 +4,18 @@ import numpy as np
 import pytest
 
 from scanmatch.errors import InputError
-from scanmatch.solver import (SolverOptions, l21_norm, off_diagonal_energy, polar_retraction, prox_l21,
-                              random_stiefel, solve_partial, solve_partial_batch, step_grams,
-                              tangent_retraction)
+from scanmatch.solver import (
+    SolverOptions,
+    l21_norm,
+    off_diagonal_energy,
+    polar_retraction,
+    prox_l21,
+    random_stiefel,
+    solve_partial,
+    solve_partial_batch,
+    step_grams,
+    tangent_retraction,
+)
 
 
 def _planted_problem(k=30, r=20, q=120, seed=1, outlier_columns=0):
@@ -56,7 +65,9 @@ def test_prox_l21_is_exact():
     Zb = Z[:, ~small]
     np.testing.assert_allclose(W[:, ~small] - Zb, t * Zb / np.linalg.norm(Zb, axis=0), atol=1e-12)
     # And no random perturbation does better.
-    f = lambda X: 0.5 * ((X - W) ** 2).sum() + t * l21_norm(X)
+    def f(X):
+        return 0.5 * ((X - W) ** 2).sum() + t * l21_norm(X)
+
     for _ in range(50):
         assert f(Z) <= f(Z + 1e-3 * rng.standard_normal(Z.shape)) + 1e-12
 
