@@ -86,34 +86,180 @@ def mean_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def vertex_adjacency(n_vertices: int, faces: np.ndarray) -> sp.csr_matrix:
-    """Symmetric (n, n) 0/1 adjacency of the edge graph."""
+    """Symmetric (n, n) 0/1 float adjacency of the edge graph of (m, 3) int ``faces``."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
     a = ((a + a.T) > 0).astype(np.float64)
     return a.tocsr()
 
 
-def connected_component_labels(n_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
-    """Number of face-connected components and the (n,) int label of each vertex.
+# --------------------------------------------------------------------------- #
+# topology: the one home of edges, components, manifoldness and orientation
+# --------------------------------------------------------------------------- #
 
-    Vertices referenced by no face each form their own component.
+def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The unique undirected edges of the triangles, with their use counts.
+
+    Integer keys instead of ``np.unique(axis=0)``, which is ~10x slower.
+
+    Args:
+        faces: (m, 3) int vertex indices.
+
+    Returns:
+        ``(edges, inverse, counts)``: edges (E, 2) int64 ``(lo, hi)`` pairs in
+        lexicographic order; inverse (3m,) int64 edge of each half-edge, the
+        half-edges ordered as ``faces[:, [0, 1]], faces[:, [1, 2]],
+        faces[:, [2, 0]]`` stacked; counts (E,) int64 faces per edge.
     """
-    n, labels = connected_components(vertex_adjacency(n_vertices, faces), directed=False)
+    faces = np.asarray(faces)
+    a = faces.T.ravel()
+    b = faces[:, [1, 2, 0]].T.ravel()
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    base = np.int64(max(int(hi.max()) + 1, 1)) if len(hi) else np.int64(1)
+    keys, inverse, counts = np.unique(lo * base + hi, return_inverse=True, return_counts=True)
+    return np.stack([keys // base, keys % base], axis=1), inverse.ravel(), counts
+
+
+def connected_component_labels(n_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
+    """Face-connected components of a mesh.
+
+    Args:
+        n_vertices: number of vertices n.
+        faces: (m, 3) int vertex indices.
+
+    Returns:
+        ``(count, labels)``: the number of components and the (n,) int32
+        component of each vertex, numbered in the order of their smallest
+        vertex. Vertices referenced by no face each form their own component.
+    """
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    # One direction per edge suffices: an undirected search follows both.
+    adj = sp.coo_matrix((np.ones(len(e), dtype=np.float32), (e[:, 0], e[:, 1])),
+                        shape=(n_vertices, n_vertices)).tocsr()
+    n, labels = connected_components(adj, directed=False)
     return int(n), labels
 
 
+def component_count(n_vertices: int, faces: np.ndarray) -> int:
+    """Number of face-connected components holding at least one of the (m, 3) ``faces``."""
+    if len(faces) == 0:
+        return 0
+    _, labels = connected_component_labels(n_vertices, faces)
+    return int(len(np.unique(labels[faces[:, 0]])))
+
+
+def largest_component_faces(n_vertices: int, faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """The faces of the face-richest component (the first one on ties).
+
+    Args:
+        n_vertices: number of vertices n.
+        faces: (m, 3) int vertex indices.
+
+    Returns:
+        ``(mask, count)``: (m,) bool mask of its faces, and the number of
+        components holding faces.
+    """
+    if len(faces) == 0:
+        return np.zeros(0, dtype=bool), 0
+    n_comp, labels = connected_component_labels(n_vertices, faces)
+    face_label = labels[faces[:, 0]]
+    sizes = np.bincount(face_label, minlength=n_comp)
+    return face_label == int(np.argmax(sizes)), int((sizes > 0).sum())
+
+
+def remove_unreferenced_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the vertices no face uses and renumber the faces (orders preserved).
+
+    Args:
+        vertices: (n, 3) float; faces: (m, 3) int.
+
+    Returns:
+        ``(vertices (n', 3), faces (m, 3) int64)`` with every vertex referenced.
+    """
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    new = np.cumsum(used) - 1
+    return vertices[used], new[faces].astype(np.int64)
+
+
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
-    """Edges used by exactly one face, (b, 2) int."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    return uniq[counts == 1]
+    """Edges used by exactly one of the (m, 3) ``faces``: (b, 2) ``(lo, hi)`` pairs, sorted,
+    of the faces' integer type."""
+    edges, _, counts = unique_edges(faces)
+    return edges[counts == 1].astype(np.asarray(faces).dtype, copy=False)
 
 
 def boundary_vertices(n_vertices: int, faces: np.ndarray) -> np.ndarray:
-    """(n,) bool mask of vertices on a boundary edge."""
+    """(n,) bool mask of vertices on a boundary edge of the (m, 3) ``faces``."""
     mask = np.zeros(n_vertices, dtype=bool)
     mask[boundary_edges(faces).ravel()] = True
     return mask
+
+
+def non_manifold_edge_count(faces: np.ndarray) -> int:
+    """Number of edges shared by more than two of the (m, 3) ``faces``."""
+    return int((unique_edges(faces)[2] > 2).sum())
+
+
+def non_manifold_vertex_count(n_vertices: int, faces: np.ndarray) -> int:
+    """Vertices whose incident faces form more than one edge-connected fan.
+
+    Nodes are the 3m face corners ("wedges"); two wedges at the same vertex
+    are linked when their faces share an edge through that vertex. A vertex
+    is manifold iff its wedges form one group.
+
+    Args:
+        n_vertices: number of vertices n.
+        faces: (m, 3) int vertex indices.
+    """
+    m = len(faces)
+    if m == 0:
+        return 0
+    # Half-edge h = c * m + f runs from corner c to corner c+1 of face f; its
+    # wedges are (f, c) and (f, c+1), numbered corner * m + face.
+    _, inverse, _ = unique_edges(faces)
+    a = faces.T.ravel()
+    b = faces[:, [1, 2, 0]].T.ravel()
+    h = np.arange(3 * m)
+    wa = h
+    wb = ((h // m + 1) % 3) * m + h % m
+    # Orient every half-edge's wedge pair by vertex so copies of an edge line up.
+    w_lo = np.where(a < b, wa, wb)
+    w_hi = np.where(a < b, wb, wa)
+    order = np.argsort(inverse, kind="stable")
+    e_sorted = inverse[order]
+    w_lo, w_hi = w_lo[order], w_hi[order]
+    same = e_sorted[1:] == e_sorted[:-1]  # consecutive copies of one edge
+    src = np.concatenate([w_lo[:-1][same], w_hi[:-1][same]])
+    dst = np.concatenate([w_lo[1:][same], w_hi[1:][same]])
+    g = sp.coo_matrix((np.ones(len(src), dtype=np.float32), (src, dst)), shape=(3 * m, 3 * m))
+    _, wl = connected_components(g.tocsr(), directed=False)
+    vert = faces.T.ravel()  # vertex of wedge corner * m + face
+    pairs = np.unique(vert * np.int64(3 * m) + wl)  # distinct (vertex, wedge group)
+    return int((np.bincount(pairs // (3 * m), minlength=n_vertices) > 1).sum())
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume enclosed by the faces, about the vertex centroid (cubed units).
+
+    Positive for outward-wound faces of a closed mesh (counter-clockwise seen
+    from outside), and it stays so for a surface with holes or cut parts
+    unless most of it is gone.
+
+    Args:
+        vertices: (n, 3) float; faces: (m, 3) int.
+    """
+    c = vertices.mean(axis=0)
+    a, b, d = (vertices[faces[:, i]] - c for i in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
+
+
+def outward_sign(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """+1.0 if the (m, 3) faces are wound counter-clockwise about the outward normal, else -1.0.
+
+    Decided by :func:`signed_volume` (>= 0: outward).
+    """
+    return 1.0 if signed_volume(vertices, faces) >= 0 else -1.0
 
 
 def validate_mesh(mesh: Mesh, *, require_faces: bool = True, allow_disconnected: bool = False) -> None:
@@ -186,3 +332,57 @@ def canonical_coordinates(vertices: np.ndarray, unit: float, resolution: float =
     if np.linalg.det(axes[:, ::-1] * np.where(skew == 0, 1.0, skew)) < 0:
         local[:, 2] = -local[:, 2]  # stay a proper rotation: SHOT is not mirror-invariant
     return np.round(local / (unit * resolution)) * resolution
+
+
+def submesh(mesh: Mesh, keep_vertex: np.ndarray, name: str | None = None) -> Mesh:
+    """The faces whose three vertices are all kept, re-indexed onto their vertices.
+
+    Args:
+        mesh: the source mesh.
+        keep_vertex: (n,) bool, the vertices that may stay.
+        name: the new mesh's name (default ``<name>-cut``).
+
+    Returns:
+        A mesh of the used kept vertices, in their original order.
+    """
+    faces = mesh.faces[keep_vertex[mesh.faces].all(axis=1)]
+    used = np.unique(faces)
+    remap = -np.ones(mesh.n_vertices, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return Mesh(mesh.vertices[used], remap[faces], name=name or f"{mesh.name}-cut")
+
+
+def split_faces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One 1-to-4 midpoint split of (n, 3) vertices and (m, 3) faces; the (e,) edge midpoints are
+    appended after the old vertices, the 4m faces returned in blocks of m."""
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, inverse = np.unique(edges, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    mids = 0.5 * (v[uniq[:, 0]] + v[uniq[:, 1]])
+    m = len(f)
+    e01, e12, e20 = (inverse[i * m:(i + 1) * m] + len(v) for i in range(3))
+    f = np.concatenate([np.stack([f[:, 0], e01, e20], 1), np.stack([f[:, 1], e12, e01], 1),
+                        np.stack([f[:, 2], e20, e12], 1), np.stack([e01, e12, e20], 1)])
+    return np.vstack([v, mids]), f
+
+
+def subdivide(vertices: np.ndarray, faces: np.ndarray, levels: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoint subdivision (geometry unchanged, ~4x vertices per level).
+
+    The original vertices keep their indices, so maps onto the coarse mesh
+    remain valid on the fine one.
+    """
+    v, f = np.asarray(vertices, dtype=float), np.asarray(faces, dtype=np.int64)
+    for _ in range(levels):
+        v, f = split_faces(v, f)
+    return v, f
+
+
+def random_rigid_motion(seed: int = 0, translation_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A random proper rotation (3, 3) and translation (3,), reproducible from ``seed``."""
+    rng = np.random.default_rng(seed)
+    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+    q *= np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q, rng.standard_normal(3) * translation_scale

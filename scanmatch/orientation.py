@@ -22,28 +22,26 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .mesh import outward_sign
 
-
-def outward_sign(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """+1 if the faces are wound counter-clockwise about the outward normal, else -1.
-
-    Decided by the signed volume about the centroid, which is positive for an
-    outward-wound closed surface and stays so for a surface with holes or cut
-    parts unless most of it is gone.
-    """
-    p = vertices[faces] - vertices.mean(axis=0)
-    volume = float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum())
-    return 1.0 if volume >= 0 else -1.0
+__all__ = ["outward_sign", "face_gradient_operator", "orientation_operators"]
 
 
 def face_gradient_operator(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
     """The per-face gradient of piecewise-linear functions.
+
+    Args:
+        vertices: (n, 3) float positions.
+        faces: (m, 3) int vertex indices.
 
     Returns:
         G: (3 m, n) sparse, ``(G @ f).reshape(m, 3)`` is the gradient of the
             vertex function f on each face (units of f per length unit);
         normals: (m, 3) float unit face normals (from the winding);
         areas: (m,) float face areas.
+
+    Raises:
+        InputError: a face has zero area (its gradient is undefined).
     """
     p = vertices[faces]
     cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
@@ -62,7 +60,8 @@ def face_gradient_operator(vertices: np.ndarray, faces: np.ndarray) -> tuple[sp.
             rows.append(base + axis)
             cols.append(faces[:, corner])
             vals.append(w[:, axis])
-    G = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * m, len(vertices)))
+    G = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(3 * m, len(vertices)))
     return G, normals, 0.5 * double_area
 
 
@@ -71,7 +70,7 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, evecs: np.nda
     """The operators O_f of each function, in the eigenbasis.
 
     ``O[j][a, b] = int phi_a < n, grad f_j x grad phi_b > dA`` with n the
-    outward normal (see :func:`outward_sign`); faces are processed in blocks
+    outward normal (see :func:`scanmatch.mesh.outward_sign`); faces are processed in blocks
     so memory stays bounded on large meshes.
 
     Args:
@@ -81,7 +80,11 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, evecs: np.nda
         block: faces per block.
 
     Returns:
-        (q, k, k) float.
+        (q, k, k) float: ``O[j]`` the operator of ``functions[:, j]``.
+
+    Raises:
+        InputError: ``evecs`` or ``functions`` do not have one row per
+            vertex, or a face has zero area.
     """
     if evecs.shape[0] != len(vertices) or functions.shape[0] != len(vertices):
         raise InputError(

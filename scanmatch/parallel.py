@@ -14,29 +14,55 @@ from __future__ import annotations
 import mmap
 import multiprocessing as mp
 import os
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from .errors import InputError
 
 
+def usable_cpu_count() -> int:
+    """The CPUs this process may run on (at least 1).
+
+    Its CPU affinity where the platform has one: a job scheduler's slot
+    (Slurm, ``taskset``, a container's cpuset) restricts it to fewer CPUs
+    than the machine has, and ``os.cpu_count()`` would count them all.
+    """
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity on this platform (macOS, Windows)
+        return max(1, os.cpu_count() or 1)
+
+
+def in_worker_process() -> bool:
+    """Whether this process was started by :mod:`multiprocessing` (a batch worker)."""
+    return mp.parent_process() is not None
+
+
 def side_jobs_allowed(workers: int) -> bool:
-    """Whether to run side jobs: ``workers`` 2 asks for them, 1 forbids them,
-    0 (auto) allows them on a multi-core machine unless this process is
-    itself a multiprocessing worker (a batch run already uses every core).
-    Never without ``fork`` (e.g. Windows), where a child would start from
-    scratch."""
+    """Whether to run side jobs in a forked child.
+
+    Args:
+        workers: 2 asks for side jobs, 1 forbids them; 0 (auto) allows them
+            when this process may use at least two CPUs
+            (:func:`usable_cpu_count`) and is not itself a multiprocessing
+            worker (a batch run already uses every core).
+
+    Returns:
+        The decision; always False without the ``fork`` start method (e.g.
+        Windows), where a child would start from scratch.
+    """
     if "fork" not in mp.get_all_start_methods():
         return False
     if workers:
         return workers >= 2
-    return mp.parent_process() is None and (os.cpu_count() or 1) >= 2
+    return not in_worker_process() and usable_cpu_count() >= 2
 
 
 def shared_array(shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
-    """A zeroed array in anonymous shared memory: what a forked child writes
-    into it, this process sees (no pickling, no copy)."""
+    """A zeroed array of ``shape`` and ``dtype`` in anonymous shared memory:
+    what a forked child writes into it, this process sees (no pickling, no copy)."""
     dtype = np.dtype(dtype)
     count = int(np.prod(shape))
     buffer = mmap.mmap(-1, max(1, count * dtype.itemsize))  # MAP_SHARED | MAP_ANONYMOUS
@@ -63,7 +89,7 @@ class SideJob:
     kills a child whose result was not collected.
     """
 
-    def __init__(self, what: str, fn: Callable, *args: Any):
+    def __init__(self, what: str, fn: Callable, *args: Any) -> None:
         self.what = what
         ctx = mp.get_context("fork")
         self._reader, writer = ctx.Pipe(duplex=False)
@@ -100,14 +126,14 @@ class SideJob:
         self._reader.close()
         self._process.join()
 
-    def __enter__(self) -> "SideJob":
+    def __enter__(self) -> SideJob:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
         self.cancel()
 
 
-def _side_job_body(conn, what: str, fn: Callable, args: tuple) -> None:
+def _side_job_body(conn: Any, what: str, fn: Callable, args: tuple) -> None:
     """The child of :class:`SideJob`: the value or the error, down the pipe."""
     try:
         conn.send((True, fn(*args)))

@@ -46,7 +46,20 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.spatial import cKDTree
 
 from .errors import InputError
-from .mesh import Mesh, face_areas, validate_mesh
+from .mesh import (
+    Mesh,
+    component_count,
+    connected_component_labels,
+    face_areas,
+    largest_component_faces,
+    non_manifold_edge_count,
+    non_manifold_vertex_count,
+    outward_sign,
+    remove_unreferenced_vertices,
+    unique_edges,
+    validate_mesh,
+)
+from .options import CleanOptions, NormalsOptions, ReconstructOptions, RemeshOptions
 
 __all__ = [
     "scale_estimate",
@@ -68,6 +81,23 @@ _SPACING_SAMPLES = 20_000
 #: distance ``s``, a ball of radius ``f * s`` holds about ``ln 2 * f**2``
 #: samples (P(no neighbour within s) = exp(-rho pi s^2) = 1/2).
 _LN2 = math.log(2.0)
+
+#: The defaults of the stages' keyword options: one definition, in :mod:`scanmatch.options`.
+_CLEAN = CleanOptions()
+_NORMALS = NormalsOptions()
+_RECONSTRUCT = ReconstructOptions()
+_REMESH = RemeshOptions()
+
+
+def _choices(options: type, name: str) -> tuple[str, ...]:
+    """The allowed strings of option ``name`` of an options dataclass."""
+    return options.__dataclass_fields__[name].metadata["choices"]
+
+
+def _one_of(choices: tuple[str, ...]) -> str:
+    """``'a' or 'b'`` / ``'a', 'b' or 'c'`` for error messages."""
+    quoted = [repr(c) for c in choices]
+    return quoted[0] if len(quoted) == 1 else f"{', '.join(quoted[:-1])} or {quoted[-1]}"
 
 
 # --------------------------------------------------------------------------- #
@@ -156,57 +186,6 @@ def _voxel_groups(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarr
     return rep[by_row].astype(np.int64), rank[inverse]
 
 
-def _largest_component_faces(n_vertices: int, faces: np.ndarray) -> tuple[np.ndarray, int]:
-    """Mask of the faces in the face-richest component and the number of components."""
-    if len(faces) == 0:
-        return np.zeros(0, dtype=bool), 0
-    n_comp, labels = _face_components(n_vertices, faces)
-    face_label = labels[faces[:, 0]]
-    sizes = np.bincount(face_label, minlength=n_comp)
-    return face_label == int(np.argmax(sizes)), int((sizes > 0).sum())
-
-
-def _face_components(n_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
-    """Vertex labels of the components of the graph of face edges (isolated vertices alone)."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    adj = sp.coo_matrix((np.ones(len(e), dtype=np.float32), (e[:, 0], e[:, 1])),
-                        shape=(n_vertices, n_vertices)).tocsr()
-    n, labels = connected_components(adj, directed=False)
-    return int(n), labels
-
-
-def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop unreferenced vertices and renumber the faces (order preserved)."""
-    used = np.zeros(len(vertices), dtype=bool)
-    used[faces.ravel()] = True
-    new = np.cumsum(used) - 1
-    return vertices[used], new[faces].astype(np.int64)
-
-
-def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed enclosed volume (positive for outward faces on a closed mesh)."""
-    c = vertices.mean(axis=0)
-    a, b, d = (vertices[faces[:, i]] - c for i in range(3))
-    return float(np.einsum("ij,ij->i", a, np.cross(b, d)).sum() / 6.0)
-
-
-def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unique undirected edges of the triangles.
-
-    Returns:
-        ``(edges (E, 2) int64 sorted pairs, inverse (3m,) edge of each
-        half-edge, ordered as faces[:, [0,1]], [1,2], [2,0] stacked,
-        counts (E,) faces per edge)``. Integer keys instead of
-        ``np.unique(axis=0)``, which is ~10x slower.
-    """
-    a = faces.T.ravel()
-    b = faces[:, [1, 2, 0]].T.ravel()
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    base = np.int64(max(int(hi.max()) + 1, 1)) if len(hi) else np.int64(1)
-    keys, inverse, counts = np.unique(lo * base + hi, return_inverse=True, return_counts=True)
-    return np.stack([keys // base, keys % base], axis=1), inverse.ravel(), counts
-
-
 # --------------------------------------------------------------------------- #
 # scale
 # --------------------------------------------------------------------------- #
@@ -241,16 +220,16 @@ def scale_estimate(points: np.ndarray) -> float:
 # --------------------------------------------------------------------------- #
 
 def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
-                 voxel_factor: float = 0.0,
-                 voxel: float | None = None,
-                 nb_neighbors: int = 20,
-                 std_ratio: float = 2.0,
-                 radius_factor: float = 5.0,
-                 dbscan_factor: float = 4.0,
-                 min_cluster_fraction: float = 0.01,
-                 keep_largest: bool = True,
-                 reattach_factor: float = 4.0,
-                 min_points: int = 1000) -> tuple[dict[str, np.ndarray], dict]:
+                 nb_neighbors: int = _CLEAN.nb_neighbors,
+                 std_ratio: float = _CLEAN.std_ratio,
+                 radius_factor: float = _CLEAN.radius_factor,
+                 voxel_factor: float = _CLEAN.voxel_factor,
+                 voxel: float | None = _CLEAN.voxel,
+                 dbscan_factor: float = _CLEAN.dbscan_factor,
+                 min_cluster_fraction: float = _CLEAN.min_cluster_fraction,
+                 keep_largest: bool = _CLEAN.keep_largest,
+                 reattach_factor: float = _CLEAN.reattach_factor,
+                 min_points: int = _CLEAN.min_points) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Remove invalid rows, outliers and stray clusters; optionally downsample.
 
     Steps, in order: non-finite rows; Open3D statistical outlier removal
@@ -266,6 +245,7 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
     *reattached*: they stay out of ``kept_index`` (reconstruction never sees
     them) but inherit that kept point's match, since the statistical test
     always removes a few percent of genuine surface samples too.
+    Defaults: :class:`~scanmatch.options.CleanOptions`.
 
     Args:
         points: (n, 3) float raw scan, any units; NaN/inf rows allowed.
@@ -498,9 +478,12 @@ def _orientation_signs(points: np.ndarray, normals: np.ndarray, spacing: float, 
     return np.sign(np.einsum("ij,ij->i", m[best], normals)), nq, n_comp
 
 
-def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *, k: int = 20,
-                     radius_factor: float = 8.0, orient: str = "outward",
-                     coarse_target: int = 250_000, graph_k: int = 8) -> tuple[np.ndarray, dict]:
+def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *,
+                     k: int = _NORMALS.k,
+                     radius_factor: float = _NORMALS.radius_factor,
+                     orient: str = _NORMALS.orient,
+                     coarse_target: int = _NORMALS.coarse_target,
+                     graph_k: int = _NORMALS.graph_k) -> tuple[np.ndarray, dict[str, Any]]:
     """Unit normals with a consistent outward orientation.
 
     Directions: Open3D PCA over a hybrid search (at most ``k`` neighbours
@@ -509,14 +492,15 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *, k
     Orientation ``'outward'``: minimum-spanning-tree sign propagation and a
     divergence-theorem global sign per connected piece (see
     :func:`_orientation_signs`; ~2.4 s in all for 200k points on 2 cores);
-    ``'keep'`` (or ``'none'``) keeps the PCA / scanner signs.
+    ``'keep'`` keeps the PCA / scanner signs. Defaults:
+    :class:`~scanmatch.options.NormalsOptions`.
 
     Args:
         points: (q, 3) float, finite (cleaned points).
         normals: optional (q, 3) scanner normals, any length.
         k: neighbours for PCA.
         radius_factor: search radius cap, in spacings.
-        orient: ``'outward'``, or ``'keep'`` / ``'none'``.
+        orient: ``'outward'`` or ``'keep'``.
         coarse_target: larger clouds are oriented on a voxel subset of about
             this size (faster, slightly less accurate).
         graph_k: neighbours per node of the orientation graph.
@@ -537,8 +521,10 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *, k
         raise InputError(f"normals: need at least 10 points, got {len(pts)}")
     if not np.isfinite(pts).all():
         raise InputError("normals: points contain NaN or infinite coordinates (run clean_points first)")
-    if orient not in ("outward", "keep", "none"):
-        raise InputError(f"normals: orient must be 'outward' or 'keep', got {orient!r}")
+    # "none" is an old spelling of "keep", still accepted.
+    if orient not in _choices(NormalsOptions, "orient") + ("none",):
+        raise InputError(f"normals: orient must be {_one_of(_choices(NormalsOptions, 'orient'))}, "
+                         f"got {orient!r}")
     spacing = _spacing(pts)
     if not spacing > 0:
         raise InputError("normals: all points coincide (zero spacing)")
@@ -585,11 +571,15 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *, k
 # 3. reconstruction
 # --------------------------------------------------------------------------- #
 
-def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "poisson",
-                     depth: int = 8, density_quantile: float = 0.02, density_margin: float = 0.5,
-                     max_distance: float = 3.0,
-                     scale: float = 1.1, radii: tuple[float, ...] = (1.5, 3.0, 6.0),
-                     name: str = "reconstruction") -> tuple[Mesh, dict]:
+def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *,
+                     method: str = _RECONSTRUCT.method,
+                     depth: int = _RECONSTRUCT.depth,
+                     density_quantile: float = _RECONSTRUCT.density_quantile,
+                     density_margin: float = _RECONSTRUCT.density_margin,
+                     max_distance: float = _RECONSTRUCT.max_distance,
+                     scale: float = _RECONSTRUCT.scale,
+                     radii: tuple[float, ...] = _RECONSTRUCT.radii,
+                     name: str = "reconstruction") -> tuple[Mesh, dict[str, Any]]:
     """Triangle mesh through oriented points, trimmed to where there is data.
 
     ``'poisson'``: Open3D screened Poisson at octree ``depth``. Poisson
@@ -601,7 +591,8 @@ def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "
     ``max_distance`` units from every sample (unit: the larger of the point
     spacing and the octree cell, ``scale * extent / 2**depth``).
     ``'ball_pivoting'``: Open3D BPA with ball radii ``radii`` spacings.
-    The largest component (by face count) is kept.
+    The largest component (by face count) is kept. Defaults:
+    :class:`~scanmatch.options.ReconstructOptions`.
 
     Args:
         points: (q, 3) float, finite.
@@ -680,11 +671,12 @@ def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "
         f = np.asarray(o3_mesh.triangles).astype(np.int64)
         figures["raw_vertices"], figures["raw_faces"] = int(len(v)), int(len(f))
     else:
-        raise InputError(f"reconstruct: method must be 'poisson' or 'ball_pivoting', got {method!r}")
+        raise InputError(f"reconstruct: method must be {_one_of(_choices(ReconstructOptions, 'method'))}, "
+                         f"got {method!r}")
     if len(f) == 0:
         raise InputError(f"reconstruct: {method} reconstruction left no faces")
-    keep, n_comp = _largest_component_faces(len(v), f)
-    v, f = _compact(v, f[keep])
+    keep, n_comp = largest_component_faces(len(v), f)
+    v, f = remove_unreferenced_vertices(v, f[keep])
     if len(f) == 0 or not face_areas(v, f).sum() > 0:
         raise InputError(f"reconstruct: {method} reconstruction produced an empty mesh")
     figures.update({
@@ -701,41 +693,7 @@ def reconstruct_mesh(points: np.ndarray, normals: np.ndarray, *, method: str = "
 # 4. topology
 # --------------------------------------------------------------------------- #
 
-def _non_manifold_vertex_count(n_vertices: int, faces: np.ndarray) -> int:
-    """Vertices whose incident faces form more than one edge-connected fan.
-
-    Nodes are the 3m face corners ("wedges"); two wedges at the same vertex
-    are linked when their faces share an edge through that vertex. A vertex
-    is manifold iff its wedges form one group.
-    """
-    m = len(faces)
-    if m == 0:
-        return 0
-    # Half-edge h = c * m + f runs from corner c to corner c+1 of face f; its
-    # wedges are (f, c) and (f, c+1), numbered corner * m + face.
-    _, inverse, _ = _edges(faces)
-    a = faces.T.ravel()
-    b = faces[:, [1, 2, 0]].T.ravel()
-    h = np.arange(3 * m)
-    wa = h
-    wb = ((h // m + 1) % 3) * m + h % m
-    # Orient every half-edge's wedge pair by vertex so copies of an edge line up.
-    w_lo = np.where(a < b, wa, wb)
-    w_hi = np.where(a < b, wb, wa)
-    order = np.argsort(inverse, kind="stable")
-    e_sorted = inverse[order]
-    w_lo, w_hi = w_lo[order], w_hi[order]
-    same = e_sorted[1:] == e_sorted[:-1]  # consecutive copies of one edge
-    src = np.concatenate([w_lo[:-1][same], w_hi[:-1][same]])
-    dst = np.concatenate([w_lo[1:][same], w_hi[1:][same]])
-    g = sp.coo_matrix((np.ones(len(src), dtype=np.float32), (src, dst)), shape=(3 * m, 3 * m))
-    _, wl = connected_components(g.tocsr(), directed=False)
-    vert = faces.T.ravel()  # vertex of wedge corner * m + face
-    pairs = np.unique(vert * np.int64(3 * m) + wl)  # distinct (vertex, wedge group)
-    return int((np.bincount(pairs // (3 * m), minlength=n_vertices) > 1).sum())
-
-
-def topology_report(mesh: Mesh) -> dict:
+def topology_report(mesh: Mesh) -> dict[str, Any]:
     """Topological figures of a triangle mesh, per component and in total.
 
     Components are the edge-connected pieces of the faces (unreferenced
@@ -767,14 +725,14 @@ def topology_report(mesh: Mesh) -> dict:
                 "closed": True, "consistently_oriented": True}
     used = np.zeros(nv, dtype=bool)
     used[f.ravel()] = True
-    edges, inverse, counts = _edges(f)
+    edges, inverse, counts = unique_edges(f)
     # Consistent orientation: each interior edge is traversed once each way.
     forward = f.T.ravel() < f[:, [1, 2, 0]].T.ravel()
     n_forward = np.bincount(inverse, weights=forward, minlength=len(edges))
     interior = counts == 2
     oriented = bool((n_forward[interior] == 1).all())
 
-    n_comp_all, labels = _face_components(nv, f)
+    n_comp_all, labels = connected_component_labels(nv, f)
     comp_used = np.unique(labels[used])
     remap = np.full(n_comp_all, -1)
     remap[comp_used] = np.arange(len(comp_used))
@@ -803,7 +761,7 @@ def topology_report(mesh: Mesh) -> dict:
     genus_list = [int(g) if float(g).is_integer() else float(g) for g in genus_c[order]]
     total = float(genus_c.sum())
     nm_edges = int((counts > 2).sum())
-    nm_verts = _non_manifold_vertex_count(nv, f)
+    nm_verts = non_manifold_vertex_count(nv, f)
     return {
         "vertices": int(nv),
         "faces": int(nf),
@@ -827,13 +785,15 @@ def topology_report(mesh: Mesh) -> dict:
 # 5. repair and remesh
 # --------------------------------------------------------------------------- #
 
-def _ms_arrays(ms) -> tuple[np.ndarray, np.ndarray]:
+def _ms_arrays(ms: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) float64 vertices and (m, 3) int64 faces of the current mesh of a pymeshlab MeshSet."""
     cm = ms.current_mesh()
     return (np.asarray(cm.vertex_matrix(), dtype=np.float64).copy(),
             np.asarray(cm.face_matrix(), dtype=np.int64).copy())
 
 
-def _meshset(vertices: np.ndarray, faces: np.ndarray):
+def _meshset(vertices: np.ndarray, faces: np.ndarray) -> Any:
+    """A pymeshlab MeshSet holding (n, 3) ``vertices`` and (m, 3) ``faces``."""
     # Imported here: loading pymeshlab's plugins takes ~0.2 s and only this stage needs it.
     import pymeshlab
 
@@ -879,7 +839,7 @@ def _drop_duplicate_faces(faces: np.ndarray) -> tuple[np.ndarray, int]:
     return faces[keep], int(len(faces) - keep.sum())
 
 
-def _clean_meshset(ms) -> int:
+def _clean_meshset(ms: Any) -> int:
     """Duplicates, null faces, unreferenced vertices, then non-manifold repair until stable.
 
     Returns the number of duplicate faces dropped.
@@ -895,7 +855,7 @@ def _clean_meshset(ms) -> int:
         _, f = _ms_arrays(ms)
         if len(f) == 0:
             break
-        if _nm_edges(f) == 0 and _non_manifold_vertex_count(ms.current_mesh().vertex_number(), f) == 0:
+        if non_manifold_edge_count(f) == 0 and non_manifold_vertex_count(ms.current_mesh().vertex_number(), f) == 0:
             break
         ms.meshing_repair_non_manifold_edges(method="Remove Faces")
         ms.meshing_repair_non_manifold_vertices(vertdispratio=0.0)
@@ -904,7 +864,7 @@ def _clean_meshset(ms) -> int:
     return dropped
 
 
-def _replace_mesh(ms, vertices: np.ndarray, faces: np.ndarray) -> None:
+def _replace_mesh(ms: Any, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Swap the current mesh of ``ms`` for the given arrays."""
     import pymeshlab
 
@@ -913,21 +873,21 @@ def _replace_mesh(ms, vertices: np.ndarray, faces: np.ndarray) -> None:
                                face_matrix=np.ascontiguousarray(faces, dtype=np.int32)))
 
 
-def _nm_edges(faces: np.ndarray) -> int:
-    return int((_edges(faces)[2] > 2).sum())
-
-
 def _keep_largest(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    keep, n_comp = _largest_component_faces(len(vertices), faces)
-    v, f = _compact(vertices, faces[keep])
+    """The largest component of a mesh, compacted, and the number of components dropped."""
+    keep, n_comp = largest_component_faces(len(vertices), faces)
+    v, f = remove_unreferenced_vertices(vertices, faces[keep])
     return v, f, max(0, n_comp - 1)
 
 
-def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = "isotropic",
-                      close_holes_max_edges: int | None = None,
-                      close_holes_max_perimeter: float = 0.1,
-                      min_component_fraction: float = 0.05,
-                      tolerance: float = 0.15, iterations: int = 5) -> tuple[Mesh, dict]:
+def repair_and_remesh(mesh: Mesh, *,
+                      target_vertices: int = _REMESH.target_vertices,
+                      method: str = _REMESH.method,
+                      close_holes_max_edges: int | None = _REMESH.close_holes_max_edges,
+                      close_holes_max_perimeter: float = _REMESH.close_holes_max_perimeter,
+                      min_component_fraction: float = _REMESH.min_component_fraction,
+                      tolerance: float = _REMESH.tolerance,
+                      iterations: int = _REMESH.iterations) -> tuple[Mesh, dict[str, Any]]:
     """Clean a reconstructed mesh and remesh it to about ``target_vertices``.
 
     pymeshlab, in order: merge duplicate vertices; drop repeated faces (both
@@ -941,6 +901,7 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
     as many vertices), re-aimed from the reached count when it misses by more
     than 5%; or quadric edge collapse to the target (``method='decimate'``).
     Finally the clean-up is repeated and the largest component kept.
+    Defaults: :class:`~scanmatch.options.RemeshOptions`.
 
     Args:
         mesh: input mesh (e.g. from :func:`reconstruct_mesh`).
@@ -968,8 +929,8 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
             target count.
     """
     t0 = time.perf_counter()
-    if method not in ("isotropic", "decimate"):
-        raise InputError(f"repair: method must be 'isotropic' or 'decimate', got {method!r}")
+    if method not in _choices(RemeshOptions, "method"):
+        raise InputError(f"repair: method must be {_one_of(_choices(RemeshOptions, 'method'))}, got {method!r}")
     if target_vertices < 100:
         raise InputError(f"repair: target_vertices must be at least 100, got {target_vertices}")
     v0 = np.asarray(mesh.vertices, dtype=np.float64)
@@ -988,11 +949,11 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
     v, f = _ms_arrays(ms)
     if len(f) == 0:
         raise InputError(f"repair: nothing left of {mesh.name} after removing degenerate faces")
-    n_comp_clean = _count_components(v, f)
+    n_comp_clean = component_count(len(v), f)
     ms.meshing_remove_connected_component_by_face_number(
         mincomponentsize=max(1, int(min_component_fraction * len(f))), removeunref=True)
     v, f = _ms_arrays(ms)
-    small_removed = n_comp_clean - _count_components(v, f)
+    small_removed = n_comp_clean - component_count(len(v), f)
     holes_before = topology_report(Mesh(v, f))["boundary_loops"]
     area = float(face_areas(v, f).sum())
     mean_edge = float(np.linalg.norm(v[f[:, [1, 2, 0]]] - v[f], axis=2).mean())
@@ -1013,7 +974,7 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
     except pymeshlab.PyMeshLabException:
         pass  # non-orientable leftovers: topology_after reports it
     v, f = _ms_arrays(ms)
-    if _signed_volume(v, f) < 0:
+    if outward_sign(v, f) < 0:
         ms.meshing_invert_face_orientation(forceflip=True)
     v, f = _ms_arrays(ms)
     area = float(face_areas(v, f).sum())
@@ -1054,7 +1015,7 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
         face_target *= N / len(rv)
     assert best is not None
     rv, rf, comps_removed = best
-    if _signed_volume(rv, rf) < 0:
+    if outward_sign(rv, rf) < 0:
         rf = rf[:, [0, 2, 1]]
     out = Mesh(vertices=rv, faces=rf, name=mesh.name)
     try:
@@ -1086,13 +1047,6 @@ def repair_and_remesh(mesh: Mesh, *, target_vertices: int = 8000, method: str = 
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return out, figures
-
-
-def _count_components(vertices: np.ndarray, faces: np.ndarray) -> int:
-    if len(faces) == 0:
-        return 0
-    _, labels = _face_components(len(vertices), faces)
-    return int(len(np.unique(labels[faces[:, 0]])))
 
 
 # --------------------------------------------------------------------------- #
@@ -1140,9 +1094,11 @@ def surface_variation(points: np.ndarray, k: int = 20, sample: int = 2000, seed:
         points: (n, 3) float, finite.
         k: neighbourhood size.
         sample: neighbourhoods evaluated (a random subset, seeded).
-    """
-    from scipy.spatial import cKDTree
+        seed: seed of that subset.
 
+    Returns:
+        The median ratio, in [0, 1/3].
+    """
     rng = np.random.default_rng(seed)
     centers = points[rng.choice(len(points), size=min(sample, len(points)), replace=False)]
     _, nbr = cKDTree(points).query(centers, k=min(k, len(points)))

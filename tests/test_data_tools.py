@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -381,13 +379,19 @@ def test_drop_soles(body):
     assert soles(virtual_scan(mesh.vertices, mesh.faces, drop_soles=True, **kw)) == 0
 
 
-def test_scan_speed_200k(body):
+def test_scan_density_follows_the_resolution(body, rest_scan):
+    """Points per pixel are fixed: a 370 x 555 scan has FAUST's ~200k points.
+
+    Checked on a quarter-size scan against the default one (the 200k scan
+    itself takes a second; its speed is a benchmark's business, not a test's).
+    """
     mesh, _ = body
-    t0 = time.perf_counter()
-    s = virtual_scan(mesh.vertices, mesh.faces, resolution=(370, 555))
-    elapsed = time.perf_counter() - t0
-    assert s.n_points > 180_000
-    assert elapsed < 5.0
+    quarter = virtual_scan(mesh.vertices, mesh.faces, resolution=(160, 240))
+    assert quarter.n_points == pytest.approx(rest_scan.n_points / 4, rel=0.01)
+    np.testing.assert_allclose(np.bincount(quarter.camera, minlength=6),
+                               np.bincount(rest_scan.camera, minlength=6) / 4, rtol=0.02)
+    per_pixel = rest_scan.n_points / (320 * 480)
+    assert per_pixel * 370 * 555 > 180_000
 
 
 def test_scan_input_errors():

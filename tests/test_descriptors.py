@@ -10,12 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from data_tools.shapes import icosphere, ridged_sphere
-from scanmatch.descriptors import (SHOT_DIM, LocalFrames, multiscale_shot, shot, shot_lrf,
-                                   shot_radius)
+from data_tools.shapes import ridged_sphere
+from scanmatch.descriptors import SHOT_DIM, multiscale_shot, shot, shot_lrf, shot_radius
 from scanmatch.errors import InputError
 from scanmatch.mesh import surface_area, vertex_normals
-
 
 # ------------------------------------------------------------------ meshes
 
@@ -175,7 +173,6 @@ def test_lrf_properties(bumpy):
     v, f = bumpy
     radius = shot_radius(v, f)
     lrf = shot_lrf(v, radius)
-    assert isinstance(lrf, LocalFrames)
     assert lrf.frames.shape == (len(v), 3, 3) and lrf.eigenvalues.shape == (len(v), 3)
     assert lrf.valid.all()
     eye = np.einsum("nij,nkj->nik", lrf.frames, lrf.frames)
@@ -185,12 +182,20 @@ def test_lrf_properties(bumpy):
     # z is the (unsigned) surface normal of the patch.
     align = np.abs(np.einsum("ni,ni->n", lrf.frames[:, 2], vertex_normals(v, f)))
     assert np.median(align) > 0.95
-    # Sign rule, brute force: x and z point to the side holding the majority
+    # Brute force: the axes are the eigenvectors of the distance-weighted
+    # covariance about the point, C = sum (R - d)(p_i - p)(p_i - p)^T / sum (R - d),
+    # with its eigenvalues; x and z point to the side holding the majority
     # of the neighbours (ties need the weighted-sum fallback).
     for p in range(0, len(v), 97):
         q = v - v[p]
         dist = np.linalg.norm(q, axis=1)
-        q = q[(dist > 0) & (dist <= radius)]
+        inside = (dist > 0) & (dist <= radius)
+        q, w = q[inside], radius - dist[inside]
+        cov = np.einsum("k,ka,kb->ab", w, q, q) / w.sum()
+        np.testing.assert_allclose(lrf.eigenvalues[p], np.linalg.eigvalsh(cov)[::-1],
+                                   rtol=1e-9, atol=1e-12 * np.trace(cov))
+        np.testing.assert_allclose(cov @ lrf.frames[p].T, lrf.frames[p].T * lrf.eigenvalues[p],
+                                   atol=1e-9 * np.trace(cov))
         for axis in (lrf.frames[p, 0], lrf.frames[p, 2]):
             proj = q @ axis
             assert np.sum(proj >= 0) >= np.sum(proj < 0)

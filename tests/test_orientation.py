@@ -5,10 +5,10 @@ import pytest
 from scipy.spatial import cKDTree
 
 from data_tools.shapes import bumpy_sphere, icosphere
+from scanmatch.correspondence import spectral_map
 from scanmatch.errors import InputError
 from scanmatch.laplacian import cotangent_laplacian, eigenbasis
 from scanmatch.orientation import orientation_operators, outward_sign
-from scanmatch.correspondence import spectral_map
 from scanmatch.solver import OrientationTerm, SolverOptions, orientation_energy, solve_partial
 
 

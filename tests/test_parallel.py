@@ -7,8 +7,9 @@ import time
 import numpy as np
 import pytest
 
+from scanmatch import parallel
 from scanmatch.errors import InputError
-from scanmatch.parallel import SideJob, shared_array, side_jobs_allowed
+from scanmatch.parallel import SideJob, in_worker_process, shared_array, side_jobs_allowed, usable_cpu_count
 
 pytestmark = pytest.mark.skipif(not side_jobs_allowed(2), reason="needs the fork start method")
 
@@ -52,5 +53,46 @@ def test_a_dead_child_is_reported_and_a_cancelled_one_killed():
     assert job._process.exitcode == -signal.SIGKILL
 
 
-def test_workers_setting():
+def test_workers_setting_explicit():
+    # 2 and 1 are orders, whatever the machine.
     assert side_jobs_allowed(2) and not side_jobs_allowed(1)
+
+
+@pytest.mark.parametrize("cpus, worker, expected", [
+    (2, False, True),    # a multi-core machine or slot: fork a helper
+    (64, False, True),
+    (1, False, False),   # a one-CPU slot: two processes would only take turns
+    (8, True, False),    # inside a batch worker: the batch already uses every core
+])
+def test_workers_auto_rule(monkeypatch, cpus, worker, expected):
+    monkeypatch.setattr(parallel, "usable_cpu_count", lambda: cpus)
+    monkeypatch.setattr(parallel, "in_worker_process", lambda: worker)
+    assert side_jobs_allowed(0) is expected
+    assert side_jobs_allowed(2) and not side_jobs_allowed(1)  # explicit settings ignore both
+
+
+def test_no_side_jobs_without_fork(monkeypatch):
+    monkeypatch.setattr(parallel.mp, "get_all_start_methods", lambda: ["spawn"])
+    assert not side_jobs_allowed(2) and not side_jobs_allowed(0)
+
+
+def test_usable_cpus_follow_the_affinity_not_the_machine(monkeypatch):
+    # A job scheduler's one-CPU slot on a 64-core machine: no fork.
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 64)
+    monkeypatch.setattr(parallel.os, "sched_getaffinity", lambda pid: {5}, raising=False)
+    monkeypatch.setattr(parallel, "in_worker_process", lambda: False)
+    assert usable_cpu_count() == 1 and not side_jobs_allowed(0)
+    monkeypatch.setattr(parallel.os, "sched_getaffinity", lambda pid: {5, 6}, raising=False)
+    assert usable_cpu_count() == 2 and side_jobs_allowed(0)
+    # Without an affinity call (macOS, Windows): the machine's count, at least 1.
+    monkeypatch.delattr(parallel.os, "sched_getaffinity", raising=False)
+    assert usable_cpu_count() == 64
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: None)
+    assert usable_cpu_count() == 1
+
+
+def test_a_forked_child_knows_it_is_a_worker():
+    # The real worker detection, in a real child: auto never forks from a fork.
+    assert not in_worker_process()
+    assert SideJob("asking", in_worker_process).result() is True
+    assert SideJob("deciding", side_jobs_allowed, 0).result() is False

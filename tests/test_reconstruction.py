@@ -7,12 +7,16 @@ expected answer (outliers, outward direction, true surface, genus) is known.
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+
 import numpy as np
 import pytest
 
 from data_tools.shapes import icosphere, torus
 from scanmatch.errors import InputError
 from scanmatch.mesh import Mesh, face_areas, validate_mesh
+from scanmatch.options import CleanOptions, NormalsOptions, ReconstructOptions, RemeshOptions
 from scanmatch.reconstruction import (
     clean_points,
     estimate_normals,
@@ -22,7 +26,6 @@ from scanmatch.reconstruction import (
     scale_estimate,
     topology_report,
 )
-
 
 # --------------------------------------------------------------------------- #
 # generated clouds
@@ -95,13 +98,33 @@ def _chain(points: np.ndarray, depth: int = 6):
 
 
 # --------------------------------------------------------------------------- #
+# options: one definition of every default
+# --------------------------------------------------------------------------- #
+
+@pytest.mark.parametrize("function, options", [
+    (clean_points, CleanOptions),
+    (estimate_normals, NormalsOptions),
+    (reconstruct_mesh, ReconstructOptions),
+    (repair_and_remesh, RemeshOptions),
+], ids=["clean", "normals", "reconstruct", "remesh"])
+def test_keyword_options_are_the_options_dataclass(function, options):
+    params = inspect.signature(function).parameters.values()
+    keywords = {p.name: p.default for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "name"}
+    fields = {f.name: f.default for f in dataclasses.fields(options)}
+    assert set(keywords) == set(fields)
+    assert keywords == fields  # same defaults (types included: 4.0, not 4)
+    assert all(type(keywords[k]) is type(fields[k]) for k in fields)
+
+
+# --------------------------------------------------------------------------- #
 # scale
 # --------------------------------------------------------------------------- #
 
 def test_scale_estimate_follows_units_and_ignores_duplicates_and_nan():
     p, _ = _sphere_cloud(n=5000)
     s = scale_estimate(p)
-    assert s > 0
+    # Uniform samples of the unit sphere: P(no neighbour within s) = exp(-n s^2 / 4) = 1/2.
+    assert s == pytest.approx(np.sqrt(4.0 * np.log(2.0) / len(p)), rel=0.05)
     assert scale_estimate(p * 1000.0) == pytest.approx(1000.0 * s, rel=1e-9)
     doubled = np.vstack([p, p, [[np.nan, 0.0, 0.0]]])
     assert scale_estimate(doubled) == pytest.approx(s, rel=0.05)
@@ -131,7 +154,7 @@ def test_clean_removes_outliers_keeps_surface(noisy_sphere):
     assert fig["points_kept"] == len(kept)
     assert (fig["nan_removed"] + fig["statistical_removed"] + fig["radius_removed"]
             + fig["cluster_removed"] + fig["points_kept"]) == len(pts)
-    assert fig["clusters_found"] >= 1
+    assert fig["clusters_found"] == 1  # the surviving outliers are DBSCAN noise, not clusters
     # Reattachment: far outliers stay -1; genuine samples that the statistical
     # test dropped (it always takes a tail: here none thanks to the outliers'
     # spread, ~3% on the bare sphere) inherit the nearest kept point.
@@ -146,7 +169,7 @@ def test_clean_removes_outliers_keeps_surface(noisy_sphere):
     assert (res3["merged_into"] >= 0).mean() > 0.995
     near = res3["merged_into"] >= 0
     gap = np.linalg.norm(bare[near] - bare[res3["kept_index"][res3["merged_into"][near]]], axis=1)
-    assert gap.max() <= 4.0 * fig3["spacing"]
+    assert gap.max() <= CleanOptions().reattach_factor * fig3["spacing"]
 
 
 def test_clean_voxel_returns_input_representatives_and_merge_map(noisy_sphere):
@@ -162,9 +185,10 @@ def test_clean_voxel_returns_input_representatives_and_merge_map(noisy_sphere):
     # Voxels dropped by DBSCAN take their members with them.
     assert len(kept) < len(survivors) <= len(kept) + fig["voxel_merged"] + fig["reattached"]
     # A merged point lies in its representative's voxel (within a voxel
-    # diagonal); a reattached one within 4 spacings of its kept point.
+    # diagonal); a reattached one within reattach_factor (4) spacings of its kept point.
     gap = np.linalg.norm(pts[survivors] - pts[kept[merged[survivors]]], axis=1)
-    assert gap.max() <= 4.0 * fig["spacing"] * np.sqrt(3) * 1.0001
+    reach = max(4.0 * np.sqrt(3), CleanOptions().reattach_factor)
+    assert gap.max() <= reach * fig["spacing"] * 1.0001
     # Every surface point kept at full resolution still gets a representative.
     assert np.isin(full, survivors).mean() > 0.99
 
@@ -228,7 +252,7 @@ def test_normals_point_outward_on_sphere():
     dots = np.einsum("ij,ij->i", n, radial)
     assert (dots > 0).mean() > 0.95
     assert np.median(dots) > 0.95  # and they are normals, not just outward-ish
-    assert fig["outward_fraction"] > 0.95 and fig["seconds"] >= 0
+    assert fig["outward_fraction"] > 0.95 and fig["points"] == len(p)
     # The voxel-subset path for large clouds.
     n2, fig2 = estimate_normals(p, coarse_target=3000)
     assert fig2["orientation_subset"] < 0.2 * len(p)
@@ -274,11 +298,16 @@ def test_normals_errors():
         estimate_normals(np.zeros((5, 3)))
     with pytest.raises(InputError, match="^normals: .*NaN"):
         estimate_normals(np.vstack([_sphere_cloud(n=100)[0], [[np.nan, 0, 0]]]))
-    with pytest.raises(InputError, match="^normals: orient"):
+    with pytest.raises(InputError, match="^normals: orient must be 'outward' or 'keep', got 'inward'"):
         estimate_normals(_sphere_cloud(n=100)[0], orient="inward")
     p = _sphere_cloud(n=2000)[0]
     kept_signs, fig = estimate_normals(p, orient="keep")
     assert fig["flipped_fraction"] == 0.0 and kept_signs.shape == p.shape
+    # 'keep' keeps the PCA signs: orienting only flips some of them.
+    outward, _ = estimate_normals(p)
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", kept_signs, outward)), 1.0, atol=1e-12)
+    # The old spelling 'none' is still accepted (not advertised).
+    np.testing.assert_array_equal(estimate_normals(p, orient="none")[0], kept_signs)
 
 
 # --------------------------------------------------------------------------- #
@@ -298,7 +327,7 @@ def test_poisson_sphere_is_close_and_genus_zero(sphere_mesh):
     c = mesh.vertices[mesh.faces]
     volume = np.einsum("ij,ij->i", c[:, 0], np.cross(c[:, 1], c[:, 2])).sum() / 6.0
     assert volume == pytest.approx(4.0 / 3.0 * np.pi, rel=0.05)
-    assert fig["vertices"] == mesh.n_vertices and fig["seconds"] >= 0
+    assert fig["vertices"] == mesh.n_vertices and fig["faces"] == mesh.n_faces
 
 
 def test_poisson_trims_the_balloon_over_a_missing_cap():
