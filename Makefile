@@ -4,8 +4,9 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+DATA ?= ../shared/data
 
-.PHONY: setup demo test bench-shrec16 bench-scaling clean
+.PHONY: setup demo test lint bench-shrec16 bench-speed bench-scaling bench-faust clean
 
 setup: $(STAMP)
 
@@ -14,20 +15,31 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
-	$(PY) -c "import open3d, scanmatch" 
+	$(PY) -c "import open3d, scanmatch"
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m scanmatch.demo
+	$(PY) -m data_tools.demo
 
-test: $(STAMP)
+# The linter runs first: code that does not pass it does not pass the tests.
+test: lint
 	$(PY) -m pytest -q
 
+lint: $(STAMP)
+	$(VENV)/bin/ruff check scanmatch data_tools tests
+
 bench-shrec16: $(STAMP)
-	$(VENV)/bin/scanmatch bench shrec16-partial --data ../shared/data/shrec16_partial --out out/bench_shrec16
+	$(VENV)/bin/scanmatch bench shrec16-partial --data $(DATA)/shrec16_partial --out out/bench_shrec16
+
+bench-speed: $(STAMP)
+	$(VENV)/bin/scanmatch bench speed --data $(DATA)/shrec16_partial --out out/bench_speed
 
 bench-scaling: $(STAMP)
-	$(VENV)/bin/scanmatch bench scaling --out out/bench_scaling
+	$(VENV)/bin/scanmatch bench scaling --data $(DATA)/shrec16_partial --out out/bench_scaling
+
+bench-faust: $(STAMP)
+	$(PY) -m data_tools.faust_scans --data $(DATA)/faust_r --out out/faust_inputs
+	$(VENV)/bin/scanmatch bench faust-scans --data out/faust_inputs --out out/bench_faust
 
 clean:
 	rm -rf $(VENV) out

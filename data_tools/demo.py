@@ -1,9 +1,9 @@
-"""``make demo``: the whole job on an embedded default, no downloads.
+"""``make demo`` (``python -m data_tools.demo``): the whole job on an embedded default, no downloads.
 
 Generates the project's own articulated body in a rest pose (the template)
 and in a pose whose arms touch the body, virtual-scans the posed body
 (noise, outliers, occlusion holes, no soles), runs
-``pipelines/scan_to_template.yaml`` on the scan and prints the mean
+the shipped ``scan_to_template`` pipeline on the scan and prints the mean
 geodesic error against the ground truth known by construction.
 """
 
@@ -14,16 +14,14 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from data_tools.humanoid import named_pose, pose_body, rest_body, symmetry_map
+from data_tools.virtual_scan import virtual_scan, write_scan
+from scanmatch import io
+from scanmatch.cli import main as cli_main
 
 
 def prepare_inputs(out: Path, pose: str, seed: int) -> dict[str, Path]:
     """Write template, symmetry map, raw scan and its ground truth into ``out``."""
-    from data_tools.humanoid import named_pose, pose_body, rest_body, symmetry_map
-    from data_tools.virtual_scan import virtual_scan, write_scan
-
-    from . import io
-
     out.mkdir(parents=True, exist_ok=True)
     template, skeleton = rest_body()
     posed = pose_body(template, skeleton, named_pose(pose))
@@ -37,10 +35,8 @@ def prepare_inputs(out: Path, pose: str, seed: int) -> dict[str, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .cli import main as cli_main
-
-    parser = argparse.ArgumentParser(prog="scanmatch-demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=str(REPO / "out" / "demo"))
+    parser = argparse.ArgumentParser(prog="python -m data_tools.demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="out/demo")
     parser.add_argument("--pose", default="arms_down_touching")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -49,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"generating the body (pose {args.pose!r}) and a virtual scan in {out} ...")
     paths = prepare_inputs(out / "inputs", args.pose, args.seed)
     print(f"  {time.perf_counter() - t0:.1f} s; running the pipeline ...")
-    code = cli_main(["run", str(REPO / "pipelines" / "scan_to_template.yaml"),
+    code = cli_main(["run", "scan_to_template",
                      "--set", f"inputs.scan={paths['scan']}", "--set", f"inputs.template={paths['template']}",
                      "--set", f"inputs.template_symmetry={paths['symmetry']}",
                      "--set", f"inputs.scan_ground_truth={paths['gt']}", "--out", str(out / "result")])

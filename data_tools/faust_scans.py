@@ -11,6 +11,7 @@ The scanned body is first given the template's surface area (see
 the pipeline a scan and a template in different units.
 
     python -m data_tools.faust_scans --data ../shared/data/faust_r --out out/faust_inputs
+    scanmatch bench faust-scans --data out/faust_inputs --out out/bench_faust
 """
 
 from __future__ import annotations
@@ -107,10 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default="../shared/data/faust_r")
     parser.add_argument("--out", default="out/faust_inputs")
     parser.add_argument("--pairs", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the virtual scanner")
+    parser.add_argument("--pose-shift", type=int, default=0,
+                        help="scan other poses of the same people (0: the benchmark's pairs; 1-8: hold-out sets)")
     args = parser.parse_args(argv)
     try:
-        for template_id, scan_id in default_pairs(args.pairs):
+        for template_id, scan_id in default_pairs(args.pairs, args.pose_shift):
             folder = Path(args.out) / f"{scan_id:03d}_to_{template_id:03d}"
             make_pair(Path(args.data), template_id, scan_id, folder, seed=args.seed)
             print(folder)

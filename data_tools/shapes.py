@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from scanmatch.mesh import random_rigid_motion, split_faces, subdivide  # noqa: F401 (re-exported)
+
 
 def icosphere(subdivisions: int = 3, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Geodesic sphere: an icosahedron split ``subdivisions`` times, projected."""
@@ -18,37 +20,13 @@ def icosphere(subdivisions: int = 3, radius: float = 1.0) -> tuple[np.ndarray, n
                   [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     for _ in range(subdivisions):
-        v, f = _split_faces(v, f)
+        v, f = split_faces(v, f)
         v /= np.linalg.norm(v, axis=1, keepdims=True)
     return v * radius, f
 
 
-def _split_faces(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One 1-to-4 midpoint split; new vertices are appended after the old ones."""
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, inverse = np.unique(edges, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
-    mids = 0.5 * (v[uniq[:, 0]] + v[uniq[:, 1]])
-    m = len(f)
-    e01, e12, e20 = (inverse[i * m:(i + 1) * m] + len(v) for i in range(3))
-    f = np.concatenate([np.stack([f[:, 0], e01, e20], 1), np.stack([f[:, 1], e12, e01], 1),
-                        np.stack([f[:, 2], e20, e12], 1), np.stack([e01, e12, e20], 1)])
-    return np.vstack([v, mids]), f
-
-
-def subdivide(vertices: np.ndarray, faces: np.ndarray, levels: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Midpoint subdivision (geometry unchanged, ~4x vertices per level).
-
-    The original vertices keep their indices, so maps onto the coarse mesh
-    remain valid on the fine one.
-    """
-    v, f = np.asarray(vertices, dtype=float), np.asarray(faces, dtype=np.int64)
-    for _ in range(levels):
-        v, f = _split_faces(v, f)
-    return v, f
-
-
-def torus(major: float = 1.0, minor: float = 0.3, n_major: int = 64, n_minor: int = 24) -> tuple[np.ndarray, np.ndarray]:
+def torus(major: float = 1.0, minor: float = 0.3, n_major: int = 64,
+          n_minor: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Torus of revolution around z: angle phi (major circle), theta (tube)."""
     phi, theta = np.meshgrid(np.arange(n_major) * 2 * np.pi / n_major,
                              np.arange(n_minor) * 2 * np.pi / n_minor, indexing="ij")
@@ -119,13 +97,3 @@ def ridged_sphere(subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
     r = (1.0 + 0.15 * np.sin(7.0 * x + 1.0) * np.cos(5.0 * y - 0.5)
          + 0.1 * np.sin(9.0 * z + 2.0 * x) + 0.08 * np.cos(6.0 * y + 4.0 * z))
     return v * r[:, None], f
-
-
-def random_rigid_motion(seed: int = 0, translation_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """A random proper rotation (3, 3) and translation (3,)."""
-    rng = np.random.default_rng(seed)
-    q, r = np.linalg.qr(rng.standard_normal((3, 3)))
-    q *= np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    return q, rng.standard_normal(3) * translation_scale

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from scanmatch.errors import InputError
-from scanmatch.io import atomic_write, read_mesh, write_mesh
+from scanmatch.io import read_mesh, read_scan_gt, write_mesh, write_scan_gt  # noqa: F401 (read_scan_gt re-exported)
 from scanmatch.mesh import Mesh
 
 __all__ = ["ScanResult", "virtual_scan", "write_scan", "read_scan_gt", "REFERENCE_HEIGHT", "main"]
@@ -46,7 +46,6 @@ __all__ = ["ScanResult", "virtual_scan", "write_scan", "read_scan_gt", "REFERENC
 #: Subject height (m) the length parameters refer to.
 REFERENCE_HEIGHT = 1.75
 
-_GT_HEADER = "# virtual scan ground truth: face (0-based, -1 = outlier) b0 b1 b2\n"
 
 
 @dataclass
@@ -323,54 +322,8 @@ def write_scan(path_prefix: str | os.PathLike, scan: ScanResult) -> tuple[Path, 
     cloud = Mesh(scan.points, np.zeros((0, 3), dtype=np.int64), name=ply.name,
                  extras={"normals": np.asarray(scan.normals, dtype=np.float64)})
     write_mesh(ply, cloud)
-    face = np.asarray(scan.face, dtype=np.int64)
-    bary = np.where(face[:, None] < 0, -1.0, np.asarray(scan.bary, dtype=np.float64))
-    with atomic_write(gt, "w") as fh:
-        fh.write(_GT_HEADER)
-        if len(face):
-            np.savetxt(fh, np.column_stack([face, bary]), fmt=["%d", "%.17g", "%.17g", "%.17g"])
+    write_scan_gt(gt, scan.face, scan.bary)
     return ply, gt
-
-
-def read_scan_gt(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a ``.gt.txt`` file written by :func:`write_scan`.
-
-    Returns:
-        face: (p,) int64 0-based source triangles, -1 for outliers.
-        bary: (p, 3) float64 barycentric weights; NaN rows for outliers.
-
-    Raises:
-        InputError: missing file, wrong column count, non-integer faces.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        rows = [ln.split("#", 1)[0] for ln in path.read_text(encoding="utf-8").splitlines()]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read ({exc})") from exc
-    rows = [r for r in rows if r.strip()]
-    if not rows:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-    try:
-        table = np.array(" ".join(rows).split(), dtype=np.float64)
-    except ValueError:
-        raise InputError(f"{path}: ground truth contains non-numeric values") from None
-    if table.size != 4 * len(rows):
-        widths = [len(r.split()) for r in rows]
-        bad = next(i for i, k in enumerate(widths) if k != 4)
-        raise InputError(f"{path}: ground-truth rows need 4 columns; data row {bad + 1} has "
-                         f"{widths[bad]}")
-    table = table.reshape(-1, 4)
-    face_f = table[:, 0]
-    if not np.all(face_f == np.round(face_f)) or np.any(face_f < -1):
-        raise InputError(f"{path}: the first column must hold face indices >= -1")
-    face = face_f.astype(np.int64)
-    bary = table[:, 1:].copy()
-    bary[face < 0] = np.nan
-    if not np.all(np.isfinite(bary[face >= 0])):
-        raise InputError(f"{path}: barycentric weights of matched points must be finite")
-    return face, bary
 
 
 # --------------------------------------------------------------------------- #

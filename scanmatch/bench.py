@@ -24,14 +24,12 @@ from . import io
 from .correspondence import spectral_map
 from .errors import InputError
 from .matching import MatchOptions, match_partial
-from .mesh import Mesh, surface_area
+from .mesh import Mesh, random_rigid_motion, subdivide, surface_area
 
 TIMING_KEYS = ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "total")
 
 
 def _rigid_motion(seed: int) -> tuple[np.ndarray, np.ndarray]:
-    from data_tools.shapes import random_rigid_motion
-
     return random_rigid_motion(seed, translation_scale=50.0)
 
 
@@ -114,7 +112,8 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
                                          ev.point_errors(geo, full.faces, m, sym_face, sym_bary, full_area))
             candidate_errors.append(float(np.nanmean(c_err)))
         row = {"set": set_name, "class": cls, "shape": partial_path.stem, "null_pose": null_pose,
-               "vertices": partial.n_vertices, "area_ratio": round(surface_area(partial.vertices, partial.faces) / full_area, 4),
+               "vertices": partial.n_vertices,
+               "area_ratio": round(surface_area(partial.vertices, partial.faces) / full_area, 4),
                "rank": result.rank, "iterations": result.iterations, "refine_iterations": result.refine_iterations,
                "error": float(np.nanmean(err)), "error_direct": float(np.nanmean(err_direct)),
                "error_sym": float(np.nanmean(err_sym)), "used_sym": used_sym,
@@ -162,7 +161,8 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
     with io.atomic_write(out_dir / "summary.txt", "w") as fh:
         fh.write(text)
     thresholds = np.linspace(0, 0.25, 101)
-    curves = {f"{g} ({summary['groups'][g]['mean_error_x100']:.1f})": (thresholds, ev.cumulative_curve(np.concatenate(errors_by_group[g]), thresholds))
+    curves = {f"{g} ({summary['groups'][g]['mean_error_x100']:.1f})":
+              (thresholds, ev.cumulative_curve(np.concatenate(errors_by_group[g]), thresholds))
               for g in sorted(errors_by_group) if "/" not in g or g.endswith("-pose")}
     ev.plot_cumulative_curves(curves, out_dir / "cumulative.png", "SHREC'16 partial: scanmatch FSPM")
     print(text, end="")
@@ -201,10 +201,10 @@ def run_speed(data: str | None, out: str, repeats: int = 5) -> int:
     # Compiling it once here makes each run start like a user's second one.
     compileall.compile_dir(str(Path(__file__).parent), quiet=2)  # a read-only install: nothing lost
     results = []
-    for set_name, cls, partial_path, null_path in chosen:
+    for _, cls, partial_path, null_path in chosen:
         full = io.read_mesh(null_path)
         eig_times, match_times, reports = [], [], []
-        for rep in range(repeats):
+        for _ in range(repeats):
             t0 = time.perf_counter()
             L, mass = cotangent_laplacian(full.vertices, full.faces)
             t1 = time.perf_counter()
@@ -248,27 +248,27 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
     can be compared too.
     """
     from scipy.spatial import cKDTree
-
-    from data_tools.shapes import ridged_sphere, subdivide
-
-    from .laplacian import cached_eigenbasis
     from threadpoolctl import threadpool_limits
 
-    from .matching import (PreparedShape, common_unit, descriptor_radius, orientation_term, prepare_shape,
-                           refinement_samples, solve_and_refine, spectral_problem)
+    from .laplacian import cached_eigenbasis
+    from .matching import (
+        PreparedShape,
+        common_unit,
+        descriptor_radius,
+        prepare_shape,
+        refinement_samples,
+        solve_and_refine,
+        spectral_problem,
+    )
     from .mesh import canonical_coordinates
 
+    if not data or not (Path(data) / "null" / "david.off").exists():
+        raise InputError("--data is required for scaling (the SHREC'16 partial folder, holding null/david.off)")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    if data and (Path(data) / "null" / "david.off").exists():
-        base = io.read_mesh(Path(data) / "null" / "david.off")
-        part = io.read_mesh(Path(data) / "cuts" / "cuts_david_shape_1.off")
-        label = "SHREC'16 cuts_david_shape_1 -> david"
-    else:
-        v, f = ridged_sphere(5)
-        base = Mesh(v, f, name="ridged")
-        part = _cut(base, v[:, 0] < 0.6 * v[:, 0].max())
-        label = "generated ridged sphere and a cut of it"
+    base = io.read_mesh(Path(data) / "null" / "david.off")
+    part = io.read_mesh(Path(data) / "cuts" / "cuts_david_shape_1.off")
+    label = "SHREC'16 cuts_david_shape_1 -> david"
     opts = MatchOptions(cache=False)
     unit = common_unit(base)
     radius = descriptor_radius(base, opts, unit)
@@ -289,11 +289,11 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
                                           points=vertices))
         solver_times, iterations = [], 0
         with threadpool_limits(limits=1, user_api="blas"):
-            problem = spectral_problem(prepared[0], prepared[1], opts)
-            orientation = orientation_term(prepared[0], prepared[1], problem[1], problem[2], problem[3], opts)
+            # The coarse mesh's samples at every level: the subdivision keeps their indices.
+            problem = spectral_problem(prepared[0], prepared[1], opts, samples=samples)
             for _ in range(repeats):
                 t0 = time.perf_counter()
-                _, iterations = solve_and_refine(prepared[0], prepared[1], opts, samples, problem, orientation)
+                _, iterations = solve_and_refine(prepared[0], prepared[1], opts, problem)
                 solver_times.append(time.perf_counter() - t0)
         median = statistics.median(solver_times)
         results.append({"vertices_full": prepared[1].mesh.n_vertices, "vertices_partial": prepared[0].mesh.n_vertices,
@@ -311,41 +311,53 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
     return 0
 
 
-def _cut(mesh: Mesh, keep_vertex: np.ndarray) -> Mesh:
-    """The sub-mesh of faces whose vertices are all kept, re-indexed."""
-    faces = mesh.faces[keep_vertex[mesh.faces].all(axis=1)]
-    used = np.unique(faces)
-    remap = -np.ones(mesh.n_vertices, dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    return Mesh(mesh.vertices[used], remap[faces], name=f"{mesh.name}-cut")
+#: The files of one pair in a scan benchmark folder (``python -m data_tools.faust_scans`` writes them).
+SCAN_PAIR_FILES = {"scan": "scan.ply", "template": "template.ply", "template_symmetry": "template_symmetry.map",
+                   "scan_ground_truth": "scan.gt.txt"}
 
 
+def scan_pairs(data: Path) -> list[Path]:
+    """The pair folders of a scan benchmark folder, in natural order.
 
-def run_faust_scans(data: str | None, out: str, pairs: int = 10, seed: int = 0,
-                    overrides: list[str] | None = None, pose_shift: int = 0) -> int:
-    """Virtual scans of FAUST pose B through the whole pipeline against pose A.
-
-    Scores ``scan_to_template.map`` against the direct ground truth (a
-    left/right flip counts as an error), and also reports the symmetric and
-    point-wise-best scores and how many pairs came out flipped.
+    Raises:
+        InputError: no folder, or a pair folder missing one of :data:`SCAN_PAIR_FILES`.
     """
-    from data_tools.faust_scans import default_pairs, make_pair
+    if not data.is_dir():
+        raise InputError(f"{data}: no such folder (make one with `python -m data_tools.faust_scans --data "
+                         f"../shared/data/faust_r --out {data}`)")
+    folders = sorted((p for p in data.iterdir() if p.is_dir()),
+                     key=lambda p: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)])
+    for folder in folders:
+        missing = [name for name in SCAN_PAIR_FILES.values() if not (folder / name).is_file()]
+        if missing:
+            raise InputError(f"{folder}: a scan pair needs {', '.join(SCAN_PAIR_FILES.values())}; missing "
+                             f"{', '.join(missing)}")
+    if not folders:
+        raise InputError(f"{data}: no pair folders (each holds {', '.join(SCAN_PAIR_FILES.values())})")
+    return folders
 
-    from .config import load_pipeline
+
+def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = None) -> int:
+    """Every scan pair of a benchmark folder through the whole scan pipeline, scored.
+
+    ``data`` holds one folder per pair with :data:`SCAN_PAIR_FILES` (made
+    from FAUST by ``python -m data_tools.faust_scans``: a virtual scan of one
+    pose against another pose as the template). Scores ``scan_to_template.map``
+    against the direct ground truth (a left/right flip counts as an error),
+    and also reports the symmetric and point-wise-best scores and how many
+    pairs came out flipped.
+    """
     from .pipeline import run_pipeline
 
     if not data:
-        raise InputError("--data is required for faust-scans (the faust_r folder)")
-    data_dir, out_dir = Path(data), Path(out)
-    pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "scan_to_template.yaml"
+        raise InputError("--data is required for faust-scans (a folder made by python -m data_tools.faust_scans)")
+    out_dir = Path(out)
     rows = []
-    for template_id, scan_id in default_pairs(pairs, pose_shift):
-        name = f"{scan_id:03d}_to_{template_id:03d}"
-        paths = make_pair(data_dir, template_id, scan_id, out_dir / "inputs" / name, seed=seed)
-        config = load_pipeline(pipeline, [f"inputs.scan={paths['scan']}", f"inputs.template={paths['template']}",
-                                          f"inputs.template_symmetry={paths['symmetry']}",
-                                          f"inputs.scan_ground_truth={paths['gt']}", *(overrides or [])])
-        (_, report, error), = run_pipeline(config, out_dir / "runs" / name, show_progress=False)
+    for folder in scan_pairs(Path(data)):
+        name = folder.name
+        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
+        (_, report, error), = run_pipeline("scan_to_template", out_dir / "runs" / name,
+                                           overrides=[*inputs, *(overrides or [])])
         if error:
             raise InputError(f"{name}: {error}")
         ev_ = report["evaluation"]

@@ -16,7 +16,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from . import io
+from .errors import InputError
 from .mesh import Mesh, surface_area
 
 
@@ -87,12 +89,11 @@ def score_scan_map(map_path: Path, gt_path: str | Path, template: Mesh,
     best (the better of the two per point: hides partial limb swaps).
     """
     from . import evaluation as ev
-    from data_tools.virtual_scan import read_scan_gt
 
     pred = io.read_map(map_path, n_target=template.n_vertices)
-    face, bary = read_scan_gt(gt_path)
+    face, bary = io.read_scan_gt(gt_path)
     if len(face) != len(pred):
-        raise ValueError(f"{gt_path}: {len(face)} ground-truth rows for {len(pred)} scan points")
+        raise InputError(f"{gt_path}: {len(face)} ground-truth rows for {len(pred)} scan points")
     valid = (face >= 0) & (pred >= 0)
     area = surface_area(template.vertices, template.faces)
     sources = np.unique(pred[valid])

@@ -32,8 +32,9 @@ import re
 import struct
 import tempfile
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any
 
 import numpy as np
 
@@ -1136,6 +1137,67 @@ def read_baryc_gt(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
     bary = t[:, 1:4].copy()
     bary[unmatched] = np.nan
     return np.where(unmatched, -1, face - 1), bary
+
+
+_SCAN_GT_HEADER = "# virtual scan ground truth: face (0-based, -1 = outlier) b0 b1 b2\n"
+
+
+def write_scan_gt(path: PathLike, face: np.ndarray, bary: np.ndarray) -> None:
+    """Write a scan's per-point ground truth as ``.gt.txt``, atomically.
+
+    A ``#`` header line, then one row per scan point, in point order: the
+    0-based template (or source) face and its 3 barycentric weights;
+    outliers are written ``-1 -1 -1 -1``.
+
+    Args:
+        face: (p,) int, -1 for outliers.
+        bary: (p, 3) float weights (ignored on outlier rows).
+    """
+    face = np.asarray(face, dtype=np.int64)
+    bary = np.where(face[:, None] < 0, -1.0, np.asarray(bary, dtype=np.float64))
+    with atomic_write(path, "w") as fh:
+        fh.write(_SCAN_GT_HEADER)
+        if len(face):
+            np.savetxt(fh, np.column_stack([face, bary]), fmt=["%d", "%.17g", "%.17g", "%.17g"])
+
+
+def read_scan_gt(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a scan ground-truth ``.gt.txt`` file (see :func:`write_scan_gt`).
+
+    Returns:
+        face: (p,) int64 0-based source triangles, -1 for outliers.
+        bary: (p, 3) float64 barycentric weights; NaN rows for outliers.
+
+    Raises:
+        InputError: missing file, wrong column count, non-integer faces.
+    """
+    path = _require_file(path)
+    try:
+        rows = [ln.split("#", 1)[0] for ln in path.read_text(encoding="utf-8").splitlines()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read ({exc})") from exc
+    rows = [r for r in rows if r.strip()]
+    if not rows:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    try:
+        table = np.array(" ".join(rows).split(), dtype=np.float64)
+    except ValueError:
+        raise InputError(f"{path}: ground truth contains non-numeric values") from None
+    if table.size != 4 * len(rows):
+        widths = [len(r.split()) for r in rows]
+        bad = next(i for i, k in enumerate(widths) if k != 4)
+        raise InputError(f"{path}: ground-truth rows need 4 columns; data row {bad + 1} has "
+                         f"{widths[bad]}")
+    table = table.reshape(-1, 4)
+    face_f = table[:, 0]
+    if not np.all(face_f == np.round(face_f)) or np.any(face_f < -1):
+        raise InputError(f"{path}: the first column must hold face indices >= -1")
+    face = face_f.astype(np.int64)
+    bary = table[:, 1:].copy()
+    bary[face < 0] = np.nan
+    if not np.all(np.isfinite(bary[face >= 0])):
+        raise InputError(f"{path}: barycentric weights of matched points must be finite")
+    return face, bary
 
 
 def read_vts(path: PathLike, n_target: int | None = None) -> np.ndarray:

@@ -18,15 +18,14 @@ import logging
 import os
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from . import __version__
-from . import io
-from .config import PipelineConfig
+from . import __version__, io
+from .config import PipelineConfig, apply_overrides, load_pipeline, validate_config
 from .errors import InputError, ScanmatchError
 from .matching import PART_AREA_BOUNDS
 from .mesh import Mesh
@@ -135,7 +134,8 @@ _STAGE_ROOTS = {
     "match": ("matching",),
 }
 _CODE_VERSIONS: dict[str, str] = {}
-_RELATIVE_IMPORT = re.compile(r"^\s*from \.(\w*) import ([\w, ]+)", re.MULTILINE)
+# ``from .x import a, b`` or ``from .x import (a,\n b)``; ``from . import a as b, c``.
+_RELATIVE_IMPORT = re.compile(r"^[ \t]*from \.(\w*) import (?:\(([^)]*)\)|([\w, \t]+))", re.MULTILINE)
 
 
 def _module_closure(roots: tuple[str, ...]) -> list[str]:
@@ -148,7 +148,8 @@ def _module_closure(roots: tuple[str, ...]) -> list[str]:
         if name in seen or not (package / f"{name}.py").exists():
             continue
         seen.add(name)
-        for module, names in _RELATIVE_IMPORT.findall((package / f"{name}.py").read_text()):
+        for module, wrapped, plain in _RELATIVE_IMPORT.findall((package / f"{name}.py").read_text()):
+            names = wrapped or plain
             # ``from . import a as b, c``: the module names are the first word of each item.
             todo.extend([module] if module else [n.split()[0] for n in names.split(",") if n.strip()])
     return sorted(seen)
@@ -165,7 +166,7 @@ def code_version(stage: str | None = None) -> str:
         h = hashlib.sha1(__version__.encode())
         package = Path(__file__).resolve().parent
         if stage is None:
-            sources = sorted(package.glob("*.py")) + sorted((package.parent / "data_tools").glob("*.py"))
+            sources = sorted(package.glob("*.py"))
         else:
             sources = [package / f"{m}.py" for m in _module_closure(_STAGE_ROOTS[stage])]
             h.update(inspect.getsource(globals()[f"_stage_{stage}"]).encode())
@@ -308,6 +309,107 @@ def _template(config: PipelineConfig) -> tuple[Mesh, np.ndarray | None]:
     return template, symmetry
 
 
+@dataclass
+class ScanMatch:
+    """One scan matched to the template (:func:`match_scan`).
+
+    Attributes:
+        mesh: the cleaned, reconstructed and remeshed scan (v vertices).
+        mesh_map: (v,) int64, the template vertex of each mesh vertex.
+        scan_map: (p,) int64, the template vertex of each input point, -1 for
+            a point discarded as an outlier.
+        report: per-stage figures (the ``stages`` part of ``report.json``).
+    """
+
+    mesh: Mesh
+    mesh_map: np.ndarray
+    scan_map: np.ndarray
+    report: dict
+
+
+#: Runs one stage: (name, parameters, upstream key, compute) -> (arrays, key).
+StageRunner = Callable[[str, dict, str, Callable[[], tuple[dict, dict]]], tuple[dict, str]]
+
+
+def _scan_stages(cfg: PipelineConfig, load: dict, load_key: str, template: Mesh, symmetry: np.ndarray | None,
+                 template_key: str, stage: StageRunner) -> tuple[dict, Mesh, np.ndarray]:
+    """clean -> normals -> reconstruct -> remesh -> match, each through ``stage``.
+
+    Returns the cleaning arrays (kept_index, merged_into), the scan mesh and
+    its map to the template.
+    """
+    clean_params = cfg.clean.model_dump()
+    clean, k_clean = stage("clean", clean_params, load_key, lambda: _stage_clean(load, clean_params))
+    points = load["points"][clean["kept_index"]]
+    _check_common_units(points, template)
+    normal_params = cfg.normals.model_dump()
+    normals, k_normals = stage("normals", normal_params, k_clean, lambda: _stage_normals(load, clean, normal_params))
+    rec_params = cfg.reconstruct.model_dump()
+    recon, k_recon = stage("reconstruct", rec_params, k_normals,
+                           lambda: _stage_reconstruct(points, normals["normals"], rec_params))
+    remesh_params = cfg.remesh.model_dump()
+    remeshed, k_remesh = stage("remesh", remesh_params, k_recon, lambda: _stage_remesh(recon, remesh_params))
+    match_params = cfg.match.model_dump()
+    matched, _ = stage("match", {**match_params, "template": template_key}, k_remesh,
+                       lambda: _stage_match(remeshed, template, symmetry, match_params))
+    return clean, Mesh(remeshed["vertices"], remeshed["faces"], name="mesh"), matched["map"]
+
+
+def match_scan(points: np.ndarray, template: Mesh, *, template_symmetry: np.ndarray | None = None,
+               normals: np.ndarray | None = None, config: PipelineConfig | None = None,
+               overrides: list[str] | None = None) -> ScanMatch:
+    """The scan pipeline in memory: raw points in, the reconstructed mesh and its maps out.
+
+    The same stages and defaults as ``scanmatch run`` (see
+    :mod:`scanmatch.options`), without files or a stage cache. Runs in this
+    process only, unless ``match.workers`` is set to 2 (or 0, automatic).
+
+    Args:
+        points: (p, 3) float raw scan points (a point cloud, or a mesh's vertices), in the
+            template's units; non-finite rows are dropped as outliers.
+        template: the full template mesh.
+        template_symmetry: optional (n,) int left/right self-map of the template
+            (enables the mirror test and limb-swap repair).
+        normals: optional (p, 3) scanner normals.
+        config: pipeline configuration (default: the schema's defaults, with
+            ``match.workers = 1``); ``inputs``, ``export`` and ``run`` are ignored.
+        overrides: ``section.key=value`` strings applied on top (as ``--set``).
+
+    Returns:
+        :class:`ScanMatch`.
+
+    Raises:
+        InputError: bad arrays or options, or a stage that cannot go on (one line).
+    """
+    base = (config or PipelineConfig(match={"workers": 1})).model_dump()
+    cfg = validate_config(apply_overrides(base, overrides or []), "match_scan")
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise InputError(f"points must be a non-empty (p, 3) array, got shape {points.shape}")
+    if template_symmetry is not None:
+        template_symmetry = np.asarray(template_symmetry, dtype=np.int64)
+        if template_symmetry.shape != (template.n_vertices,) or template_symmetry.min() < 0 or \
+                template_symmetry.max() >= template.n_vertices:
+            raise InputError(f"template_symmetry must hold one template vertex (0-{template.n_vertices - 1}) "
+                             f"per template vertex")
+    load = {"points": points} if normals is None else {"points": points,
+                                                       "normals": np.asarray(normals, dtype=np.float64)}
+    figures: dict[str, dict] = {}
+
+    def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
+        try:
+            arrays, figures[name] = compute()
+        except ScanmatchError as exc:
+            raise InputError(f"stage {name}: {exc}") from None
+        return arrays, ""
+
+    clean, mesh, mesh_map = _scan_stages(cfg, load, "", template, template_symmetry, "", stage)
+    from .export import scan_point_map
+
+    scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, mesh_map)
+    return ScanMatch(mesh, mesh_map, scan_map, figures)
+
+
 def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dict:
     """Run every stage for one scan; returns the report (also written to OUT/report.json)."""
     cfg, out = job.config, job.out
@@ -318,7 +420,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     t_run = time.perf_counter()
     template, symmetry = _template(cfg)
 
-    def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]):
+    def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
         nonlocal forced
         forced = forced or name in job.force
         key = _stage_key(name, params, upstream)
@@ -342,31 +444,17 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         return arrays, key
 
     load, k_load = stage("load", {"scan": file_digest(job.scan)}, "", lambda: _stage_load(job.scan))
-    clean_params = cfg.clean.model_dump()
-    clean, k_clean = stage("clean", clean_params, k_load, lambda: _stage_clean(load, clean_params))
-    points = load["points"][clean["kept_index"]]
-    _check_common_units(points, template)
-    normal_params = cfg.normals.model_dump()
-    normals, k_normals = stage("normals", normal_params, k_clean, lambda: _stage_normals(load, clean, normal_params))
-    rec_params = cfg.reconstruct.model_dump()
-    recon, k_recon = stage("reconstruct", rec_params, k_normals,
-                           lambda: _stage_reconstruct(points, normals["normals"], rec_params))
-    remesh_params = cfg.remesh.model_dump()
-    remeshed, k_remesh = stage("remesh", remesh_params, k_recon, lambda: _stage_remesh(recon, remesh_params))
-    match_params = cfg.match.model_dump()
     template_key = file_digest(Path(cfg.inputs.template))
     sym_key = file_digest(Path(cfg.inputs.template_symmetry)) if cfg.inputs.template_symmetry else ""
-    matched, k_match = stage("match", {**match_params, "template": template_key, "symmetry": sym_key}, k_remesh,
-                             lambda: _stage_match(remeshed, template, symmetry, match_params))
+    clean, mesh, mesh_map = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
 
     if progress:
         progress("export")
     t0 = time.perf_counter()
     from .export import export_results
 
-    mesh = Mesh(remeshed["vertices"], remeshed["faces"], name="mesh")
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
-                                    matched["map"], template, cfg.export.model_dump())
+                                    mesh_map, template, cfg.export.model_dump())
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     report = {
         "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),
@@ -417,18 +505,36 @@ def _setup_log(out: Path) -> None:
     root.setLevel(logging.INFO)
 
 
-def run_pipeline(config: PipelineConfig, out: Path, force: set[str] | None = None,
-                 show_progress: bool = True) -> list[tuple[str, dict | None, str | None]]:
-    """Run the pipeline over every scan; a batch runs on local processes.
+def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, overrides: list[str] | None = None,
+                 force: set[str] | None = None,
+                 show_progress: bool = False) -> list[tuple[str, dict | None, str | None]]:
+    """Run a pipeline over every scan of its ``inputs.scan``; a batch runs on local processes.
 
-    Returns (scan, report or None, error or None) per scan. One scan's
-    failure does not stop the others, and a finished scan's outputs are
-    complete on disk before the next one is reported.
+    Args:
+        pipeline: a loaded configuration, a pipeline file, or the name of a
+            shipped pipeline (``"scan_to_template"``).
+        out: output folder (one sub-folder per scan in a batch).
+        overrides: ``section.key=value`` strings (as ``--set``), applied to a
+            file or name before validation.
+        force: stages to recompute, with everything after them.
+        show_progress: progress bars on stderr.
+
+    Returns:
+        (scan, report or None, error or None) per scan. One scan's failure
+        does not stop the others, and a finished scan's outputs are complete
+        on disk before the next one is reported.
     """
     import sys
 
     from tqdm import tqdm
 
+    if isinstance(pipeline, PipelineConfig):
+        if overrides:
+            pipeline = validate_config(apply_overrides(pipeline.model_dump(), overrides), "run_pipeline")
+        config = pipeline
+    else:
+        config = load_pipeline(pipeline, overrides)
+    out = Path(out)
     scans = resolve_scans(config.inputs.scan)
     _template(config)  # fail fast on a bad template
     force = force or set()

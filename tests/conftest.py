@@ -7,6 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from data_tools.humanoid import named_pose, pose_body, rest_body, symmetry_map
+from data_tools.virtual_scan import virtual_scan, write_scan
+from scanmatch import io
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -28,3 +32,18 @@ def shared_data() -> Path:
     if path is None:
         pytest.skip("benchmark data not found: set SCANMATCH_DATA or provide <repo>/../shared/data")
     return path
+
+
+@pytest.fixture(scope="session")
+def scan_inputs(tmp_path_factory) -> dict:
+    """A small generated body (template, symmetry map) and a virtual scan of it in another pose, with
+    ground truth: the pipeline's inputs, made in a few seconds."""
+    root = tmp_path_factory.mktemp("inputs")
+    template, skeleton = rest_body(target_vertices=3000)
+    posed = pose_body(template, skeleton, named_pose("walk"))
+    io.write_mesh(root / "template.ply", template)
+    io.write_map(root / "symmetry.map", symmetry_map(template))
+    scan = virtual_scan(posed.vertices, posed.faces, resolution=(120, 180), seed=1)
+    ply, gt = write_scan(root / "scan", scan)
+    return {"scan": ply, "gt": gt, "template": root / "template.ply", "symmetry": root / "symmetry.map",
+            "n_points": scan.n_points, "outliers": int(scan.is_outlier.sum()), "n_template": template.n_vertices}

@@ -9,9 +9,8 @@ import pytest
 
 from data_tools.shapes import ridged_sphere
 from scanmatch import io
-from scanmatch.bench import _cut
 from scanmatch.cli import main
-from scanmatch.mesh import Mesh
+from scanmatch.mesh import Mesh, submesh
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +18,7 @@ def pair(tmp_path_factory):
     root = tmp_path_factory.mktemp("pair")
     v, f = ridged_sphere(3)
     full = Mesh(v, f)
-    part = _cut(full, v[:, 0] < 0.5)
+    part = submesh(full, v[:, 0] < 0.5)
     io.write_mesh(root / "full.off", full)
     io.write_mesh(root / "part.ply", part)
     return root
@@ -45,8 +44,9 @@ def test_match_writes_map_corr_and_report(pair, capsys, tmp_path):
     rep = json.loads(report.read_text())
     for key in ("k", "rank", "iterations", "timings"):
         assert key in rep
-    for key in ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "total"):
-        assert rep["timings"][key] >= 0
+    timings = rep["timings"]
+    for key in ("laplacian", "eigen", "descriptors", "solver", "refine", "map"):
+        assert 0 < timings[key] < timings["total"], key
 
 
 def _bad_inputs(pair, tmp_path):
@@ -74,9 +74,28 @@ def test_bad_input_is_one_line_exit_2_and_no_output(pair, capsys, tmp_path, case
 
 
 def test_unknown_option_exit_2(capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["match", "--bogus"])
-    assert exc.value.code == 2
+    code, _, err = _run(["match", "a.off", "b.off", "--out", "m.map", "--bogus"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "--bogus" in err
+
+
+def test_version_and_argument_parsing_load_no_numerical_library():
+    # `scanmatch --version` and `--help` must answer at once: the matcher is imported lazily.
+    code = ("import sys, scanmatch, scanmatch.cli; scanmatch.cli.build_parser(); "
+            "print(sorted(m for m in ('numpy', 'scipy', 'open3d', 'pydantic') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "[]", proc.stdout + proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "scanmatch", "--version"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0 and proc.stdout.startswith("scanmatch ")
+
+
+def test_front_door_exports_resolve():
+    import scanmatch
+
+    for name in scanmatch.__all__:
+        assert getattr(scanmatch, name) is not None, name
+    with pytest.raises(AttributeError):
+        scanmatch.no_such_name  # noqa: B018
 
 
 def test_console_script_runs_as_a_process(pair, tmp_path):

@@ -14,22 +14,6 @@ PIPELINE = REPO / "pipelines" / "scan_to_template.yaml"
 SMALL = ["remesh.target_vertices=2500", "match.k=30", "match.starts=1", "match.refine_rounds=2"]
 
 
-@pytest.fixture(scope="module")
-def scan_inputs(tmp_path_factory):
-    from data_tools.humanoid import named_pose, pose_body, rest_body, symmetry_map
-    from data_tools.virtual_scan import virtual_scan, write_scan
-
-    root = tmp_path_factory.mktemp("inputs")
-    template, skeleton = rest_body(target_vertices=3000)
-    posed = pose_body(template, skeleton, named_pose("walk"))
-    io.write_mesh(root / "template.ply", template)
-    io.write_map(root / "symmetry.map", symmetry_map(template))
-    scan = virtual_scan(posed.vertices, posed.faces, resolution=(120, 180), seed=1)
-    ply, gt = write_scan(root / "scan", scan)
-    return {"scan": ply, "gt": gt, "template": root / "template.ply", "symmetry": root / "symmetry.map",
-            "n_points": scan.n_points, "outliers": int(scan.is_outlier.sum()), "n_template": template.n_vertices}
-
-
 def _run(scan_inputs, out, *extra):
     sets = [f"inputs.scan={scan_inputs['scan']}", f"inputs.template={scan_inputs['template']}",
             f"inputs.template_symmetry={scan_inputs['symmetry']}",
@@ -61,7 +45,7 @@ def test_output_contract(finished_run, scan_inputs):
     assert colored.n_vertices == mesh.n_vertices and "colors" in colored.extras
     report = json.loads((out / "report.json").read_text())
     for stage in ("load", "clean", "normals", "reconstruct", "remesh", "match", "export"):
-        assert report["stages"][stage]["seconds"] >= 0
+        assert report["stages"][stage]["seconds"] > 0 and not report["stages"][stage].get("cached"), stage
     assert report["stages"]["match"]["rank"] > 0
     assert "genus" in report["stages"]["remesh"]["topology"]
     # A real map with left and right kept apart: a random map scores ~61 on this
@@ -140,3 +124,28 @@ def test_stage_versions_follow_only_the_code_each_stage_runs():
     assert "matching" not in reconstruction and "solver" not in reconstruction
     assert {"solver", "orientation", "laplacian", "descriptors", "correspondence", "mesh"} <= set(matcher)
     assert code_version("remesh") != code_version("reconstruct")  # the adapters differ
+
+
+def test_in_memory_entry_gives_the_runs_maps(finished_run, scan_inputs):
+    """``scanmatch.match_scan`` (arrays in, arrays out, one process) = ``scanmatch run`` (files, two cores)."""
+    import scanmatch
+
+    scan = scanmatch.read_mesh(scan_inputs["scan"])
+    template = scanmatch.read_mesh(scan_inputs["template"])
+    symmetry = scanmatch.read_map(scan_inputs["symmetry"])
+    result = scanmatch.match_scan(scan.vertices, template, normals=scan.extras["normals"],
+                                  template_symmetry=symmetry, overrides=SMALL)
+    assert np.array_equal(result.mesh_map, io.read_map(finished_run / "mesh_to_template.map"))
+    assert np.array_equal(result.scan_map, io.read_map(finished_run / "scan_to_template.map"))
+    assert result.mesh.n_vertices == io.read_mesh(finished_run / "mesh.ply").n_vertices
+    assert set(result.report) == {"clean", "normals", "reconstruct", "remesh", "match"}
+
+
+@pytest.mark.parametrize("points, message", [
+    (np.zeros((0, 3)), "non-empty"), (np.zeros((10, 2)), r"\(p, 3\)"),
+])
+def test_in_memory_entry_rejects_bad_arrays(points, message, scan_inputs):
+    import scanmatch
+
+    with pytest.raises(scanmatch.InputError, match=message):
+        scanmatch.match_scan(points, scanmatch.read_mesh(scan_inputs["template"]))

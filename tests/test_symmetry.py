@@ -3,8 +3,12 @@
 import numpy as np
 import pytest
 
-from scanmatch.correspondence import (farthest_point_sampling, orientation_score, orientation_scorer,
-                                      repair_symmetric_swaps)
+from scanmatch.correspondence import (
+    farthest_point_sampling,
+    orientation_score,
+    orientation_scorer,
+    repair_symmetric_swaps,
+)
 from scanmatch.evaluation import heat_distance_solver
 
 

@@ -1,0 +1,5 @@
+"""``python -m scanmatch ...``: the same as the ``scanmatch`` command."""
+
+from .cli import run
+
+run()
