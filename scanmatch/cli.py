@@ -98,6 +98,8 @@ def _cmd_match(args: argparse.Namespace) -> int:
     from .matching import match_partial
 
     options = _match_options(args)  # bad options fail before any file is read
+    for flag in ("out", "corr", "report"):  # and bad output paths before the work, so none is half done
+        _check_output_path(getattr(args, flag), f"--{flag}")
     t0 = time.perf_counter()
     partial = io.read_mesh(args.partial)
     full = io.read_mesh(args.full)
@@ -117,6 +119,21 @@ def _cmd_match(args: argparse.Namespace) -> int:
     print(f"wrote {args.out} ({len(result.map)} matches, k={result.k}, r={result.rank}, "
           f"{result.timings['total']:.2f} s)")
     return 0
+
+
+def _check_output_path(path: str | None, flag: str) -> None:
+    """Raise InputError when a file cannot be written at ``path`` (a folder there, or no folder for it)."""
+    from pathlib import Path
+
+    from .errors import InputError
+
+    if path is None:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise InputError(f"{flag} {path}: is a folder; give a file name")
+    if not target.parent.is_dir():
+        raise InputError(f"{flag} {path}: the folder {target.parent} does not exist")
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -153,7 +170,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"{row['scan']} -> {row['out']}: {state}")
         print(f"pipeline {args.pipeline} is valid")
         return 0
-    results = run_pipeline(config, out, force=set(args.force or []), show_progress=sys.stderr.isatty())
+    results = run_pipeline(config, out, force=set(args.force or []),
+                           show_progress=args.progress or sys.stderr.isatty())
     failed = 0
     for scan, report, error in results:
         if error:
@@ -209,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY.PATH=VALUE", help="override any config key")
     r.add_argument("--out", help="output folder (one sub-folder per scan in a batch)")
     r.add_argument("--dry-run", action="store_true", help="validate and show the plan, run nothing")
+    r.add_argument("--progress", action="store_true",
+                   help="progress bars on stderr even when it is not a terminal (they are drawn on a terminal anyway)")
     r.add_argument("--print-config", action="store_true",
                    help="print the full effective configuration (every key, defaults included) as YAML and exit")
     r.add_argument("--force", action="append", metavar="STAGE", help="recompute STAGE and everything after it")
@@ -217,7 +237,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM (or SIGHUP) received: unwinds like Ctrl-C, so every ``with`` block ends its child processes."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     from .errors import ScanmatchError
 
     parser = build_parser()
@@ -225,6 +259,12 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a usage error already printed in one line
         return exc.code if isinstance(exc.code, int) else 2
+    handlers = {}
+    try:
+        for signum in (signal.SIGTERM, signal.SIGHUP):
+            handlers[signum] = signal.signal(signum, _raise_terminated)
+    except ValueError:  # not the main thread (an embedding program): its own handlers stay
+        pass
     try:
         return int(args.func(args) or 0)
     except ScanmatchError as exc:
@@ -233,12 +273,18 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("scanmatch: interrupted", file=sys.stderr)
         return 130
+    except Terminated as exc:
+        print(f"scanmatch: terminated by signal {exc.signum}", file=sys.stderr)
+        return 128 + exc.signum
     except Exception as exc:  # last resort: one line, not a traceback
         if os.environ.get("SCANMATCH_DEBUG"):
             raise
         print(f"scanmatch: internal error: {type(exc).__name__}: {exc} (SCANMATCH_DEBUG=1 for details)",
               file=sys.stderr)
         return 1
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
 
 
 def run() -> None:

@@ -262,6 +262,19 @@ def outward_sign(vertices: np.ndarray, faces: np.ndarray) -> float:
     return 1.0 if signed_volume(vertices, faces) >= 0 else -1.0
 
 
+#: Coordinates beyond this magnitude overflow float64 in areas and volumes (their squares and cubes).
+MAX_COORDINATE = 1e30
+
+
+def check_coordinate_range(points: np.ndarray, name: str) -> None:
+    """Raise ``InputError`` when finite (n, 3) coordinates are too large to square without overflow."""
+    finite = points[np.isfinite(points)]
+    largest = float(np.abs(finite).max()) if finite.size else 0.0
+    if largest > MAX_COORDINATE:
+        raise InputError(f"{name}: coordinates reach {largest:.3g}, beyond {MAX_COORDINATE:.0e}: areas would "
+                         f"overflow (rescale the file to metres or millimetres)")
+
+
 def validate_mesh(mesh: Mesh, *, require_faces: bool = True, allow_disconnected: bool = False) -> None:
     """Raise ``InputError`` naming the first problem that would make matching garbage.
 
@@ -278,6 +291,7 @@ def validate_mesh(mesh: Mesh, *, require_faces: bool = True, allow_disconnected:
     if not np.isfinite(v).all():
         bad = int((~np.isfinite(v)).any(axis=1).sum())
         raise InputError(f"{name}: {bad} vertices have NaN or infinite coordinates")
+    check_coordinate_range(v, name)
     if not require_faces:
         return
     if f.ndim != 2 or f.shape[1] != 3:

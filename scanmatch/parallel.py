@@ -14,6 +14,7 @@ from __future__ import annotations
 import mmap
 import multiprocessing as mp
 import os
+import signal
 from collections.abc import Callable
 from typing import Any
 
@@ -93,7 +94,8 @@ class SideJob:
         self.what = what
         ctx = mp.get_context("fork")
         self._reader, writer = ctx.Pipe(duplex=False)
-        self._process = ctx.Process(target=_side_job_body, args=(writer, what, fn, args), daemon=True)
+        self._process = ctx.Process(target=_side_job_body, args=(self._reader, writer, os.getpid(), what, fn, args),
+                                    daemon=True)
         self._process.start()
         writer.close()  # the child holds the only write end: its death reads as EOF
         self._open = True
@@ -133,8 +135,31 @@ class SideJob:
         self.cancel()
 
 
-def _side_job_body(conn: Any, what: str, fn: Callable, args: tuple) -> None:
+def die_with_parent(parent_pid: int) -> None:
+    """Make this (child) process end when its parent does, however the parent ends.
+
+    On Linux the kernel sends SIGKILL to the child when the parent dies
+    (``PR_SET_PDEATHSIG``); a parent already gone before that was set is
+    caught by comparing the parent pid. Elsewhere this does nothing: the
+    closed pipe still ends the child when it next writes.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _side_job_body(reader: Any, conn: Any, parent_pid: int, what: str, fn: Callable, args: tuple) -> None:
     """The child of :class:`SideJob`: the value or the error, down the pipe."""
+    die_with_parent(parent_pid)
+    # The parent's end, inherited by the fork: with it closed here, a parent
+    # gone makes this child's write fail instead of blocking forever.
+    reader.close()
     try:
         conn.send((True, fn(*args)))
     except InputError as exc:

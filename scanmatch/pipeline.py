@@ -10,6 +10,7 @@ written to a temporary name and renamed, no stage leaves half a file.
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import hashlib
 import inspect
@@ -18,7 +19,7 @@ import logging
 import os
 import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from . import __version__, io
 from .config import PipelineConfig, apply_overrides, load_pipeline, validate_config
 from .errors import InputError, ScanmatchError
 from .matching import PART_AREA_BOUNDS
-from .mesh import Mesh
+from .mesh import Mesh, check_coordinate_range
 
 STAGES = ("load", "clean", "normals", "reconstruct", "remesh", "match", "export")
 log = logging.getLogger("scanmatch.pipeline")
@@ -56,12 +57,17 @@ def resolve_scans(spec: str | list[str] | None) -> list[Path]:
             if not list_file.is_file():
                 raise InputError(f"{list_file}: scan list file not found")
             base = list_file.parent
-            for line in list_file.read_text().splitlines():
+            try:
+                text = list_file.read_text(encoding="utf-8")
+            except UnicodeDecodeError as exc:
+                raise InputError(f"{list_file}: scan list is not UTF-8 text ({exc.reason} at byte {exc.start})") \
+                    from None
+            for line in text.splitlines():
                 line = line.strip()
                 if line and not line.startswith("#"):
                     p = Path(line)
                     paths.append(p if p.is_absolute() else base / p)
-        elif any(ch in item for ch in "*?["):
+        elif any(ch in item for ch in "*?[") and not Path(item).is_file():  # an existing name is taken as it is
             matched = sorted(glob.glob(item))
             if not matched:
                 raise InputError(f"inputs.scan: glob {item!r} matches no file")
@@ -71,7 +77,54 @@ def resolve_scans(spec: str | list[str] | None) -> list[Path]:
     for p in paths:
         if not p.is_file():
             raise InputError(f"inputs.scan: {p}: no such file")
+    seen: dict[Path, Path] = {}
+    for p in paths:
+        if p.resolve() in seen:
+            raise InputError(f"inputs.scan: {p} is listed twice (also as {seen[p.resolve()]})")
+        seen[p.resolve()] = p
     return paths
+
+
+_UNSAFE_NAME_CHARACTERS = re.compile(r"[^A-Za-z0-9._+-]")
+
+
+def _safe_part(name: str) -> str:
+    """One path component as a folder name that stays where it is put.
+
+    Characters other than letters, digits and ``._+-`` become ``_``; a name
+    starting with a dot (``.``, ``..``, ``...``, hidden names) gets a ``_``
+    in front, so it can neither climb out of its parent nor hide.
+    """
+    name = _UNSAFE_NAME_CHARACTERS.sub("_", name) or "_"
+    return "_" + name if name.startswith(".") else name
+
+
+def scan_output_dirs(scans: list[Path], out: Path) -> list[Path]:
+    """The output folder of each scan: ``out`` for one scan; in a batch, ``out/<path relative
+    to the scans' common folder, without its extension>``, every part made safe.
+
+    ``subjA/0001.ply`` and ``subjB/0001.ply`` get ``out/subjA/0001`` and
+    ``out/subjB/0001``; names that collide once made safe get ``-2``, ``-3``
+    in input order. Every folder is checked to lie inside ``out``.
+    """
+    if len(scans) == 1:
+        return [out]
+    absolute = [p.resolve() for p in scans]
+    root = Path(os.path.commonpath([str(p.parent) for p in absolute]))
+    targets, taken = [], set()
+    for path in absolute:
+        relative = path.relative_to(root)
+        parts = [*relative.parts[:-1], relative.name[: -len(relative.suffix)] if relative.suffix else relative.name]
+        target = out.joinpath(*[_safe_part(part) for part in parts])
+        unique, n = target, 1
+        while str(unique).casefold() in taken:  # case-insensitive file systems collide too
+            n += 1
+            unique = target.with_name(f"{target.name}-{n}")
+        taken.add(str(unique).casefold())
+        if not unique.resolve().is_relative_to(out.resolve()):
+            raise InputError(f"inputs.scan: {path} would be written outside {out}")
+        targets.append(unique)
+    return targets
 
 
 @dataclass
@@ -191,6 +244,7 @@ def _stage_load(scan_path: Path) -> tuple[dict, dict]:
     mesh = io.read_mesh(scan_path)
     if mesh.n_vertices == 0:
         raise InputError(f"load: {scan_path} holds no points")
+    check_coordinate_range(mesh.vertices, str(scan_path))
     arrays = {"points": mesh.vertices}
     if "normals" in mesh.extras:
         arrays["normals"] = np.asarray(mesh.extras["normals"], dtype=np.float64)
@@ -207,8 +261,29 @@ def _stage_clean(up: dict, params: dict) -> tuple[dict, dict]:
     if variation > 0.15:  # scans score ~0.05 (noise), points filling a volume ~0.3
         raise InputError(f"the kept points do not lie on a surface (median local surface variation "
                          f"{variation:.2f}, expected < 0.15): is the input all outliers?")
+    figures["principal_extent_ratios"] = _check_surface_extent(up["points"][kept["kept_index"]])
     arrays = {"kept_index": kept["kept_index"], "merged_into": kept["merged_into"]}
     return arrays, figures
+
+
+#: A scan whose points spread less than this, relative to their largest spread, along the second or
+#: third principal axis is a line or a plane, not a body surface (a single depth view of a body spans
+#: a good fraction of its width in depth; a straight wall or a thin stick does not).
+MIN_EXTENT_RATIO = 0.02
+
+
+def _check_surface_extent(points: np.ndarray) -> list[float]:
+    """The (2,) spreads along the 2nd and 3rd principal axes over the 1st; refuses a line or a plane."""
+    centred = points - points.mean(axis=0)
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(centred.T @ centred / max(1, len(points)))[::-1], 0.0))
+    ratios = spread[1:] / spread[0] if spread[0] > 0 else np.zeros(2)
+    if ratios[0] < MIN_EXTENT_RATIO:
+        raise InputError(f"the kept points lie along a line (spread across it {ratios[0]:.2g} of the length): "
+                         f"not a scanned surface")
+    if ratios[1] < MIN_EXTENT_RATIO:
+        raise InputError(f"the kept points lie in a plane (thickness {ratios[1]:.2g} of the extent): "
+                         f"not a body surface")
+    return [round(float(r), 4) for r in ratios]
 
 
 def _stage_normals(load: dict, clean: dict, params: dict) -> tuple[dict, dict]:
@@ -433,6 +508,8 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
                 arrays, figures = compute()
             except ScanmatchError as exc:
                 raise InputError(f"stage {name}: {exc}") from None
+            # Kept with the stage's output, so that a later run loading it can tell what it saved.
+            figures["computed_seconds"] = round(time.perf_counter() - t0, 3)
             store.save(name, key, arrays, figures)
             cached = False
         else:
@@ -444,6 +521,11 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         return arrays, key
 
     load, k_load = stage("load", {"scan": file_digest(job.scan)}, "", lambda: _stage_load(job.scan))
+    if cfg.inputs.scan_ground_truth:  # checked now, not after the costly stages
+        gt_rows = len(io.read_scan_gt(cfg.inputs.scan_ground_truth)[0])
+        if gt_rows != len(load["points"]):
+            raise InputError(f"inputs.scan_ground_truth: {cfg.inputs.scan_ground_truth} has {gt_rows} rows for "
+                             f"the {len(load['points'])} points of {job.scan}")
     template_key = file_digest(Path(cfg.inputs.template))
     sym_key = file_digest(Path(cfg.inputs.template_symmetry)) if cfg.inputs.template_symmetry else ""
     clean, mesh, mesh_map = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
@@ -476,33 +558,99 @@ def plan(config: PipelineConfig, out: Path) -> list[dict]:
     scans = resolve_scans(config.inputs.scan)
     _template(config)
     rows = []
-    for scan in scans:
-        target = out if len(scans) == 1 else out / scan.stem
+    for scan, target in zip(scans, scan_output_dirs(scans, out)):
         done = (target / "report.json").exists()
         rows.append({"scan": str(scan), "out": str(target), "finished_before": done})
     return rows
 
 
 def _run_job_in_worker(job: ScanJob) -> tuple[str, dict | None, str | None]:
+    """A batch worker's task: one scan, every failure contained in its result."""
     from threadpoolctl import threadpool_limits
 
-    _setup_log(job.out)
-    with threadpool_limits(limits=1):
+    with _run_log(job.out), threadpool_limits(limits=1):
         try:
             return str(job.scan), run_scan(job), None
         except ScanmatchError as exc:
             return str(job.scan), None, str(exc)
+        except Exception as exc:  # noqa: BLE001 - one scan's bug must not stop the batch
+            log.exception("internal error")
+            return str(job.scan), None, f"internal error: {type(exc).__name__}: {exc}"
 
 
-def _setup_log(out: Path) -> None:
+@contextlib.contextmanager
+def _run_log(out: Path) -> Iterator[None]:
+    """Log to ``out/run.log`` while the block runs: this package's messages and Python
+    warnings (NumPy's RuntimeWarnings among them), which would otherwise add
+    lines to stderr; Open3D's own messages are limited to errors. Restored after."""
+    import open3d as o3d
+
     out.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(out / "run.log")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    root = logging.getLogger("scanmatch")
-    for h in list(root.handlers):
-        root.removeHandler(h)
-    root.addHandler(handler)
-    root.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s pid %(process)d %(levelname)s %(name)s: %(message)s"))
+    loggers = [logging.getLogger(name) for name in ("scanmatch", "py.warnings")]
+    saved = [(lg.level, lg.propagate) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(handler)
+        lg.setLevel(logging.INFO)
+        lg.propagate = False
+    logging.captureWarnings(True)
+    verbosity = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        yield
+    finally:
+        o3d.utility.set_verbosity_level(verbosity)
+        logging.captureWarnings(False)
+        for lg, (level, propagate) in zip(loggers, saved):
+            lg.removeHandler(handler)
+            lg.setLevel(level)
+            lg.propagate = propagate
+        handler.close()
+
+
+def _worker_start(parent_pid: int) -> None:
+    """Batch worker set-up: end with the parent, however it ends."""
+    from .parallel import die_with_parent
+
+    die_with_parent(parent_pid)
+
+
+class OutputLock:
+    """An exclusive lock on an output folder for one run (``OUT/.scanmatch.lock``).
+
+    A second run into the same folder stops at once with a clear message
+    instead of computing everything again and interleaving the logs. The
+    lock is the kernel's (``flock``): it is released when the process ends,
+    however it ends, so a killed run never leaves a stale lock.
+    """
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / ".scanmatch.lock"
+        self._fh = None
+
+    def __enter__(self) -> OutputLock:
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "a+")  # noqa: SIM115 - held for the whole run
+        try:
+            fcntl.flock(self._fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._fh.seek(0)
+            holder = self._fh.read().strip() or "another process"
+            self._fh.close()
+            raise InputError(f"{self.path.parent}: another scanmatch run ({holder}) is writing there; wait for it "
+                             f"or choose another --out") from None
+        self._fh.seek(0)
+        self._fh.truncate()
+        self._fh.write(f"pid {os.getpid()}\n")
+        self._fh.flush()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self._fh:
+            self._fh.close()  # closing releases the lock
 
 
 def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, overrides: list[str] | None = None,
@@ -524,10 +672,6 @@ def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, over
         does not stop the others, and a finished scan's outputs are complete
         on disk before the next one is reported.
     """
-    import sys
-
-    from tqdm import tqdm
-
     if isinstance(pipeline, PipelineConfig):
         if overrides:
             pipeline = validate_config(apply_overrides(pipeline.model_dump(), overrides), "run_pipeline")
@@ -535,42 +679,76 @@ def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, over
     else:
         config = load_pipeline(pipeline, overrides)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
     scans = resolve_scans(config.inputs.scan)
     _template(config)  # fail fast on a bad template
     force = force or set()
     unknown = force - set(STAGES)
     if unknown:
         raise InputError(f"--force {sorted(unknown)[0]!r}: unknown stage (stages: {', '.join(STAGES)})")
-    jobs = [ScanJob(config, s, out if len(scans) == 1 else out / s.stem, force) for s in scans]
-    if len({j.out for j in jobs}) != len(jobs):
-        raise InputError("two scans share a file name; their output folders would collide")
-    results = []
-    if len(jobs) == 1:
-        _setup_log(jobs[0].out)
-        bar = tqdm(total=len(STAGES), desc=scans[0].name, unit="stage", file=sys.stderr, disable=not show_progress)
+    jobs = [ScanJob(config, s, target, force) for s, target in zip(scans, scan_output_dirs(scans, out))]
+    with OutputLock(out):
+        if len(jobs) == 1:
+            return [_run_single(jobs[0], show_progress)]
+        return _run_batch(jobs, config.run.jobs, show_progress)
 
-        def progress(name: str) -> None:
-            bar.set_postfix_str(name)
-            bar.update(1)
 
-        try:
-            from threadpoolctl import threadpool_limits
+def _run_single(job: ScanJob, show_progress: bool) -> tuple[str, dict | None, str | None]:
+    """One scan in this process (with a stage progress bar when asked)."""
+    import sys
 
-            with threadpool_limits(limits=1, user_api="blas"):
-                results.append((str(scans[0]), run_scan(jobs[0], progress), None))
-        finally:
-            bar.close()
-        return results
+    from threadpoolctl import threadpool_limits
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(STAGES), desc=job.scan.name, unit="stage", file=sys.stderr, disable=not show_progress)
+
+    def progress(name: str) -> None:
+        bar.set_postfix_str(name)
+        bar.update(1)
+
+    try:
+        with _run_log(job.out), threadpool_limits(limits=1, user_api="blas"):
+            return str(job.scan), run_scan(job, progress), None
+    finally:
+        bar.close()
+
+
+def _run_batch(jobs: list[ScanJob], jobs_setting: int,
+               show_progress: bool) -> list[tuple[str, dict | None, str | None]]:
+    """Scans on local worker processes; a failing or crashing scan fails alone.
+
+    Workers end with this process (however it ends); on Ctrl-C or SIGTERM
+    the running scans are stopped, not waited for.
+    """
     import multiprocessing as mp
+    import sys
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
-    workers = config.run.jobs or os.cpu_count() or 1
+    from tqdm import tqdm
+
+    from .parallel import usable_cpu_count
+
+    workers = jobs_setting or usable_cpu_count()
     # Children inherit these before any numerical library starts its threads.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_run_job_in_worker, j) for j in jobs]
+    results = []
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                               initializer=_worker_start, initargs=(os.getpid(),))
+    try:
+        futures = {pool.submit(_run_job_in_worker, job): job for job in jobs}
         for fut in tqdm(as_completed(futures), total=len(futures), desc="batch", unit="scan", file=sys.stderr,
                         disable=not show_progress):
-            results.append(fut.result())
+            try:
+                results.append(fut.result())
+            except BrokenProcessPool:
+                results.append((str(futures[fut].scan), None, "its worker process died (out of memory or killed?)"))
+    except BaseException:
+        for process in list(getattr(pool, "_processes", {}).values()):  # stop, not wait for, running scans
+            process.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
     return results

@@ -47,3 +47,16 @@ def scan_inputs(tmp_path_factory) -> dict:
     ply, gt = write_scan(root / "scan", scan)
     return {"scan": ply, "gt": gt, "template": root / "template.ply", "symmetry": root / "symmetry.map",
             "n_points": scan.n_points, "outliers": int(scan.is_outlier.sum()), "n_template": template.n_vertices}
+
+
+#: Pipeline overrides that keep a test run on the small generated body fast.
+SMALL_RUN = ["remesh.target_vertices=2500", "match.k=30", "match.starts=1", "match.refine_rounds=2"]
+
+
+@pytest.fixture(scope="session")
+def small_run_sets(scan_inputs) -> list[str]:
+    """``--set`` arguments for a fast pipeline run on :func:`scan_inputs` (inputs included)."""
+    sets = [f"inputs.scan={scan_inputs['scan']}", f"inputs.template={scan_inputs['template']}",
+            f"inputs.template_symmetry={scan_inputs['symmetry']}",
+            f"inputs.scan_ground_truth={scan_inputs['gt']}", *SMALL_RUN]
+    return [arg for s in sets for arg in ("--set", s)]

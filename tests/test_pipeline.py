@@ -5,29 +5,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SMALL_RUN
 
 from scanmatch import io
 from scanmatch.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 PIPELINE = REPO / "pipelines" / "scan_to_template.yaml"
-SMALL = ["remesh.target_vertices=2500", "match.k=30", "match.starts=1", "match.refine_rounds=2"]
-
-
-def _run(scan_inputs, out, *extra):
-    sets = [f"inputs.scan={scan_inputs['scan']}", f"inputs.template={scan_inputs['template']}",
-            f"inputs.template_symmetry={scan_inputs['symmetry']}",
-            f"inputs.scan_ground_truth={scan_inputs['gt']}", *SMALL]
-    args = ["run", str(PIPELINE), "--out", str(out)]
-    for s in sets:
-        args += ["--set", s]
-    return main(args + list(extra))
+SMALL = SMALL_RUN
 
 
 @pytest.fixture(scope="module")
-def finished_run(scan_inputs, tmp_path_factory):
+def run_small(small_run_sets):
+    """``run(out, *extra)``: the pipeline on the small generated scan, through the CLI."""
+    return lambda out, *extra: main(["run", str(PIPELINE), "--out", str(out), *small_run_sets, *extra])
+
+
+@pytest.fixture(scope="module")
+def finished_run(run_small, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    assert _run(scan_inputs, out) == 0
+    assert run_small(out) == 0
     return out
 
 
@@ -57,31 +54,33 @@ def test_output_contract(finished_run, scan_inputs):
     assert not list(out.rglob("*.tmp*"))
 
 
-def test_rerun_uses_cache_and_force_recomputes(finished_run, scan_inputs):
+def test_rerun_uses_cache_and_force_recomputes(finished_run, run_small):
     before = (finished_run / "mesh_to_template.map").read_text()
-    assert _run(scan_inputs, finished_run) == 0
+    assert run_small(finished_run) == 0
     report = json.loads((finished_run / "report.json").read_text())
     assert all(report["stages"][s]["cached"] for s in ("load", "clean", "normals", "reconstruct", "remesh", "match"))
+    # A cached stage reports this run's time (loading it) and, apart, what computing it took.
+    assert report["stages"]["match"]["seconds"] < report["stages"]["match"]["computed_seconds"]
     assert (finished_run / "mesh_to_template.map").read_text() == before
-    assert _run(scan_inputs, finished_run, "--force", "match") == 0
+    assert run_small(finished_run, "--force", "match") == 0
     report = json.loads((finished_run / "report.json").read_text())
     assert report["stages"]["remesh"]["cached"] and not report["stages"]["match"]["cached"]
 
 
-def test_killed_run_resumes_from_finished_stages(finished_run, scan_inputs, tmp_path):
+def test_killed_run_resumes_from_finished_stages(finished_run, run_small, tmp_path):
     # A run killed after 'remesh' left only the finished stages' files behind.
     out = tmp_path / "resumed"
     (out / ".stages").mkdir(parents=True)
     for f in (finished_run / ".stages").glob("*.npz"):
         if not f.name.startswith("match-"):
             (out / ".stages" / f.name).write_bytes(f.read_bytes())
-    assert _run(scan_inputs, out) == 0
+    assert run_small(out) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["stages"]["remesh"]["cached"] and not report["stages"]["match"]["cached"]
 
 
-def test_dry_run_and_errors(scan_inputs, tmp_path, capsys):
-    assert _run(scan_inputs, tmp_path / "dry", "--dry-run") == 0
+def test_dry_run_and_errors(scan_inputs, run_small, tmp_path, capsys):
+    assert run_small(tmp_path / "dry", "--dry-run") == 0
     assert not (tmp_path / "dry" / "report.json").exists()
     bad = tmp_path / "bad.yaml"
     bad.write_text("match:\n  k: [\n")
