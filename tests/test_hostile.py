@@ -76,15 +76,19 @@ def test_a_batch_with_a_dot_dot_name_writes_nothing_outside_out(scan_inputs, sma
 
 # ---------------------------------------------------------------- no process outlives its run
 
-@pytest.fixture(scope="module")
-def big_pair(tmp_path_factory):
-    """A pair whose shape preparation takes a few seconds, so the helper process lives long enough to be seen."""
-    root = tmp_path_factory.mktemp("big")
-    v, f = ridged_sphere(6)
+def _write_pair(root: Path, subdivisions: int) -> Path:
+    """``root/full.ply`` (a ridged sphere) and ``root/part.ply`` (a cut of it)."""
+    v, f = ridged_sphere(subdivisions)
     full = Mesh(v, f, name="full")
     io.write_mesh(root / "full.ply", full)
     io.write_mesh(root / "part.ply", submesh(full, v[:, 0] < 0.5))
     return root
+
+
+@pytest.fixture(scope="module")
+def big_pair(tmp_path_factory):
+    """A pair whose shape preparation takes a few seconds, so the helper process lives long enough to be seen."""
+    return _write_pair(tmp_path_factory.mktemp("big"), 6)
 
 
 def _children(pid: int) -> list[int]:
@@ -128,12 +132,7 @@ def test_killing_match_leaves_no_process_behind(big_pair, tmp_path, signum):
 
 @pytest.fixture(scope="module")
 def small_pair(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pair")
-    v, f = ridged_sphere(3)
-    full = Mesh(v, f, name="full")
-    io.write_mesh(root / "full.off", full)
-    io.write_mesh(root / "part.ply", submesh(full, v[:, 0] < 0.5))
-    return root
+    return _write_pair(tmp_path_factory.mktemp("pair"), 3)
 
 
 @pytest.mark.parametrize("case", ["out-is-folder", "report-is-folder", "corr-no-folder", "report-no-folder",
@@ -146,7 +145,7 @@ def test_match_refuses_bad_outputs_and_options_before_the_work(small_pair, tmp_p
              "report-no-folder": ["--out", str(out), "--report", str(tmp_path / "no" / "r.json")],
              "shot-radius": ["--out", str(out), "--shot-radius=-1"], "mu-nan": ["--out", str(out), "--mu", "nan"]}
     t0 = time.perf_counter()
-    code = main(["match", str(small_pair / "part.ply"), str(small_pair / "full.off"), "--no-cache", *extra[case]])
+    code = main(["match", str(small_pair / "part.ply"), str(small_pair / "full.ply"), "--no-cache", *extra[case]])
     _one_line_error(code, capsys.readouterr().err)
     assert time.perf_counter() - t0 < 5, "refused only after the match"  # a generous bound: no solve ran
     assert not out.exists() and not list(tmp_path.glob("*.tmp*"))
