@@ -98,7 +98,7 @@ def _cmd_match(args: argparse.Namespace) -> int:
     from .matching import match_partial
 
     options = _match_options(args)  # bad options fail before any file is read
-    for flag in ("out", "corr", "report"):  # and bad output paths before the work, so none is half done
+    for flag in ("out", "corr", "report", "confidence"):  # and bad output paths before the work
         _check_output_path(getattr(args, flag), f"--{flag}")
     t0 = time.perf_counter()
     partial = io.read_mesh(args.partial)
@@ -116,9 +116,26 @@ def _cmd_match(args: argparse.Namespace) -> int:
         report["partial"] = {"path": str(args.partial), "vertices": partial.n_vertices}
         report["full"] = {"path": str(args.full), "vertices": full.n_vertices}
         io.write_json(args.report, report)
-    print(f"wrote {args.out} ({len(result.map)} matches, k={result.k}, r={result.rank}, "
+    if args.confidence and result.assessment is not None:
+        io.write_values(args.confidence, result.assessment.vertex_confidence)
+    sure = f", confidence {result.assessment.score:.2f}" if result.assessment is not None else ""
+    print(f"wrote {args.out} ({len(result.map)} matches, k={result.k}, r={result.rank}{sure}, "
           f"{result.timings['total']:.2f} s)")
-    return 0
+    assessment = result.assessment.report() if result.assessment is not None else None
+    return _warn_if_flagged(str(args.partial), assessment, args.strict)
+
+
+#: Exit code of ``--strict`` when a map is probably wrong (2 stays bad input, 1 an internal error).
+EXIT_FLAGGED = 3
+
+
+def _warn_if_flagged(name: str, confidence: dict | None, strict: bool) -> int:
+    """One warning line for a map flagged as probably wrong; the exit code (3 with ``--strict``)."""
+    if not confidence or not confidence.get("flagged"):
+        return 0
+    print(f"scanmatch: warning: {name}: the map is probably wrong (confidence {confidence['score']:.2f}): "
+          f"{'; '.join(confidence['reasons'])}", file=sys.stderr)
+    return EXIT_FLAGGED if strict else 0
 
 
 def _check_output_path(path: str | None, flag: str) -> None:
@@ -142,6 +159,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "shrec16-partial":
         return bench.run_shrec16_partial(args.data, args.out, _match_options(args),
                                          sets=args.sets, limit=args.limit, seed=args.pose_seed)
+    if args.suite == "shrec16-topology":
+        return bench.run_shrec16_topology(args.data, args.out, _match_options(args), limit=args.limit,
+                                          seed=args.pose_seed)
     if args.suite == "scaling":
         return bench.run_scaling(args.out, data=args.data, repeats=args.repeats)
     if args.suite == "faust-scans":
@@ -172,12 +192,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 0
     results = run_pipeline(config, out, force=set(args.force or []),
                            show_progress=args.progress or sys.stderr.isatty())
-    failed = 0
+    failed = flagged = 0
     for scan, report, error in results:
         if error:
             failed += 1
             print(f"scanmatch: error: {scan}: {error}", file=sys.stderr)
             continue
+        flagged += bool(_warn_if_flagged(scan, report["stages"]["match"].get("confidence"), True))
         target = Path(report["outputs"])
         line = f"{scan}: {report['seconds']:.1f} s -> {target}/mesh_to_template.map, scan_to_template.map, report.json"
         ev = report.get("evaluation")
@@ -189,7 +210,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if failed:
         print(f"scanmatch: {failed} of {len(results)} scans failed", file=sys.stderr)
         return 2
-    return 0
+    return EXIT_FLAGGED if flagged and args.strict else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -204,18 +225,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("full", help="full shape / template (OFF, PLY or OBJ mesh)")
     p.add_argument("--out", required=True, help="map file: one 0-based FULL vertex index per PARTIAL vertex")
     p.add_argument("--corr", help="also write a SHREC'16 .corr file (1-based triangle + barycentric)")
-    p.add_argument("--report", help="write a JSON report (k, rank, iterations, timings)")
+    p.add_argument("--report", help="write a JSON report (k, rank, iterations, timings, confidence)")
+    p.add_argument("--confidence", help="write the per-vertex confidence of the map (one value in [0, 1] per "
+                                        "PARTIAL vertex)")
+    p.add_argument("--strict", action="store_true",
+                   help=f"exit with code {EXIT_FLAGGED} when the map is flagged as probably wrong (a warning "
+                        f"line is printed either way)")
     _add_match_options(p)
     p.set_defaults(func=_cmd_match)
 
     b = sub.add_parser("bench", help="benchmarks on real data")
-    b.add_argument("suite", choices=["shrec16-partial", "faust-scans", "scaling", "speed"])
+    b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed"])
     b.add_argument("--data", help="dataset folder (shrec16-partial, speed, scaling: the SHREC'16 folder with "
-                                  "cuts/, holes/, null/; faust-scans: pair folders made by data_tools.faust_scans)")
+                                  "cuts/, holes/, null/; shrec16-topology: the TOPKIDS folder with kid00.off, "
+                                  "kidXX.off, kidXX_ref.txt, kidXX_sym.txt; faust-scans: pair folders made by "
+                                  "data_tools.faust_scans)")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
-    b.add_argument("--limit", type=int, default=None, help="at most this many shapes per set (quick runs)")
-    b.add_argument("--pose-seed", type=int, default=0, help="seed of the rigid motion applied to partial shapes")
+    b.add_argument("--limit", type=int, default=None,
+                   help="at most this many shapes per set, or kids for shrec16-topology (quick runs)")
+    b.add_argument("--pose-seed", type=int, default=0,
+                   help="seed of the rigid motion applied to partial shapes (shrec16-partial, shrec16-topology)")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
     b.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
                    help="faust-scans: pipeline overrides (as in `scanmatch run`)")
@@ -227,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY.PATH=VALUE", help="override any config key")
     r.add_argument("--out", help="output folder (one sub-folder per scan in a batch)")
     r.add_argument("--dry-run", action="store_true", help="validate and show the plan, run nothing")
+    r.add_argument("--strict", action="store_true",
+                   help=f"exit with code {EXIT_FLAGGED} when a map is flagged as probably wrong")
     r.add_argument("--progress", action="store_true",
                    help="progress bars on stderr even when it is not a terminal (they are drawn on a terminal anyway)")
     r.add_argument("--print-config", action="store_true",

@@ -14,7 +14,16 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from .errors import InputError
 from .options import (
@@ -34,6 +43,10 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+#: Length units a pipeline's inputs may declare, in metres.
+UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
+
+
 class InputsConfig(_Section):
     scan: str | list[str] | None = Field(
         None, description="raw scan file, a glob, a list of files, or @file listing one path per line")
@@ -41,6 +54,25 @@ class InputsConfig(_Section):
     scan_ground_truth: str | None = Field(
         None, description="optional per-point ground truth of the scan (`.gt.txt`: template face + barycentric)")
     template_symmetry: str | None = Field(None, description="optional left/right symmetry map of the template")
+    scan_faces: Literal["auto", "ignore"] = Field(
+        "auto", description="auto: a scan that is already a good surface mesh is repaired and remeshed, not "
+                            "rebuilt from its vertices; ignore: always rebuild the surface from the points")
+    scan_units: Literal[tuple(UNITS)] | None = Field(  # type: ignore[valid-type]
+        None, description="the scan's length unit, when it differs from the template's (with template_units)")
+    template_units: Literal[tuple(UNITS)] | None = Field(  # type: ignore[valid-type]
+        None, description="the template's length unit (with scan_units: the scan is converted to it)")
+
+    @model_validator(mode="after")
+    def _units_come_in_pairs(self) -> InputsConfig:
+        if (self.scan_units is None) != (self.template_units is None):
+            raise ValueError("inputs.scan_units and inputs.template_units are given together")
+        return self
+
+    def scan_scale(self) -> float:
+        """The factor that converts scan coordinates to the template's unit (1 without declared units)."""
+        if self.scan_units is None or self.template_units is None:
+            return 1.0
+        return UNITS[self.scan_units] / UNITS[self.template_units]
 
 
 def _section(options_class: type, overrides: dict[str, Any] | None = None) -> type[BaseModel]:

@@ -8,6 +8,9 @@ Output contract (other tools read these exactly):
   order, the 0-based template vertex it matches, -1 for a discarded point;
 - ``template_colored.ply`` / ``mesh_colored.ply``: same colour = corresponding
   point (colours from the template's positions);
+- ``mesh_to_template.confidence``: one line per vertex of ``mesh.ply``, how
+  sure its match is, from 0 (its distances to the rest of the body disagree
+  with the template's by a limb's width) to 1;
 - optional ``mesh_to_template.corr`` (SHREC'16 format).
 """
 
@@ -59,10 +62,17 @@ def scan_point_map(points: np.ndarray, kept_index: np.ndarray, merged_into: np.n
 
 
 def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged_into: np.ndarray,
-                   mesh: Mesh, mesh_map: np.ndarray, template: Mesh, params: dict) -> dict:
-    """Write the output contract's files into ``out``; returns figures for the report."""
+                   mesh: Mesh, mesh_map: np.ndarray, template: Mesh, params: dict,
+                   confidence: np.ndarray | None = None) -> dict:
+    """Write the output contract's files into ``out``; returns figures for the report.
+
+    ``confidence``: optional (v,) float per mesh vertex, written as
+    ``mesh_to_template.confidence``.
+    """
     io.write_mesh(out / "mesh.ply", mesh)
     io.write_map(out / "mesh_to_template.map", mesh_map)
+    if confidence is not None:
+        io.write_values(out / "mesh_to_template.confidence", confidence)
     scan_map = scan_point_map(points, kept_index, merged_into, mesh.vertices, mesh_map)
     io.write_map(out / "scan_to_template.map", scan_map)
     figures = {"mesh_vertices": mesh.n_vertices, "scan_points": len(points),
@@ -86,7 +96,11 @@ def score_scan_map(map_path: Path, gt_path: str | Path, template: Mesh,
     -1 for outliers (which are not scored). Reports the direct score (a
     left/right flip counts as an error), the symmetric one (the better of
     direct and mirrored ground truth for the whole shape) and the point-wise
-    best (the better of the two per point: hides partial limb swaps).
+    best (the better of the two per point: hides partial limb swaps), and the
+    mirror fraction: of the points scored against both, the fraction strictly
+    closer to the mirrored ground truth than to the direct one (0 for a map
+    with the right orientation everywhere, ~1 for a whole-body flip, between
+    for limb swaps; None when no point is scored).
     """
     from . import evaluation as ev
 
@@ -110,4 +124,7 @@ def score_scan_map(map_path: Path, gt_path: str | Path, template: Mesh,
         result["error_symmetric_x100"] = round(100 * min(float(np.nanmean(direct)), float(np.nanmean(sym))), 3)
         result["error_pointwise_best_x100"] = round(100 * float(np.nanmean(np.fmin(direct, sym))), 3)
         result["flipped"] = bool(np.nanmean(sym) < np.nanmean(direct))
+        # Ties (points on the symmetry plane, whose mirror is themselves) count as not mirrored.
+        both = np.isfinite(direct) & np.isfinite(sym)
+        result["mirror_fraction"] = round(float(np.mean(sym[both] < direct[both])), 4) if both.any() else None
     return result

@@ -1277,6 +1277,24 @@ def write_map(path: PathLike, indices: np.ndarray) -> None:
             f.write("\n".join(map(str, idx.tolist())) + "\n")
 
 
+def write_values(path: PathLike, values: np.ndarray, digits: int = 4) -> None:
+    """Write a (p,) float array atomically, one value per line, rounded to ``digits`` decimals."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim != 1:
+        raise InputError(f"{path}: values must be a (p,) array, got shape {arr.shape}")
+    with atomic_write(path, "w") as f:
+        if arr.size:
+            np.savetxt(f, arr, fmt=f"%.{digits}f")
+
+
+def read_values(path: PathLike, n_expected: int | None = None) -> np.ndarray:
+    """Read a file of one float per line (see :func:`write_values`): (p,) float64."""
+    path, table = _read_table(path, 1, "values")
+    if n_expected is not None and len(table) != n_expected:
+        raise InputError(f"{path}: {len(table)} values, expected {n_expected}")
+    return table[:, 0]
+
+
 def write_corr(path: PathLike, face_index: np.ndarray, bary: np.ndarray) -> None:
     """Write a SHREC'16 ``.corr`` file atomically.
 

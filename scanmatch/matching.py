@@ -20,6 +20,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -41,6 +42,9 @@ from .solver import (
     solve_partial,
     solve_partial_batch,
 )
+
+if TYPE_CHECKING:
+    from .confidence import MapAssessment
 
 
 @contextlib.contextmanager
@@ -94,12 +98,16 @@ class MatchResult:
     candidates: np.ndarray | None = None            # (c, k, r) every candidate's final Q
     candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (the lowest wins by default)
     chosen: int | None = None                       # index of the winner in candidates (either pick)
+    assessment: MapAssessment | None = None         # how sure the map is (``options.assess``)
 
     def report(self) -> dict:
         """The scalar figures of the match, timings rounded to 0.1 ms (for JSON reports)."""
-        return {"k": self.k, "rank": self.rank, "iterations": self.iterations,
-                "refine_iterations": self.refine_iterations, "objective": self.objective,
-                "timings": {key: round(v, 4) for key, v in self.timings.items()}}
+        report = {"k": self.k, "rank": self.rank, "iterations": self.iterations,
+                  "refine_iterations": self.refine_iterations, "objective": self.objective,
+                  "timings": {key: round(v, 4) for key, v in self.timings.items()}}
+        if self.assessment is not None:
+            report["confidence"] = self.assessment.report()
+        return report
 
 
 def estimate_rank(partial_basis: Eigenbasis, full_basis: Eigenbasis, area_ratio: float,
@@ -295,8 +303,34 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
         prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
+    if opts.assess:
+        with timed(timings, "confidence"):
+            result.assessment = assess_match(prepared_partial, prepared_full, result.map)
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
     return result
+
+
+#: Sources of the confidence's distortion test: enough to see a swapped limb from several sides.
+CONFIDENCE_SOURCES = 16
+
+
+def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray) -> MapAssessment:
+    """How sure the map ``match`` (p,) of ``partial`` onto ``full`` is (see :mod:`scanmatch.confidence`).
+
+    Distances are edge-path lengths (:func:`~scanmatch.mesh.graph_distances`): cheap, and unlike the
+    heat method not thrown off by badly shaped triangles or a scan's boundaries, which would make
+    correct maps look distorted.
+    """
+    from .confidence import assess_map
+    from .correspondence import orientation_score
+    from .mesh import edge_length_graph, graph_distances
+
+    mesh_p, mesh_f = partial.mesh, full.mesh
+    sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
+    part_d = graph_distances(edge_length_graph(mesh_p.vertices, mesh_p.faces), sources)
+    full_d = graph_distances(edge_length_graph(mesh_f.vertices, mesh_f.faces), match[sources])
+    score = orientation_score(mesh_p.vertices, mesh_p.faces, mesh_f.vertices, mesh_f.faces, match)
+    return assess_map(part_d, full_d, match, common_unit(mesh_f), score)
 
 
 @dataclass(frozen=True, eq=False)

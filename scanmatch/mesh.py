@@ -120,6 +120,26 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return np.stack([keys // base, keys % base], axis=1), inverse.ravel(), counts
 
 
+def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """(n, n) sparse graph of the mesh edges weighted by their lengths (undirected, each edge once)."""
+    edges, _, _ = unique_edges(faces)
+    lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    n = len(vertices)
+    return sp.coo_matrix((lengths, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+
+
+def graph_distances(graph: sp.csr_matrix, sources: np.ndarray) -> np.ndarray:
+    """(s, n) shortest-path lengths along mesh edges from each source (inf where unreachable).
+
+    Edge paths overestimate surface geodesics by a few percent, alike on
+    meshes of similar resolution, and unlike the heat method they stay
+    exact-in-their-own-terms on badly shaped triangles and near boundaries.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    return dijkstra(graph, directed=False, indices=np.asarray(sources, dtype=np.int64))
+
+
 def connected_component_labels(n_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
     """Face-connected components of a mesh.
 

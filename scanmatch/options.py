@@ -148,6 +148,8 @@ class MatchOptions:
     orientation_weight: float = option(2.0, "weight of the orientation-preserving term (0 = off)", ge=0)
     orientation_functions: int = option(8, "descriptor directions the orientation term uses", ge=1)
     seed: int = option(0, "seed of the random starts")
+    assess: bool = option(True, "measure how sure the map is (geodesic distortion, orientation) and flag a map "
+                                "that is probably wrong", cli="--no-assess")
     cache: bool = option(True, "read and write the eigenbasis cache", cli="--no-cache")
     cache_dir: str | None = option(None, "eigenbasis cache folder (None: the user cache folder)", cli="")
     allow_disconnected: bool = option(False, "accept meshes with several components (each gets its own "

@@ -11,6 +11,7 @@ written to a temporary name and renamed, no stage leaves half a file.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import glob
 import hashlib
 import inspect
@@ -29,7 +30,7 @@ from . import __version__, io
 from .config import PipelineConfig, apply_overrides, load_pipeline, validate_config
 from .errors import InputError, ScanmatchError
 from .matching import PART_AREA_BOUNDS
-from .mesh import Mesh, check_coordinate_range
+from .mesh import Mesh, check_coordinate_range, surface_area
 
 STAGES = ("load", "clean", "normals", "reconstruct", "remesh", "match", "export")
 log = logging.getLogger("scanmatch.pipeline")
@@ -240,16 +241,75 @@ def _stage_key(stage: str, params: dict, upstream: str) -> str:
 # Each takes the upstream arrays and the section's parameters, returns
 # (arrays, figures). They hold no logic beyond unpacking and naming.
 
-def _stage_load(scan_path: Path) -> tuple[dict, dict]:
+def _stage_load(scan_path: Path, scale: float = 1.0) -> tuple[dict, dict]:
+    """The scan's points (times ``scale``: declared units), normals and faces when it has them."""
     mesh = io.read_mesh(scan_path)
     if mesh.n_vertices == 0:
         raise InputError(f"load: {scan_path} holds no points")
     check_coordinate_range(mesh.vertices, str(scan_path))
-    arrays = {"points": mesh.vertices}
+    arrays = {"points": mesh.vertices * scale if scale != 1.0 else mesh.vertices}
     if "normals" in mesh.extras:
         arrays["normals"] = np.asarray(mesh.extras["normals"], dtype=np.float64)
-    figures = {"points": mesh.n_vertices, "faces": mesh.n_faces, "has_normals": "normals" in mesh.extras}
+    if mesh.n_faces:
+        arrays["faces"] = mesh.faces
+    figures = {"points": mesh.n_vertices, "faces": mesh.n_faces, "has_normals": "normals" in mesh.extras,
+               "scale": scale}
     return arrays, figures
+
+
+#: A scan mesh is used as a surface when at most this fraction of its edges is non-manifold ...
+MAX_NON_MANIFOLD_EDGE_FRACTION = 0.01
+#: ... and at least this fraction of its vertices lies on faces (else it is a point cloud with a few faces) ...
+MIN_REFERENCED_FRACTION = 0.9
+#: ... and at most this fraction of its edges borders a single face: a scanner's mesh is open only along its
+#: holes and silhouettes, a triangle soup almost everywhere.
+MAX_BOUNDARY_EDGE_FRACTION = 0.2
+
+
+def _surface_mesh_problem(points: np.ndarray, faces: np.ndarray) -> str | None:
+    """Why a scan's own faces cannot serve as its surface, or None when they can.
+
+    The checks are those that would make repairing and remeshing it worse than
+    rebuilding it from the points: too few faces for the points, many
+    non-manifold edges (a triangle soup), non-finite or zero-area geometry.
+    """
+    from .mesh import face_areas, unique_edges
+
+    if len(faces) < 100:
+        return f"only {len(faces)} faces"
+    used = np.zeros(len(points), dtype=bool)
+    used[faces.ravel()] = True
+    if used.mean() < MIN_REFERENCED_FRACTION:
+        return f"only {used.mean():.0%} of the points are on faces"
+    if not np.isfinite(points[used]).all():
+        return "vertices with NaN or infinite coordinates"
+    if not face_areas(points, faces).sum() > 0:
+        return "zero surface area"
+    _, _, counts = unique_edges(faces)
+    non_manifold = float((counts > 2).mean())
+    if non_manifold > MAX_NON_MANIFOLD_EDGE_FRACTION:
+        return f"{non_manifold:.1%} of the edges are non-manifold"
+    open_edges = float((counts == 1).mean())
+    if open_edges > MAX_BOUNDARY_EDGE_FRACTION:
+        return f"{open_edges:.0%} of the edges are on no second face (a triangle soup)"
+    return None
+
+
+def _stage_mesh_as_surface(load: dict) -> tuple[dict, dict, dict]:
+    """The scan's own faces as its surface: (clean arrays, mesh arrays, figures).
+
+    Every vertex on a face is kept (the repair stage removes small pieces and
+    closes holes); vertices on no face are left unmatched like outliers.
+    """
+    points, faces = load["points"], load["faces"]
+    used = np.zeros(len(points), dtype=bool)
+    used[faces.ravel()] = True
+    kept = np.flatnonzero(used)
+    position = -np.ones(len(points), dtype=np.int64)
+    position[kept] = np.arange(len(kept))
+    clean = {"kept_index": kept, "merged_into": position}
+    mesh = {"vertices": points[kept], "faces": position[faces]}
+    return clean, mesh, {"kept": int(len(kept)), "removed_unreferenced": int(len(points) - len(kept))}
 
 
 def _stage_clean(up: dict, params: dict) -> tuple[dict, dict]:
@@ -295,10 +355,12 @@ def _stage_normals(load: dict, clean: dict, params: dict) -> tuple[dict, dict]:
     return {"normals": normals}, figures
 
 
-def _stage_reconstruct(points: np.ndarray, normals: np.ndarray, params: dict) -> tuple[dict, dict]:
+def _stage_reconstruct(points: np.ndarray, normals: np.ndarray, params: dict, why: str) -> tuple[dict, dict]:
+    """A surface through the cleaned points (``why``: the reason the scan's own faces were not used)."""
     from .reconstruction import reconstruct_mesh, topology_report
 
     mesh, figures = reconstruct_mesh(points, normals, **params)
+    figures["path"] = f"points ({why})"
     figures["topology"] = topology_report(mesh)
     return {"vertices": mesh.vertices, "faces": mesh.faces}, figures
 
@@ -313,12 +375,14 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
 
 def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
     from .correspondence import orientation_scorer, repair_symmetric_swaps, resolve_orientation
-    from .matching import MatchOptions, geodesic_solver, match_partial, part_geodesics
+    from .matching import MatchOptions, assess_match, geodesic_solver, match_partial, part_geodesics
 
     params = dict(params)
     orientation = params.pop("orientation")
+    options = MatchOptions(**params)
     mesh = Mesh(up["vertices"], up["faces"], name="mesh.ply")
-    result = match_partial(mesh, template, MatchOptions(**params))
+    # The map is judged once it is final, after the mirror handling below.
+    result = match_partial(mesh, template, dataclasses.replace(options, assess=False))
     figures = result.report()
     match = result.map
     if orientation == "auto" and symmetry is not None:
@@ -331,8 +395,17 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         match, swaps = repair_symmetric_swaps(
             mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
             match, symmetry, orientation=score)
+        # Distortions in the common unit (sqrt of the template's area), comparable across scans.
+        unit = float(np.sqrt(surface_area(template.vertices, template.faces)))
+        for key in ("distortion_before", "distortion_after"):
+            swaps[key] = round(swaps[key] / unit, 6)
         figures["orientation"] = {**info, **swaps}
-    return {"map": match}, figures
+    arrays = {"map": match}
+    if options.assess:
+        assessment = assess_match(result.partial, result.full, match)
+        figures["confidence"] = assessment.report()
+        arrays["confidence"] = assessment.vertex_confidence
+    return arrays, figures
 
 
 # ----------------------------------------------------------------- runner
@@ -370,7 +443,8 @@ def _check_common_units(points: np.ndarray, template: Mesh) -> None:
     if not UNIT_RATIO_BOUNDS[0] <= ratio <= UNIT_RATIO_BOUNDS[1]:
         raise InputError(f"stage clean: the cleaned scan is {ratio:.3g} x the template's size across "
                          f"(accepted: {UNIT_RATIO_BOUNDS[0]:.3g}-{UNIT_RATIO_BOUNDS[1]:.3g}); scan and "
-                         f"template must share units (millimetres against metres gives 1000)")
+                         f"template must share units (millimetres against metres gives 1000), or declare them: "
+                         f"inputs.scan_units and inputs.template_units")
 
 
 def _template(config: PipelineConfig) -> tuple[Mesh, np.ndarray | None]:
@@ -394,12 +468,20 @@ class ScanMatch:
         scan_map: (p,) int64, the template vertex of each input point, -1 for
             a point discarded as an outlier.
         report: per-stage figures (the ``stages`` part of ``report.json``).
+        confidence: (v,) float in [0, 1] per mesh vertex, how sure its match
+            is (None with ``match.assess`` off).
     """
 
     mesh: Mesh
     mesh_map: np.ndarray
     scan_map: np.ndarray
     report: dict
+    confidence: np.ndarray | None = None
+
+    @property
+    def flagged(self) -> bool:
+        """Whether the map is probably wrong (``report["match"]["confidence"]`` says why)."""
+        return bool(self.report.get("match", {}).get("confidence", {}).get("flagged", False))
 
 
 #: Runs one stage: (name, parameters, upstream key, compute) -> (arrays, key).
@@ -407,30 +489,43 @@ StageRunner = Callable[[str, dict, str, Callable[[], tuple[dict, dict]]], tuple[
 
 
 def _scan_stages(cfg: PipelineConfig, load: dict, load_key: str, template: Mesh, symmetry: np.ndarray | None,
-                 template_key: str, stage: StageRunner) -> tuple[dict, Mesh, np.ndarray]:
+                 template_key: str, stage: StageRunner) -> tuple[dict, Mesh, dict]:
     """clean -> normals -> reconstruct -> remesh -> match, each through ``stage``.
 
     Returns the cleaning arrays (kept_index, merged_into), the scan mesh and
-    its map to the template.
+    the match arrays (``map``: its (v,) map to the template; ``confidence``:
+    (v,) per-vertex confidence when assessed).
     """
-    clean_params = cfg.clean.model_dump()
-    clean, k_clean = stage("clean", clean_params, load_key, lambda: _stage_clean(load, clean_params))
-    points = load["points"][clean["kept_index"]]
-    _check_common_units(points, template)
-    normal_params = cfg.normals.model_dump()
-    normals, k_normals = stage("normals", normal_params, k_clean, lambda: _stage_normals(load, clean, normal_params))
-    rec_params = cfg.reconstruct.model_dump()
-    recon, k_recon = stage("reconstruct", rec_params, k_normals,
-                           lambda: _stage_reconstruct(points, normals["normals"], rec_params))
+    problem = "scan_faces is ignore" if cfg.inputs.scan_faces == "ignore" else \
+        "a point cloud" if "faces" not in load else _surface_mesh_problem(load["points"], load["faces"])
+    if problem is None:
+        # A finished scanner mesh: rebuilding it from its vertices would only lose detail and open holes.
+        surface = _stage_mesh_as_surface(load)
+        clean, k_clean = stage("clean", {"path": "input mesh"}, load_key, lambda: (surface[0], surface[2]))
+        _check_common_units(load["points"][clean["kept_index"]], template)
+        recon, k_recon = stage("reconstruct", {"path": "input mesh"}, k_clean,
+                               lambda: (surface[1], {"path": "input mesh"}))
+    else:
+        clean_params = cfg.clean.model_dump()
+        clean, k_clean = stage("clean", clean_params, load_key, lambda: _stage_clean(load, clean_params))
+        points = load["points"][clean["kept_index"]]
+        _check_common_units(points, template)
+        normal_params = cfg.normals.model_dump()
+        normals, k_normals = stage("normals", normal_params, k_clean,
+                                   lambda: _stage_normals(load, clean, normal_params))
+        rec_params = cfg.reconstruct.model_dump()
+        recon, k_recon = stage("reconstruct", rec_params, k_normals,
+                               lambda: _stage_reconstruct(points, normals["normals"], rec_params, problem))
     remesh_params = cfg.remesh.model_dump()
     remeshed, k_remesh = stage("remesh", remesh_params, k_recon, lambda: _stage_remesh(recon, remesh_params))
     match_params = cfg.match.model_dump()
     matched, _ = stage("match", {**match_params, "template": template_key}, k_remesh,
                        lambda: _stage_match(remeshed, template, symmetry, match_params))
-    return clean, Mesh(remeshed["vertices"], remeshed["faces"], name="mesh"), matched["map"]
+    return clean, Mesh(remeshed["vertices"], remeshed["faces"], name="mesh"), matched
 
 
-def match_scan(points: np.ndarray, template: Mesh, *, template_symmetry: np.ndarray | None = None,
+def match_scan(points: np.ndarray, template: Mesh, *, faces: np.ndarray | None = None,
+               template_symmetry: np.ndarray | None = None,
                normals: np.ndarray | None = None, config: PipelineConfig | None = None,
                overrides: list[str] | None = None) -> ScanMatch:
     """The scan pipeline in memory: raw points in, the reconstructed mesh and its maps out.
@@ -443,6 +538,8 @@ def match_scan(points: np.ndarray, template: Mesh, *, template_symmetry: np.ndar
         points: (p, 3) float raw scan points (a point cloud, or a mesh's vertices), in the
             template's units; non-finite rows are dropped as outliers.
         template: the full template mesh.
+        faces: optional (m, 3) int faces when the scan is a mesh: a good surface
+            mesh is repaired and remeshed instead of rebuilt (``inputs.scan_faces``).
         template_symmetry: optional (n,) int left/right self-map of the template
             (enables the mirror test and limb-swap repair).
         normals: optional (p, 3) scanner normals.
@@ -461,14 +558,21 @@ def match_scan(points: np.ndarray, template: Mesh, *, template_symmetry: np.ndar
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise InputError(f"points must be a non-empty (p, 3) array, got shape {points.shape}")
+    points = points * cfg.inputs.scan_scale()
     if template_symmetry is not None:
         template_symmetry = np.asarray(template_symmetry, dtype=np.int64)
         if template_symmetry.shape != (template.n_vertices,) or template_symmetry.min() < 0 or \
                 template_symmetry.max() >= template.n_vertices:
             raise InputError(f"template_symmetry must hold one template vertex (0-{template.n_vertices - 1}) "
                              f"per template vertex")
-    load = {"points": points} if normals is None else {"points": points,
-                                                       "normals": np.asarray(normals, dtype=np.float64)}
+    load = {"points": points}
+    if normals is not None:
+        load["normals"] = np.asarray(normals, dtype=np.float64)
+    if faces is not None:
+        faces = np.asarray(faces, dtype=np.int64)
+        if faces.ndim != 2 or faces.shape[1] != 3 or (len(faces) and (faces.min() < 0 or faces.max() >= len(points))):
+            raise InputError(f"faces must be an (m, 3) array of 0-based indices into the {len(points)} points")
+        load["faces"] = faces
     figures: dict[str, dict] = {}
 
     def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
@@ -478,11 +582,11 @@ def match_scan(points: np.ndarray, template: Mesh, *, template_symmetry: np.ndar
             raise InputError(f"stage {name}: {exc}") from None
         return arrays, ""
 
-    clean, mesh, mesh_map = _scan_stages(cfg, load, "", template, template_symmetry, "", stage)
+    clean, mesh, matched = _scan_stages(cfg, load, "", template, template_symmetry, "", stage)
     from .export import scan_point_map
 
-    scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, mesh_map)
-    return ScanMatch(mesh, mesh_map, scan_map, figures)
+    scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, matched["map"])
+    return ScanMatch(mesh, matched["map"], scan_map, figures, matched.get("confidence"))
 
 
 def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dict:
@@ -520,7 +624,9 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
                  json.dumps(figures, default=_json_default))
         return arrays, key
 
-    load, k_load = stage("load", {"scan": file_digest(job.scan)}, "", lambda: _stage_load(job.scan))
+    scale = cfg.inputs.scan_scale()
+    load, k_load = stage("load", {"scan": file_digest(job.scan), "scale": scale}, "",
+                         lambda: _stage_load(job.scan, scale))
     if cfg.inputs.scan_ground_truth:  # checked now, not after the costly stages
         gt_rows = len(io.read_scan_gt(cfg.inputs.scan_ground_truth)[0])
         if gt_rows != len(load["points"]):
@@ -528,7 +634,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
                              f"the {len(load['points'])} points of {job.scan}")
     template_key = file_digest(Path(cfg.inputs.template))
     sym_key = file_digest(Path(cfg.inputs.template_symmetry)) if cfg.inputs.template_symmetry else ""
-    clean, mesh, mesh_map = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
+    clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
 
     if progress:
         progress("export")
@@ -536,7 +642,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     from .export import export_results
 
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
-                                    mesh_map, template, cfg.export.model_dump())
+                                    matched["map"], template, cfg.export.model_dump(), matched.get("confidence"))
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     report = {
         "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),

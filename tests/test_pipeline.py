@@ -148,3 +148,32 @@ def test_in_memory_entry_rejects_bad_arrays(points, message, scan_inputs):
 
     with pytest.raises(scanmatch.InputError, match=message):
         scanmatch.match_scan(points, scanmatch.read_mesh(scan_inputs["template"]))
+
+
+def test_a_finished_scan_mesh_is_remeshed_not_rebuilt(scan_inputs):
+    """A scanner's own mesh keeps its surface (no Poisson), and the map is right."""
+    import scanmatch
+    from data_tools.humanoid import named_pose, pose_body, rest_body
+
+    template, skeleton = rest_body(target_vertices=3000)
+    posed = pose_body(template, skeleton, named_pose("walk"))  # same vertex order: truth is the identity
+    result = scanmatch.match_scan(posed.vertices, template, faces=posed.faces,
+                                  template_symmetry=scanmatch.read_map(scan_inputs["symmetry"]), overrides=SMALL)
+    assert result.report["reconstruct"]["path"] == "input mesh"
+    assert "normals" not in result.report  # no normals are estimated for a mesh
+    height = np.ptp(template.vertices, axis=0).max()
+    miss = np.linalg.norm(template.vertices[result.scan_map] - template.vertices, axis=1)
+    assert (result.scan_map >= 0).all() and np.median(miss) < 0.05 * height
+
+
+def test_a_triangle_soup_is_rebuilt_from_its_points(scan_inputs):
+    from scanmatch.pipeline import _surface_mesh_problem
+
+    points = io.read_mesh(scan_inputs["scan"]).vertices
+    rng = np.random.default_rng(0)
+    soup = rng.integers(0, len(points), size=(len(points), 3))
+    assert "triangle soup" in _surface_mesh_problem(points, soup)
+    assert "on faces" in _surface_mesh_problem(points, soup[:200])
+    body = io.read_mesh(scan_inputs["template"])
+    assert _surface_mesh_problem(body.vertices, body.faces) is None
+    assert "non-manifold" in _surface_mesh_problem(body.vertices, np.concatenate([body.faces] * 3))

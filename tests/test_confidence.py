@@ -1,0 +1,50 @@
+"""The map confidence: known maps of the generated body (exact mirror map known by construction)."""
+
+import numpy as np
+import pytest
+
+from data_tools.humanoid import rest_body, symmetry_map
+from scanmatch.confidence import assess_map
+from scanmatch.correspondence import farthest_point_sampling, orientation_score
+from scanmatch.mesh import edge_length_graph, graph_distances, surface_area
+
+
+@pytest.fixture(scope="module")
+def body():
+    mesh, _ = rest_body(target_vertices=3000)
+    graph = edge_length_graph(mesh.vertices, mesh.faces)
+    sources = farthest_point_sampling(mesh.vertices, 16)
+    return mesh, symmetry_map(mesh), graph, sources
+
+
+def _assess(body, match):
+    mesh, _, graph, sources = body
+    v, f = mesh.vertices, mesh.faces
+    return assess_map(graph_distances(graph, sources), graph_distances(graph, match[sources]), match,
+                      np.sqrt(surface_area(v, f)), orientation_score(v, f, v, f, match))
+
+
+def test_the_true_map_is_sure(body):
+    result = _assess(body, np.arange(body[0].n_vertices))
+    assert not result.flagged and result.score > 0.9 and result.vertex_confidence.min() > 0.99
+
+
+def test_a_whole_body_mirror_is_flagged_by_orientation(body):
+    result = _assess(body, body[1])
+    assert result.flagged and result.score < 0.5
+    assert any("mirrored" in reason for reason in result.reasons)
+    assert result.figures["distortion"] < 0.01  # a mirror is an isometry: distortion alone cannot see it
+
+
+def test_one_arm_on_the_other_side_is_flagged_where_it_is(body):
+    mesh, symmetry = body[0], body[1]
+    x = mesh.vertices[:, 0]
+    arm = x > 0.35 * x.max()
+    swapped = np.arange(mesh.n_vertices)
+    swapped[arm] = symmetry[arm]
+    result = _assess(body, swapped)
+    assert result.flagged and result.score < 0.5
+    # Low confidence sits on the arms (distances cannot tell which of the two is the wrong one),
+    # not on the legs.
+    legs = mesh.vertices[:, 1] < np.percentile(mesh.vertices[:, 1], 30)
+    assert result.vertex_confidence[arm].mean() < 0.5 < 0.8 < result.vertex_confidence[legs].mean()
