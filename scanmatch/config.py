@@ -54,6 +54,9 @@ class InputsConfig(_Section):
     scan_ground_truth: str | None = Field(
         None, description="optional per-point ground truth of the scan (`.gt.txt`: template face + barycentric)")
     template_symmetry: str | None = Field(None, description="optional left/right symmetry map of the template")
+    detect_symmetry: bool = Field(
+        True, description="without template_symmetry, detect the template's left/right map (cached) and use it "
+                          "when its quality is high enough")
     scan_faces: Literal["auto", "ignore"] = Field(
         "auto", description="auto: a scan that is already a good surface mesh is repaired and remeshed, not "
                             "rebuilt from its vertices; ignore: always rebuild the surface from the points")

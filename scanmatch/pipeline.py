@@ -313,15 +313,21 @@ def _stage_mesh_as_surface(load: dict) -> tuple[dict, dict, dict]:
 
 
 def _stage_clean(up: dict, params: dict) -> tuple[dict, dict]:
-    from .reconstruction import clean_points, surface_variation
+    from .reconstruction import clean_points, noise_estimate
 
     kept, figures = clean_points(up["points"], up.get("normals"), **params)
-    variation = surface_variation(up["points"][kept["kept_index"]])
+    points = up["points"][kept["kept_index"]]
+    # The surface test at the smallest neighbourhood that is wider than the noise (a noisy
+    # layer looks like a volume from closer up); a volume of noise looks like one at every size.
+    shape = noise_estimate(points)
+    variation = shape["variation"]
     figures["surface_variation"] = round(variation, 4)
+    figures["surface_variation_k"] = shape["variation_k"]
     if variation > 0.15:  # scans score ~0.05 (noise), points filling a volume ~0.3
         raise InputError(f"the kept points do not lie on a surface (median local surface variation "
-                         f"{variation:.2f}, expected < 0.15): is the input all outliers?")
-    figures["principal_extent_ratios"] = _check_surface_extent(up["points"][kept["kept_index"]])
+                         f"{variation:.2f} or more in neighbourhoods of {shape['variation_k']} to "
+                         f"{shape['scale_k']} points, expected < 0.15): is the input all outliers?")
+    figures["principal_extent_ratios"] = _check_surface_extent(points)
     arrays = {"kept_index": kept["kept_index"], "merged_into": kept["merged_into"]}
     return arrays, figures
 
@@ -458,6 +464,30 @@ def _template(config: PipelineConfig) -> tuple[Mesh, np.ndarray | None]:
     return template, symmetry
 
 
+#: A detected template symmetry of lower quality is not used: the mirror test and the swap repair
+#: would follow a wrong self-map (see :class:`scanmatch.symmetry.SymmetryResult`).
+MIN_SYMMETRY_QUALITY = 0.3
+
+
+def _detected_symmetry(config: PipelineConfig, template: Mesh) -> tuple[np.ndarray | None, dict]:
+    """The template's left/right map when none is given: (map or None, figures for the report)."""
+    if not config.inputs.detect_symmetry or config.match.orientation == "off":
+        return None, {"source": "none"}
+    from .mesh import validate_mesh
+    from .symmetry import cached_symmetry
+
+    try:
+        validate_mesh(template)
+    except InputError as exc:
+        return None, {"source": "none", "why": str(exc)}
+    found = cached_symmetry(template.vertices, template.faces)
+    used = found.quality >= MIN_SYMMETRY_QUALITY
+    figures = {"source": "detected" if used else "none", "quality": round(found.quality, 4), "method": found.method}
+    if not used:
+        figures["why"] = f"detected map's quality {found.quality:.2f} is below {MIN_SYMMETRY_QUALITY}"
+    return (found.map if used else None), figures
+
+
 @dataclass
 class ScanMatch:
     """One scan matched to the template (:func:`match_scan`).
@@ -559,12 +589,16 @@ def match_scan(points: np.ndarray, template: Mesh, *, faces: np.ndarray | None =
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise InputError(f"points must be a non-empty (p, 3) array, got shape {points.shape}")
     points = points * cfg.inputs.scan_scale()
-    if template_symmetry is not None:
+    figures: dict[str, dict] = {}
+    if template_symmetry is None:
+        template_symmetry, figures["template_symmetry"] = _detected_symmetry(cfg, template)
+    else:
         template_symmetry = np.asarray(template_symmetry, dtype=np.int64)
         if template_symmetry.shape != (template.n_vertices,) or template_symmetry.min() < 0 or \
                 template_symmetry.max() >= template.n_vertices:
             raise InputError(f"template_symmetry must hold one template vertex (0-{template.n_vertices - 1}) "
                              f"per template vertex")
+        figures["template_symmetry"] = {"source": "given"}
     load = {"points": points}
     if normals is not None:
         load["normals"] = np.asarray(normals, dtype=np.float64)
@@ -573,7 +607,6 @@ def match_scan(points: np.ndarray, template: Mesh, *, faces: np.ndarray | None =
         if faces.ndim != 2 or faces.shape[1] != 3 or (len(faces) and (faces.min() < 0 or faces.max() >= len(points))):
             raise InputError(f"faces must be an (m, 3) array of 0-based indices into the {len(points)} points")
         load["faces"] = faces
-    figures: dict[str, dict] = {}
 
     def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
         try:
@@ -633,7 +666,11 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
             raise InputError(f"inputs.scan_ground_truth: {cfg.inputs.scan_ground_truth} has {gt_rows} rows for "
                              f"the {len(load['points'])} points of {job.scan}")
     template_key = file_digest(Path(cfg.inputs.template))
-    sym_key = file_digest(Path(cfg.inputs.template_symmetry)) if cfg.inputs.template_symmetry else ""
+    if cfg.inputs.template_symmetry:
+        sym_key, symmetry_figures = file_digest(Path(cfg.inputs.template_symmetry)), {"source": "file"}
+    else:
+        symmetry, symmetry_figures = _detected_symmetry(cfg, template)
+        sym_key = hashlib.sha1(symmetry.tobytes()).hexdigest() if symmetry is not None else ""
     clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
 
     if progress:
@@ -646,15 +683,17 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     report = {
         "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),
-        "outputs": str(out),
+        "outputs": str(out), "template_symmetry": symmetry_figures,
         "seconds": round(time.perf_counter() - t_run, 3),
         "stages": {r.name: {"seconds": round(r.seconds, 3), "cached": r.cached, **r.figures} for r in records},
     }
     if cfg.inputs.scan_ground_truth:
         from .export import score_scan_map
 
+        # The symmetric score needs the true mirror map: a detected one would grade itself.
+        given = symmetry if cfg.inputs.template_symmetry else None
         report["evaluation"] = score_scan_map(out / "scan_to_template.map", cfg.inputs.scan_ground_truth,
-                                              template, symmetry)
+                                              template, given)
     io.write_json(out / "report.json", report)
     return report
 
