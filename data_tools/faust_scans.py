@@ -1,17 +1,24 @@
-"""Virtual scans of FAUST shapes with ground truth on a template of the same person.
+"""Virtual scans of FAUST shapes with ground truth on a template of the same or another person.
 
 FAUST_r (``../shared/data/faust_r``) holds 10 people x 10 poses
 (``tr_reg_XYZ``: person = index // 10, pose = index % 10),
-meshed independently; ``corres/*.vts`` rows correspond across shapes and
-``*.sym.vts`` give the left/right mirrored rows. This tool scans pose B with
-the virtual scanner and expresses each scan point's ground truth on the
-template (pose A of the same person), so ``scanmatch run`` can score itself.
+meshed independently; ``corres/*.vts`` rows correspond across all shapes
+(every person and pose) and ``*.sym.vts`` give the left/right mirrored rows.
+This tool scans pose B with the virtual scanner and expresses each scan
+point's ground truth on the template (pose A), so ``scanmatch run`` can score
+itself. By default the template is the same person (:func:`default_pairs`);
+with ``--inter-subject`` it is a different person (:func:`inter_subject_pairs`).
 The scanned body is first given the template's surface area (see
 :func:`common_metric`): FAUST_r's unit-height scaling would otherwise hand
-the pipeline a scan and a template in different units.
+the pipeline a scan and a template in different units. FAUST_r shapes are
+unit-normalised, so the people's own size differences are gone before that,
+and between two people the area rescaling removes what is left of them:
+the inter-subject pairs test a change of body shape and pose, not of size.
 
     python -m data_tools.faust_scans --data ../shared/data/faust_r --out out/faust_inputs
     scanmatch bench faust-scans --data out/faust_inputs --out out/bench_faust
+    python -m data_tools.faust_scans --inter-subject --pairs 20 --out out/faust_inter
+    scanmatch bench faust-scans --data out/faust_inter --out out/bench_faust_inter
 """
 
 from __future__ import annotations
@@ -36,6 +43,27 @@ def default_pairs(count: int = 10, shift: int = 0) -> list[tuple[int, int]]:
     beyond 10 pairs the people repeat with the next pose.
     """
     return [(10 * (p % 10), 10 * (p % 10) + 1 + (3 * p + shift + p // 10) % 9) for p in range(count)]
+
+
+def inter_subject_pairs(count: int = 20, shift: int = 0) -> list[tuple[int, int]]:
+    """(template, scan) shape indices: pose 0 of one person against another person's other pose.
+
+    Pair i takes person p = i % 10, pose 0, as the template and person
+    (p + 1 + (i // 10) % 9) % 10 as the scan: the first 10 pairs pair each
+    person with the next, the next 10 with the one after, so every block of
+    10 pairs uses each person once as template and once as scan, and the two
+    people always differ. The scan pose is 1 + (3 p + i // 10 + shift) % 9,
+    never the template's pose 0; ``shift`` picks other scan poses (hold-out
+    sets, as in :func:`default_pairs`). Fixed arithmetic, no randomness: the
+    same arguments give the same pairs. Beyond 90 pairs the person pairs
+    repeat (with other poses).
+    """
+    pairs = []
+    for i in range(count):
+        p, block = i % 10, i // 10
+        scan_person = (p + 1 + block % 9) % 10
+        pairs.append((10 * p, 10 * scan_person + 1 + (3 * p + block + shift) % 9))
+    return pairs
 
 
 def _vertex_correspondence(src_vertices: np.ndarray, src_vts: np.ndarray, dst_vts: np.ndarray) -> np.ndarray:
@@ -107,13 +135,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m data_tools.faust_scans", description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="../shared/data/faust_r")
     parser.add_argument("--out", default="out/faust_inputs")
-    parser.add_argument("--pairs", type=int, default=10)
+    parser.add_argument("--pairs", type=int, default=None,
+                        help="number of pairs (default: 10, or 20 with --inter-subject)")
+    parser.add_argument("--inter-subject", action="store_true",
+                        help="scan a different person than the template's (see inter_subject_pairs)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the virtual scanner")
     parser.add_argument("--pose-shift", type=int, default=0,
-                        help="scan other poses of the same people (0: the benchmark's pairs; 1-8: hold-out sets)")
+                        help="scan other poses (0: the benchmark's pairs; 1-8: hold-out sets)")
     args = parser.parse_args(argv)
     try:
-        for template_id, scan_id in default_pairs(args.pairs, args.pose_shift):
+        if args.inter_subject:
+            pairs = inter_subject_pairs(args.pairs or 20, args.pose_shift)
+        else:
+            pairs = default_pairs(args.pairs or 10, args.pose_shift)
+        for template_id, scan_id in pairs:
             folder = Path(args.out) / f"{scan_id:03d}_to_{template_id:03d}"
             make_pair(Path(args.data), template_id, scan_id, folder, seed=args.seed)
             print(folder)

@@ -1,4 +1,4 @@
-"""Benchmarks: accuracy on SHREC'16 partial, end-to-end speed, size scaling.
+"""Benchmarks: accuracy on SHREC'16 partial and topology, FAUST scans, end-to-end speed, size scaling.
 
 Each suite writes its tables and figures into an output folder and prints a
 short summary; the README quotes these outputs.
@@ -27,6 +27,19 @@ from .matching import MatchOptions, match_partial
 from .mesh import Mesh, random_rigid_motion, subdivide, surface_area
 
 TIMING_KEYS = ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "total")
+
+
+def write_rows_csv(path: Path, rows: list[dict]) -> None:
+    """``rows`` as a CSV table, written atomically.
+
+    The header holds every key in first-seen order: optional columns (a
+    figure only some reports carry) stay empty in the rows without them.
+    """
+    fields = list(dict.fromkeys(key for row in rows for key in row))
+    with io.atomic_write(path, "w") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def _rigid_motion(seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -128,10 +141,7 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
         bar.set_postfix_str(f"{partial_path.stem} err {100 * row['error']:.1f}")
     bar.close()
 
-    with io.atomic_write(out_dir / "per_shape.csv", "w") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_rows_csv(out_dir / "per_shape.csv", rows)
     summary = {"options": asdict(options), "pose_seed": seed, "groups": {}}
     for group, errs in sorted(errors_by_group.items()):
         all_err = np.concatenate(errs)
@@ -165,6 +175,251 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
               (thresholds, ev.cumulative_curve(np.concatenate(errors_by_group[g]), thresholds))
               for g in sorted(errors_by_group) if "/" not in g or g.endswith("-pose")}
     ev.plot_cumulative_curves(curves, out_dir / "cumulative.png", "SHREC'16 partial: scanmatch FSPM")
+    print(text, end="")
+    print(f"wrote {out_dir}/per_shape.csv, summary.json, summary.txt, cumulative.png")
+    return 0
+
+
+#: Error x100 above which a map counts as failed when checking the matcher's confidence flag.
+FAILED_ERROR_X100 = 10.0
+
+
+def report_confidence(report: dict) -> dict | None:
+    """The ``"confidence"`` entry of a match or pipeline report, None when the report has none.
+
+    Pipeline reports carry the matcher's figures under ``stages.match``, so
+    that is looked at when the top level has no entry.
+    """
+    confidence = report.get("confidence")
+    if confidence is None:
+        confidence = report.get("stages", {}).get("match", {}).get("confidence")
+    return confidence if isinstance(confidence, dict) else None
+
+
+def _confidence_columns(confidence: dict | None) -> dict:
+    """Table columns for a report's confidence (none when it has none)."""
+    if confidence is None:
+        return {}
+    return {"confidence_score": confidence.get("score"), "flagged": confidence.get("flagged")}
+
+
+def flag_precision_recall(failed: list[bool], flagged: list[bool]) -> dict:
+    """How well a per-map flag finds failed maps.
+
+    Args:
+        failed: (m,) whether each map failed (the truth).
+        flagged: (m,) whether the flag was raised on it.
+
+    Returns:
+        ``failed``, ``flagged`` and ``hits`` (counts), ``precision`` (hits /
+        flagged) and ``recall`` (hits / failed), rounded; a ratio whose
+        denominator is 0 is ``"n/a"``.
+    """
+    failed_ = np.asarray(failed, dtype=bool)
+    flagged_ = np.asarray(flagged, dtype=bool)
+    hits = int((failed_ & flagged_).sum())
+
+    def ratio(den: int) -> float | str:
+        return round(hits / den, 3) if den else "n/a"
+
+    return {"failed": int(failed_.sum()), "flagged": int(flagged_.sum()), "hits": hits,
+            "precision": ratio(int(flagged_.sum())), "recall": ratio(int(failed_.sum()))}
+
+
+def _flag_summary(rows: list[dict], error_key: str) -> dict | None:
+    """:func:`flag_precision_recall` over rows whose report had a confidence flag (None when none had)."""
+    scored = [r for r in rows if r.get("flagged") is not None]
+    if not scored:
+        return None
+    return {"failed_means": f"{error_key} error x100 > {FAILED_ERROR_X100:g}", "maps": len(scored),
+            **flag_precision_recall([r[error_key] > FAILED_ERROR_X100 for r in scored],
+                                    [bool(r["flagged"]) for r in scored])}
+
+
+def _mean_of(values: list, digits: int) -> float | None:
+    """Rounded mean of the values that are numbers (None and NaN are left out); None if there are none."""
+    numbers = [v for v in values if v is not None and np.isfinite(v)]
+    return round(float(np.mean(numbers)), digits) if numbers else None
+
+
+def topkids_shapes(data: Path) -> tuple[Path, list[tuple[str, Path, Path, Path]], list[str]]:
+    """The SHREC'16 topology (TOPKIDS) shapes of a folder.
+
+    Returns:
+        ``kid00.off`` (the reference), (kid, ``kidXX.off``, ``kidXX_ref.txt``,
+        ``kidXX_sym.txt``) for every other kid with both ground-truth files,
+        in natural order, and the kids skipped for lacking them.
+
+    Raises:
+        InputError: no folder, no ``kid00.off``, or no kid with ground truth.
+    """
+    reference = data / "kid00.off"
+    if not reference.is_file():
+        raise InputError(f"{data}: no kid00.off (expected the SHREC'16 topology layout: kid00.off, kidXX.off, "
+                         f"kidXX_ref.txt, kidXX_sym.txt)")
+    kids, skipped = [], []
+    for path in sorted(data.glob("kid*.off"), key=lambda p: [int(t) if t.isdigit() else t
+                                                            for t in re.split(r"(\d+)", p.name)]):
+        if path == reference:
+            continue
+        ref, sym = data / f"{path.stem}_ref.txt", data / f"{path.stem}_sym.txt"
+        if ref.is_file() and sym.is_file():
+            kids.append((path.stem, path, ref, sym))
+        else:
+            skipped.append(path.stem)
+    if not kids:
+        raise InputError(f"{data}: no kidXX.off with kidXX_ref.txt and kidXX_sym.txt")
+    return reference, kids, skipped
+
+
+def topkids_ground_truth(ref: np.ndarray, sym: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Direct and mirrored ground truth on kid00 for every vertex of a kid.
+
+    Args:
+        ref: (p, 2) int 0-based rows (kid vertex, kid00 vertex), as
+            :func:`io.read_ref_pairs` reads ``kidXX_ref.txt``.
+        sym: (q, 2) int 0-based rows (kid vertex, its left/right mirror on
+            the same kid) from ``kidXX_sym.txt``. The file is a self-map of
+            the kid, not a second map to kid00: on the data, ref[sym[i]]
+            lands on kid00's own mirror of ref[i] (``kid00_sym.txt``) at a
+            median distance of 0, while sym[i] read as a kid00 vertex is
+            ~20-45 units (about the body's half width) away from it. It
+            leaves out a few percent of the vertices.
+        n: vertex count of the kid.
+
+    Returns:
+        (n,) direct and (n,) mirrored int64 kid00 vertices; -1 = none.
+
+    Raises:
+        InputError: a kid vertex index outside [0, n).
+    """
+    for name, kid_vertices in (("ref", ref[:, 0]), ("sym", sym)):
+        if kid_vertices.size and kid_vertices.max() >= n:
+            raise InputError(f"{name}: kid vertex {int(kid_vertices.max())} >= the kid's {n} vertices "
+                             f"(pairs of another kid?)")
+    direct = np.full(n, -1, dtype=np.int64)
+    rows = ref[:, 0] >= 0
+    direct[ref[rows, 0]] = ref[rows, 1]
+    mirrored = np.full(n, -1, dtype=np.int64)
+    rows = (sym >= 0).all(axis=1)
+    mirrored[sym[rows, 0]] = direct[sym[rows, 1]]
+    return direct, mirrored
+
+
+def vertex_map_scores(geo: np.ndarray, pred: np.ndarray, gt: np.ndarray, gt_mirrored: np.ndarray,
+                      area: float) -> dict:
+    """Princeton scores of a vertex map against direct and mirrored vertex ground truth.
+
+    Args:
+        geo: (n, n) float geodesic matrix of the full shape.
+        pred: (p,) int predicted full vertex per part vertex; < 0 = unmatched.
+        gt, gt_mirrored: (p,) int direct and mirrored ground-truth full
+            vertices; < 0 = none.
+        area: surface area of the full shape.
+
+    Returns:
+        ``direct``, ``mirrored`` and ``pointwise_best`` (p,) float errors
+        (NaN = not scored); ``symmetric``: the protocol's errors, those of the
+        better ground truth for the whole shape; ``flipped``: the mirrored one
+        was better; ``mirror_fraction``: the fraction of points scored against
+        both that are strictly closer to the mirrored ground truth (NaN if
+        none).
+    """
+    direct = ev.vertex_gt_errors(geo, pred, gt, area)
+    mirrored = ev.vertex_gt_errors(geo, pred, gt_mirrored, area)
+    # The whole-shape choice is made on the vertices both ground truths cover, so the
+    # few without a mirror do not tilt the comparison.
+    _, flipped = ev.symmetric_best(np.where(np.isnan(mirrored), np.nan, direct), mirrored)
+    both = np.isfinite(direct) & np.isfinite(mirrored)
+    return {"direct": direct, "mirrored": mirrored, "pointwise_best": np.fmin(direct, mirrored),
+            "symmetric": mirrored if flipped else direct, "flipped": flipped,
+            "mirror_fraction": float(np.mean(mirrored[both] < direct[both])) if both.any() else float("nan")}
+
+
+def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limit: int | None = None,
+                         seed: int = 0) -> int:
+    """Match every kid of SHREC'16 topology (TOPKIDS) to kid00 and score it (Princeton protocol).
+
+    Each kidXX (touching parts glued) is the partial shape and kid00 the
+    full one; errors are geodesic on kid00 over sqrt(area). The benchmark
+    forgives symmetric solutions (the better of direct and mirrored ground
+    truth per shape: ``symmetric``); the direct error is reported beside it.
+    As in shrec16-partial, every kid is first moved by a seeded random rigid
+    motion. Writes ``per_shape.csv``, ``summary.json``, ``summary.txt`` and
+    ``cumulative.png`` into ``out``.
+    """
+    from tqdm import tqdm
+
+    if not data:
+        raise InputError("--data is required for shrec16-topology (folder with kid00.off, kidXX.off, "
+                         "kidXX_ref.txt, kidXX_sym.txt)")
+    out_dir = Path(out)
+    reference, kids, skipped = topkids_shapes(Path(data))
+    kids = kids[:limit] if limit else kids
+    out_dir.mkdir(parents=True, exist_ok=True)
+    full = io.read_mesh(reference)
+    area = surface_area(full.vertices, full.faces)
+    geo = ev.cached_geodesic_matrix(full.vertices, full.faces)
+    rows, errors = [], {"symmetric": [], "direct": [], "pointwise_best": []}
+    bar = tqdm(kids, desc="shrec16-topology", unit="kid", file=sys.stderr)
+    for i, (kid, path, ref_path, sym_path) in enumerate(bar):
+        part = io.read_mesh(path)
+        gt, gt_mirrored = topkids_ground_truth(io.read_ref_pairs(ref_path), io.read_ref_pairs(sym_path),
+                                               part.n_vertices)
+        R, t = _rigid_motion(seed * 100003 + i)
+        result = match_partial(Mesh(part.vertices @ R.T + t, part.faces, name=part.name), full, options)
+        s = vertex_map_scores(geo, result.map, gt, gt_mirrored, area)
+        scored = s["symmetric"][np.isfinite(s["symmetric"])]
+        row = {"kid": kid, "vertices": part.n_vertices,
+               "direct": round(100 * float(np.nanmean(s["direct"])), 3),
+               "symmetric": round(100 * float(scored.mean()), 3),
+               "pointwise_best": round(100 * float(np.nanmean(s["pointwise_best"])), 3),
+               "mirror_fraction": round(s["mirror_fraction"], 4), "flipped": s["flipped"],
+               "under_0.05": round(float(np.mean(scored <= 0.05)), 4),
+               "under_0.10": round(float(np.mean(scored <= 0.10)), 4),
+               "seconds": round(result.timings["total"], 2),
+               **_confidence_columns(report_confidence(result.report()))}
+        rows.append(row)
+        for key in errors:
+            errors[key].append(s[key][np.isfinite(s[key])])
+        bar.set_postfix_str(f"{kid} sym {row['symmetric']:.1f} direct {row['direct']:.1f}")
+    bar.close()
+
+    write_rows_csv(out_dir / "per_shape.csv", rows)
+    all_errors = {key: np.concatenate(e) for key, e in errors.items()}
+    summary = {"reference": reference.name, "kids": len(rows), "skipped": skipped, "options": asdict(options),
+               "pose_seed": seed,
+               # Means over kids of the per-kid mean (SHREC'16 style), then the symmetric one over all vertices.
+               **{f"mean_{key}_x100": round(float(np.mean([r[key] for r in rows])), 2)
+                  for key in ("symmetric", "direct", "pointwise_best")},
+               "mean_symmetric_x100_vertices": round(100 * float(all_errors["symmetric"].mean()), 2),
+               "under_0.05": round(float(np.mean(all_errors["symmetric"] <= 0.05)), 4),
+               "under_0.10": round(float(np.mean(all_errors["symmetric"] <= 0.10)), 4),
+               "mean_mirror_fraction": _mean_of([r["mirror_fraction"] for r in rows], 4),
+               "flipped_shapes": int(sum(r["flipped"] for r in rows)),
+               "median_seconds": round(statistics.median(r["seconds"] for r in rows), 2)}
+    # A flip is no failure in this benchmark: the flag is checked against the symmetric error.
+    flag = _flag_summary(rows, "symmetric")
+    if flag:
+        summary["flag"] = flag
+    io.write_json(out_dir / "summary.json", summary)
+    lines = [f"{'kid':6s} {'vertices':>8s} {'symmetric':>9s} {'direct':>7s} {'pw best':>7s} {'mirror':>6s} "
+             f"{'flipped':>7s} {'seconds':>7s}"]
+    lines += [f"{r['kid']:6s} {r['vertices']:8d} {r['symmetric']:9.2f} {r['direct']:7.2f} {r['pointwise_best']:7.2f} "
+              f"{r['mirror_fraction']:6.3f} {str(r['flipped']):>7s} {r['seconds']:7.1f}" for r in rows]
+    lines.append(f"{'mean':6s} {'':8s} {summary['mean_symmetric_x100']:9.2f} {summary['mean_direct_x100']:7.2f} "
+                 f"{summary['mean_pointwise_best_x100']:7.2f} {summary['mean_mirror_fraction']:6.3f} "
+                 f"{summary['flipped_shapes']:7d} {summary['median_seconds']:7.1f}")
+    if flag:
+        lines.append(f"flag ({flag['failed_means']}): precision {flag['precision']}, recall {flag['recall']} "
+                     f"({flag['hits']} of {flag['failed']} failed maps flagged, {flag['flagged']} flagged)")
+    text = "\n".join(lines) + "\n"
+    with io.atomic_write(out_dir / "summary.txt", "w") as fh:
+        fh.write(text)
+    thresholds = np.linspace(0, 0.25, 101)
+    curves = {f"{key} ({summary[f'mean_{key}_x100']:.1f})": (thresholds, ev.cumulative_curve(e, thresholds))
+              for key, e in all_errors.items()}
+    ev.plot_cumulative_curves(curves, out_dir / "cumulative.png", "SHREC'16 topology: scanmatch FSPM")
     print(text, end="")
     print(f"wrote {out_dir}/per_shape.csv, summary.json, summary.txt, cumulative.png")
     return 0
@@ -344,8 +599,11 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
     from FAUST by ``python -m data_tools.faust_scans``: a virtual scan of one
     pose against another pose as the template). Scores ``scan_to_template.map``
     against the direct ground truth (a left/right flip counts as an error),
-    and also reports the symmetric and point-wise-best scores and how many
-    pairs came out flipped.
+    and also reports the symmetric and point-wise-best scores, how many
+    pairs came out flipped, and the mirror fraction (scored points closer to
+    the mirrored ground truth than to the direct one). When the reports carry
+    the matcher's confidence, its flag is checked against the pairs whose
+    direct error exceeds :data:`FAILED_ERROR_X100`.
     """
     from .pipeline import run_pipeline
 
@@ -364,25 +622,28 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
         row = {"pair": name, "scan_points": report["stages"]["load"]["points"], "seconds": report["seconds"],
                "direct": ev_["error_direct_x100"], "symmetric": ev_["error_symmetric_x100"],
                "pointwise_best": ev_["error_pointwise_best_x100"], "flipped": ev_["flipped"],
+               "mirror_fraction": ev_.get("mirror_fraction"), **_confidence_columns(report_confidence(report)),
                "genus": report["stages"]["remesh"]["topology"].get("genus"),
                # A rerun reuses finished stages: their times are then cache loads.
                "cached_stages": sum(bool(st.get("cached")) for st in report["stages"].values()),
                **{f"t_{s}": report["stages"][s]["seconds"] for s in report["stages"]}}
         rows.append(row)
         print(f"{name}: direct {row['direct']:.2f}  symmetric {row['symmetric']:.2f}  point-wise best "
-              f"{row['pointwise_best']:.2f}  flipped {row['flipped']}  {row['seconds']:.1f} s", flush=True)
-    with io.atomic_write(out_dir / "per_pair.csv", "w") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+              f"{row['pointwise_best']:.2f}  mirror fraction {row['mirror_fraction']}  flipped {row['flipped']}  "
+              f"{row['seconds']:.1f} s", flush=True)
+    write_rows_csv(out_dir / "per_pair.csv", rows)
     summary = {"pairs": len(rows),
                "mean_direct_x100": round(float(np.mean([r["direct"] for r in rows])), 2),
                "mean_symmetric_x100": round(float(np.mean([r["symmetric"] for r in rows])), 2),
                "mean_pointwise_best_x100": round(float(np.mean([r["pointwise_best"] for r in rows])), 2),
+               "mean_mirror_fraction": _mean_of([r["mirror_fraction"] for r in rows], 4),
                "flipped_pairs": int(sum(r["flipped"] for r in rows)),
                "median_seconds": round(statistics.median(r["seconds"] for r in rows), 2),
                "median_stage_seconds": {k[2:]: round(statistics.median(r[k] for r in rows), 2)
                                         for k in rows[0] if k.startswith("t_")}}
+    flag = _flag_summary(rows, "direct")
+    if flag:
+        summary["flag"] = flag
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0

@@ -1,0 +1,190 @@
+"""Benchmark scorers and pair lists: known answers on constructed cases, and checks of the real data's layout."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.distance import cdist
+
+from data_tools.faust_scans import default_pairs, inter_subject_pairs
+from data_tools.shapes import ridged_sphere
+from scanmatch import io
+from scanmatch.bench import (
+    flag_precision_recall,
+    report_confidence,
+    topkids_ground_truth,
+    topkids_shapes,
+    vertex_map_scores,
+    write_rows_csv,
+)
+from scanmatch.cli import main
+from scanmatch.errors import InputError
+from scanmatch.export import score_scan_map
+from scanmatch.mesh import Mesh, submesh, surface_area
+
+
+def _grid(nx: int = 5, ny: int = 4) -> tuple[Mesh, np.ndarray]:
+    """A flat grid symmetric about x = 0 and its mirror map (column c <-> nx - 1 - c)."""
+    x, y = np.meshgrid(np.arange(nx) - (nx - 1) / 2, np.arange(ny), indexing="ij")
+    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)]).astype(float)
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    quads = [(idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]) for i in range(nx - 1) for j in range(ny - 1)]
+    faces = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    mirror = idx[::-1, :].ravel()  # vertex (i, j) -> (nx - 1 - i, j)
+    return Mesh(vertices, faces), mirror
+
+
+def test_topkids_ground_truth_composes_the_kids_self_mirror_with_ref():
+    ref = np.array([[0, 10], [1, 11], [2, 12], [3, 13]])
+    sym = np.array([[0, 3], [3, 0], [1, 2]])  # vertex 2 has no mirror row
+    direct, mirrored = topkids_ground_truth(ref, sym, 4)
+    np.testing.assert_array_equal(direct, [10, 11, 12, 13])
+    np.testing.assert_array_equal(mirrored, [13, 12, -1, 10])
+    with pytest.raises(InputError, match="kid vertex 4"):
+        topkids_ground_truth(np.array([[4, 0]]), sym, 4)
+
+
+def test_vertex_map_scores_identity_and_mirror_have_known_answers():
+    grid, mirror = _grid(5, 4)
+    geo = cdist(grid.vertices, grid.vertices)  # geodesics on a flat grid are straight lines
+    area = surface_area(grid.vertices, grid.faces)
+    gt = np.arange(grid.n_vertices)
+    identity = vertex_map_scores(geo, gt, gt, mirror, area)
+    assert np.nanmax(identity["direct"]) == 0 and not identity["flipped"]
+    assert identity["mirror_fraction"] == 0  # ties on the middle column count as not mirrored
+    flipped = vertex_map_scores(geo, mirror, gt, mirror, area)
+    assert flipped["flipped"] and np.nanmax(flipped["symmetric"]) == 0 and np.nanmax(flipped["pointwise_best"]) == 0
+    # Column c lands |2 c - 4| apart from its truth: 4, 2, 0, 2, 4 for the five columns.
+    assert np.isclose(np.nanmean(flipped["direct"]), 12 / 5 / np.sqrt(area))
+    assert flipped["mirror_fraction"] == pytest.approx(4 / 5)  # every column but the middle one
+
+
+def test_vertex_map_scores_chooses_on_vertices_both_ground_truths_cover():
+    grid, mirror = _grid(5, 4)
+    geo = cdist(grid.vertices, grid.vertices)
+    area = surface_area(grid.vertices, grid.faces)
+    gt = np.arange(grid.n_vertices)
+    pred = mirror.copy()
+    left = grid.vertices[:, 0] < 0
+    pred[left] = gt[left]  # the left columns right, the others mirrored
+    mirrored = np.where(left, -1, mirror)  # ... and no mirror ground truth on the left
+    s = vertex_map_scores(geo, pred, gt, mirrored, area)
+    # Over all vertices the direct map looks half right, but where both are known the mirror wins.
+    assert s["flipped"] and np.all(np.isnan(s["symmetric"][left]))
+    assert np.nanmax(s["symmetric"]) == 0 and s["mirror_fraction"] == pytest.approx(2 / 3)
+
+
+def test_flag_precision_recall_counts_and_undefined_ratios():
+    r = flag_precision_recall([True, True, False, False], [True, False, True, False])
+    assert (r["hits"], r["precision"], r["recall"]) == (1, 0.5, 0.5)
+    none_flagged = flag_precision_recall([True, False], [False, False])
+    assert none_flagged["precision"] == "n/a" and none_flagged["recall"] == 0.0
+    assert flag_precision_recall([False], [True])["recall"] == "n/a"
+
+
+def test_report_confidence_top_level_then_match_stage():
+    assert report_confidence({"k": 50}) is None
+    assert report_confidence({"confidence": {"score": 0.3, "flagged": True}})["flagged"] is True
+    assert report_confidence({"stages": {"match": {"confidence": {"score": 0.9, "flagged": False}}}})["score"] == 0.9
+
+
+def test_write_rows_csv_header_holds_optional_columns(tmp_path):
+    write_rows_csv(tmp_path / "t.csv", [{"a": 1}, {"a": 2, "flagged": True}])
+    with open(tmp_path / "t.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows == [{"a": "1", "flagged": ""}, {"a": "2", "flagged": "True"}]
+
+
+def test_score_scan_map_mirror_fraction(tmp_path):
+    grid, mirror = _grid(5, 4)
+    truth = np.arange(grid.n_vertices)
+    pred = np.where(grid.vertices[:, 0] > 1, mirror, truth)  # the rightmost column maps to its mirror
+    pred[0] = -1  # a discarded point: not scored
+    # Ground truth as weight 1 on a corner of one incident face, as data_tools.faust_scans writes it.
+    face = np.array([np.flatnonzero((grid.faces == v).any(axis=1))[0] for v in truth])
+    bary = (grid.faces[face] == truth[:, None]).astype(float)
+    io.write_map(tmp_path / "scan.map", pred)
+    (tmp_path / "scan.gt.txt").write_text("".join(f"{f} {b[0]} {b[1]} {b[2]}\n" for f, b in zip(face, bary)))
+    result = score_scan_map(tmp_path / "scan.map", tmp_path / "scan.gt.txt", grid, mirror)
+    assert result["points_scored"] == 19 and not result["flipped"]
+    assert result["mirror_fraction"] == pytest.approx(4 / 19, abs=1e-4)  # 1 column x 4 rows of 19 points
+    assert "mirror_fraction" not in score_scan_map(tmp_path / "scan.map", tmp_path / "scan.gt.txt", grid, None)
+
+
+def test_inter_subject_pairs_differ_in_person_and_are_reproducible():
+    pairs = inter_subject_pairs(20)
+    assert pairs == inter_subject_pairs(20) and len(set(pairs)) == 20
+    templates, scans = [t // 10 for t, _ in pairs], [s // 10 for _, s in pairs]
+    assert all(t != s for t, s in zip(templates, scans))
+    assert all(t % 10 == 0 and s % 10 != 0 for t, s in pairs)  # template pose 0, scan another pose
+    assert sorted(templates) == sorted(scans) == sorted(list(range(10)) * 2)  # each person twice in each role
+    assert inter_subject_pairs(20, shift=1) != pairs and inter_subject_pairs(10) == pairs[:10]
+    assert all(t // 10 != s // 10 for t, s in inter_subject_pairs(90)) and len(set(inter_subject_pairs(90))) == 90
+    assert all(t // 10 == s // 10 for t, s in default_pairs(10))  # the default set stays same-person
+
+
+def _write_kids(root, full: Mesh, part: Mesh, truth: np.ndarray, mirror: np.ndarray) -> None:
+    io.write_mesh(root / "kid00.off", full)
+    io.write_mesh(root / "kid01.off", part)
+    np.savetxt(root / "kid01_ref.txt", np.column_stack([np.arange(part.n_vertices), truth]) + 1, fmt="%d")
+    np.savetxt(root / "kid01_sym.txt", np.column_stack([np.arange(part.n_vertices), mirror]) + 1, fmt="%d")
+    io.write_mesh(root / "kid02.off", part)  # no ground truth: skipped
+
+
+def test_shrec16_topology_bench_end_to_end(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SCANMATCH_CACHE", str(tmp_path / "cache"))
+    v, f = ridged_sphere(3)
+    full = Mesh(v, f)
+    keep = v[:, 0] < 0.55
+    part = submesh(full, keep)
+    truth = np.flatnonzero(keep)  # submesh keeps vertex order
+    # A self-map of the part (its mirror under y -> -y), as kidXX_sym.txt holds.
+    mirror = np.argmin(cdist(part.vertices * [1, -1, 1], part.vertices), axis=1)
+    data = tmp_path / "topkids"
+    data.mkdir()
+    _write_kids(data, full, part, truth, mirror)
+    reference, kids, skipped = topkids_shapes(data)
+    assert reference.name == "kid00.off" and [k[0] for k in kids] == ["kid01"] and skipped == ["kid02"]
+    out = tmp_path / "out"
+    code = main(["bench", "shrec16-topology", "--data", str(data), "--out", str(out),
+                 "--k", "30", "--starts", "2", "--refine-rounds", "3", "--no-cache"])
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir()) == ["cumulative.png", "per_shape.csv", "summary.json", "summary.txt"]
+    with open(out / "per_shape.csv") as fh:
+        (row,) = list(csv.DictReader(fh))
+    assert row["kid"] == "kid01" and int(row["vertices"]) == part.n_vertices
+    assert float(row["symmetric"]) <= float(row["direct"])  # the mirror covers every vertex here
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["kids"] == 1 and summary["skipped"] == ["kid02"]
+    assert summary["mean_symmetric_x100"] == pytest.approx(float(row["symmetric"]), abs=0.01)
+    assert "kid01" in capsys.readouterr().out
+    assert main(["bench", "shrec16-topology", "--data", str(tmp_path / "cache"), "--out", str(out)]) == 2
+
+
+def test_real_topkids_sym_file_is_the_kids_own_mirror(shared_data):
+    folder = shared_data / "topkids"
+    if not (folder / "kid00_sym.txt").is_file():
+        pytest.skip(f"{folder}: TOPKIDS data not found")
+    reference, kids, skipped = topkids_shapes(folder)
+    assert len(kids) == 15 and skipped == []
+    kid00_mirror = np.loadtxt(folder / "kid00_sym.txt", dtype=np.int64) - 1
+    full = io.read_mesh(reference)
+    _, path, ref_path, sym_path = kids[0]
+    direct, mirrored = topkids_ground_truth(io.read_ref_pairs(ref_path), io.read_ref_pairs(sym_path),
+                                            io.read_mesh(path).n_vertices)
+    both = (direct >= 0) & (mirrored >= 0)
+    # Read as a kid self-map composed with ref, the file lands where kid00's own mirror of ref does.
+    gap = np.linalg.norm(full.vertices[mirrored[both]] - full.vertices[kid00_mirror[direct[both]]], axis=1)
+    assert np.median(gap) < 1e-3 * np.sqrt(surface_area(full.vertices, full.faces))
+    assert both.mean() > 0.9
+
+
+def test_real_faust_inter_subject_shapes_exist(shared_data):
+    folder = shared_data / "faust_r"
+    if not (folder / "off").is_dir():
+        pytest.skip(f"{folder}: FAUST_r data not found")
+    for template_id, scan_id in inter_subject_pairs(20):
+        for shape in (template_id, scan_id):
+            assert (folder / "off" / f"tr_reg_{shape:03d}.off").is_file()
+            assert (folder / "corres" / f"tr_reg_{shape:03d}.vts").is_file()
