@@ -57,7 +57,10 @@ class CleanOptions:
                               gt=0)
     radius_factor: float = option(4.0, "radius outlier removal: search radius in point spacings", gt=0)
     voxel_factor: float = option(0.0, "voxel downsampling edge in point spacings (0 = keep every point)", ge=0)
-    voxel: float | None = option(None, "voxel edge in scan units (overrides voxel_factor when set)", gt=0)
+    voxel: float | None = option(None, "alias of voxel_factor, in point spacings (wins when set)", gt=0)
+    max_noise_to_spacing: float = option(1.0, "noise (RMS distance off the local surface) above this many point "
+                                              "spacings: downsample to voxels three noise widths across "
+                                              "(0 = never)", ge=0)
     dbscan_factor: float = option(4.0, "cluster radius in point spacings (DBSCAN eps)", gt=0)
     min_cluster_fraction: float = option(0.01, "with keep_largest false: smallest cluster kept, as a fraction "
                                                "of the points", ge=0, le=1)

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -69,6 +70,8 @@ __all__ = [
     "topology_report",
     "repair_and_remesh",
     "point_to_vertex",
+    "noise_estimate",
+    "surface_variation",
 ]
 
 # Open3D prints warnings and progress to the console; the CLI owns the console.
@@ -81,6 +84,30 @@ _SPACING_SAMPLES = 20_000
 #: distance ``s``, a ball of radius ``f * s`` holds about ``ln 2 * f**2``
 #: samples (P(no neighbour within s) = exp(-rho pi s^2) = 1/2).
 _LN2 = math.log(2.0)
+
+#: Neighbourhood sizes (points) that :func:`noise_estimate` tries, smallest first.
+_NOISE_SCALES = (20, 40, 80, 160, 320)
+
+#: A neighbourhood resolves the noise once its radius is this many noise widths
+#: (RMS distances to its plane): its thinnest axis is then the noisy layer.
+_RESOLVED_WIDTHS = 4.0
+
+#: Voxel edge, in noise widths, of the downsampling of a scan noisier than its
+#: spacing: wide enough to span the noisy layer, so about one representative
+#: stands per column of the layer and the spacing ends up above the noise.
+_NOISE_VOXEL_WIDTHS = 3.0
+
+#: The noise downsampling is skipped when it would leave fewer than this many
+#: times ``min_points``: a scan that sparse keeps its points, and the widened
+#: neighbourhoods of the surface test and of the normals cope with the noise.
+_NOISE_VOXEL_MIN_POINTS = 5
+
+#: The PCA radius cap of :func:`estimate_normals` is at least this many times the median
+#: radius of the neighbourhood that resolves the noise, so that most points get all its neighbours.
+_PCA_RADIUS_MARGIN = 1.5
+
+#: Dropped clusters listed by size in the clean figures (the rest: debris, in the total only).
+_DROPPED_LISTED = 10
 
 #: The defaults of the stages' keyword options: one definition, in :mod:`scanmatch.options`.
 _CLEAN = CleanOptions()
@@ -215,6 +242,94 @@ def scale_estimate(points: np.ndarray) -> float:
     return s
 
 
+def _neighbourhood_scales(points: np.ndarray, ks: tuple[int, ...], sample: int,
+                          seed: int) -> Iterator[tuple[int, float, float, float]]:
+    """Local PCA of k-neighbourhoods, for each ``k`` of ``ks`` in turn (lazily).
+
+    The same seeded subset of centres at every ``k``; each ``k`` is capped
+    at the number of points.
+
+    Yields:
+        ``(k, variation, width, radius)``: the median surface variation
+        ``l0 / (l0 + l1 + l2)``; the RMS distance of the neighbours to their
+        least-squares plane, ``sqrt(median(l0 / k))`` (units of ``points``);
+        and the median distance to the k-th neighbour (units of ``points``).
+    """
+    rng = np.random.default_rng(seed)
+    centers = points[rng.choice(len(points), size=min(sample, len(points)), replace=False)]
+    tree = cKDTree(points)
+    for k in ks:
+        k = min(int(k), len(points))
+        dist, nbr = tree.query(centers, k=k)
+        dist, nbr = dist.reshape(len(centers), k), nbr.reshape(len(centers), k)
+        local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)
+        evals = np.linalg.eigvalsh(np.einsum("sni,snj->sij", local, local))
+        variation = float(np.median(evals[:, 0] / np.maximum(evals.sum(axis=1), 1e-300)))
+        width = math.sqrt(max(float(np.median(evals[:, 0])), 0.0) / k)
+        yield k, variation, width, float(np.median(dist[:, -1]))
+
+
+def surface_variation(points: np.ndarray, k: int = 20, sample: int = 2000, seed: int = 0) -> float:
+    """Median local surface variation ``l0 / (l0 + l1 + l2)`` of k-neighbourhoods.
+
+    ~0 for points on a surface, ~1/3 for points filling a volume: a cheap
+    test that the input is a scan at all (and not, say, all outliers). A
+    surface whose noise is wider than the neighbourhoods scores like a
+    volume here; :func:`noise_estimate` widens them until they resolve it.
+
+    Args:
+        points: (n, 3) float, finite.
+        k: neighbourhood size.
+        sample: neighbourhoods evaluated (a random subset, seeded).
+        seed: seed of that subset.
+
+    Returns:
+        The median ratio, in [0, 1/3].
+    """
+    return next(_neighbourhood_scales(points, (k,), sample, seed))[1]
+
+
+def noise_estimate(points: np.ndarray, spacing: float | None = None, *, sample: int = 2000,
+                   seed: int = 0) -> dict[str, Any]:
+    """How far the points scatter off their surface, measured at a scale that resolves it.
+
+    A k-neighbourhood narrower than the noisy layer of a scan is a blob of
+    that layer: its thinnest axis measures the neighbourhood, not the noise,
+    and its surface variation is that of a volume. So the neighbourhood
+    grows (20, 40, ... 320 points) until it is at least four noise widths
+    across (median k-th neighbour distance >= 4 x the RMS distance to the
+    local plane); the width there is the noise. A cloud filling a volume
+    never gets there: its width grows with the neighbourhood, and its
+    variation stays high at every size.
+
+    Args:
+        points: (n, 3) float, finite, n >= 2.
+        spacing: the point spacing (default: :func:`_spacing` of ``points``).
+        sample: neighbourhoods evaluated per size (a seeded random subset).
+        seed: seed of that subset.
+
+    Returns:
+        dict: ``noise`` (RMS distance to the local plane at the resolving
+        size, units of ``points``), ``noise_to_spacing`` (the same in point
+        spacings), ``scale_k`` and ``scale_radius`` (that neighbourhood size,
+        and its median radius in units), ``resolved`` (False: no size up to
+        the largest resolves the noise, the figures are the largest size's),
+        ``variation`` (the smallest median surface variation over the sizes
+        tried; ~0 on a surface, ~0.2-0.33 in a volume) and ``variation_k``
+        (the size where it was found).
+    """
+    if spacing is None:
+        spacing = _spacing(points)
+    best = (math.inf, 0)
+    for k, variation, width, radius in _neighbourhood_scales(points, _NOISE_SCALES, sample, seed):
+        best = min(best, (variation, k))
+        if radius >= _RESOLVED_WIDTHS * width:
+            break
+    return {"noise": width, "noise_to_spacing": width / spacing if spacing > 0 else math.inf,
+            "scale_k": int(k), "scale_radius": radius, "resolved": bool(radius >= _RESOLVED_WIDTHS * width),
+            "variation": best[0], "variation_k": int(best[1])}
+
+
 # --------------------------------------------------------------------------- #
 # 1. cleaning
 # --------------------------------------------------------------------------- #
@@ -229,15 +344,19 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
                  min_cluster_fraction: float = _CLEAN.min_cluster_fraction,
                  keep_largest: bool = _CLEAN.keep_largest,
                  reattach_factor: float = _CLEAN.reattach_factor,
-                 min_points: int = _CLEAN.min_points) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                 min_points: int = _CLEAN.min_points,
+                 max_noise_to_spacing: float = _CLEAN.max_noise_to_spacing,
+                 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Remove invalid rows, outliers and stray clusters; optionally downsample.
 
     Steps, in order: non-finite rows; Open3D statistical outlier removal
     (mean distance to ``nb_neighbors`` neighbours above the global mean by
     more than ``std_ratio`` standard deviations); Open3D radius outlier
-    removal (too few neighbours within ``radius_factor`` spacings); optional
-    voxel downsampling (voxel edge ``voxel_factor`` spacings; the member
-    nearest the voxel centroid represents it); Open3D DBSCAN (eps ``dbscan_factor``
+    removal (too few neighbours within ``radius_factor`` spacings); the
+    noise estimate (:func:`noise_estimate`); optional voxel downsampling
+    (voxel edge ``voxel_factor`` spacings; the member nearest the voxel
+    centroid represents it), coarsened to ``3 x noise`` when the noise
+    exceeds ``max_noise_to_spacing`` spacings; Open3D DBSCAN (eps ``dbscan_factor``
     spacings of the remaining points) keeping the largest cluster, or every
     cluster holding at least ``min_cluster_fraction`` of the points when
     ``keep_largest`` is False. Finally, points the outlier filters removed
@@ -246,6 +365,18 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
     them) but inherit that kept point's match, since the statistical test
     always removes a few percent of genuine surface samples too.
     Defaults: :class:`~scanmatch.options.CleanOptions`.
+
+    Noise: a consumer depth sensor at 2-3 m scatters its samples farther
+    off the surface (e.g. 0.25 % of the body height) than they are apart
+    (0.1-0.2 %). Every neighbourhood of a few spacings is then a blob of
+    the noisy layer: it looks like a volume (the surface test of the
+    pipeline fails) and gives no normal direction. Voxels three noise widths
+    across span the layer, so the representatives lie about one per column
+    of it, their spacing is above the noise, and neighbourhoods of the usual
+    size (in the new spacing) are wide enough. The reconstruction loses
+    nothing: Poisson's octree cell is coarser than such a spacing. Not done
+    when it would leave fewer than five times ``min_points`` (the wider
+    neighbourhoods downstream then cope alone).
 
     Args:
         points: (n, 3) float raw scan, any units; NaN/inf rows allowed.
@@ -263,6 +394,10 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
         reattach_factor: reattachment distance in spacings (0 disables); the
             default equals the DBSCAN eps: "connected to the kept surface".
         min_points: fewer kept points than this is an error.
+        max_noise_to_spacing: noisier scans (noise over spacing, as measured
+            by :func:`noise_estimate`) are downsampled to voxels of three
+            noise widths, unless ``voxel_factor`` is coarser already; 0
+            never adapts.
 
     Returns:
         ``(kept, figures)``; ``kept`` holds two arrays:
@@ -277,7 +412,19 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
           (q,) extends to all input points as
           ``np.where(merged_into >= 0, m[merged_into], -1)``.
 
-        ``figures``: counts per step, spacing, seconds.
+        ``figures``: counts per step; ``spacing`` (the length unit, scan
+        units); the noise estimate (``noise`` in scan units,
+        ``noise_to_spacing``, ``noise_scale_k``: the neighbourhood size that
+        resolved it, ``noise_resolved``); what was done about it
+        (``noise_adapted``: the voxel was coarsened for the noise;
+        ``voxel_used``: the voxel edge in scan units, 0.0 without
+        downsampling; ``voxel_factor_used``: the same in spacings;
+        ``spacing_kept``: the spacing of the downsampled points); the
+        clusters that ``keep_largest`` or ``min_cluster_fraction`` dropped
+        (``dropped_clusters``: input points of each, largest first, at most
+        10; ``dropped_cluster_fractions``: the same as fractions of the
+        points that reached clustering; ``dropped_fraction``: all dropped
+        clusters together, the same way); seconds.
 
     Raises:
         InputError: (``clean: ...``) empty input, all rows non-finite, every
@@ -328,8 +475,21 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
     # Voxel downsampling: kept = representatives, group = which one each survivor maps to.
     if voxel is not None:
         voxel_factor = voxel
-    if voxel_factor and voxel_factor > 0:
-        rep, group = _voxel_groups(pts[rows], float(voxel_factor) * spacing)
+    edge = float(voxel_factor) * spacing if voxel_factor and voxel_factor > 0 else 0.0
+    noise = noise_estimate(pts[rows], spacing)
+    grouping = None
+    noisy_edge = _NOISE_VOXEL_WIDTHS * noise["noise"]
+    if 0 < max_noise_to_spacing < noise["noise_to_spacing"] and noisy_edge > edge:
+        grouping = _voxel_groups(pts[rows], noisy_edge)
+        if len(grouping[0]) >= _NOISE_VOXEL_MIN_POINTS * min_points:
+            edge = noisy_edge
+        else:
+            grouping = None
+    noise_adapted = grouping is not None
+    if grouping is None and edge > 0:
+        grouping = _voxel_groups(pts[rows], edge)
+    if grouping is not None:
+        rep, group = grouping
         kept = rows[rep]
         cluster_spacing = _spacing(pts[kept]) or spacing
     else:
@@ -352,6 +512,10 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
         keep_label[np.argmax(sizes)] = True
     keep_mask = np.zeros(len(kept), dtype=bool)
     keep_mask[labels >= 0] = keep_label[labels[labels >= 0]]
+    # Dropped clusters in input points (a representative stands for its voxel's members).
+    survivor_label = labels[group]
+    members = np.bincount(survivor_label[survivor_label >= 0], minlength=len(sizes))
+    dropped = np.sort(members[~keep_label])[::-1]
     cluster_removed = int((~keep_mask).sum())
     new_pos = np.where(keep_mask, np.cumsum(keep_mask) - 1, -1)
     kept = kept[keep_mask]
@@ -382,6 +546,17 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
         "reattached": reattached,
         "input_points_discarded": int((merged_into < 0).sum()),
         "spacing": spacing,
+        "noise": noise["noise"],
+        "noise_to_spacing": round(noise["noise_to_spacing"], 3),
+        "noise_scale_k": noise["scale_k"],
+        "noise_resolved": noise["resolved"],
+        "noise_adapted": noise_adapted,
+        "voxel_used": edge,
+        "voxel_factor_used": round(edge / spacing, 3),
+        "spacing_kept": cluster_spacing,
+        "dropped_clusters": [int(c) for c in dropped[:_DROPPED_LISTED]],
+        "dropped_cluster_fractions": [round(float(c) / len(rows), 4) for c in dropped[:_DROPPED_LISTED]],
+        "dropped_fraction": round(float(dropped.sum()) / len(rows), 4),
         "seconds": round(time.perf_counter() - t0, 3),
     }
     return {"kept_index": kept.astype(np.int64), "merged_into": merged_into}, figures
@@ -487,7 +662,10 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *,
     """Unit normals with a consistent outward orientation.
 
     Directions: Open3D PCA over a hybrid search (at most ``k`` neighbours
-    within ``radius_factor`` spacings), or the given scanner ``normals``
+    within ``radius_factor`` spacings, both widened to the neighbourhood
+    that resolves the noise, see :func:`noise_estimate`, when that is
+    larger: a narrower one is a blob of the noisy layer whose smallest axis
+    points anywhere), or the given scanner ``normals``
     (normalised; rows that are zero or non-finite are re-estimated).
     Orientation ``'outward'``: minimum-spanning-tree sign propagation and a
     divergence-theorem global sign per connected piece (see
@@ -507,7 +685,8 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *,
 
     Returns:
         ``(normals (q, 3) float unit, figures)``; figures: seconds,
-        flipped_fraction (sign changes relative to the estimated or given
+        noise_to_spacing, pca_k and pca_radius_factor (the neighbourhood
+        used, widened for the noise or not), flipped_fraction (sign changes relative to the estimated or given
         normals), outward_fraction (share pointing away from the centroid,
         a sanity figure: ~1 on convex shapes, less on concave ones),
         orientation graph size and components.
@@ -528,9 +707,13 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *,
     spacing = _spacing(pts)
     if not spacing > 0:
         raise InputError("normals: all points coincide (zero spacing)")
+    noise = noise_estimate(pts, spacing)
+    pca_k = max(int(k), noise["scale_k"])
+    # The radius cap must not cut the widened neighbourhood short (its median radius, with a margin).
+    pca_radius = max(float(radius_factor), _PCA_RADIUS_MARGIN * noise["scale_radius"] / spacing)
     pcd = _cloud(pts)
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(radius_factor * spacing),
-                                                              max_nn=int(k)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(pca_radius * spacing),
+                                                              max_nn=pca_k))
     est = np.asarray(pcd.normals).copy()
     given = 0
     if normals is not None:
@@ -557,6 +740,9 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *,
     figures = {
         "points": int(len(pts)),
         "scanner_normals_used": given,
+        "noise_to_spacing": round(noise["noise_to_spacing"], 3),
+        "pca_k": pca_k,
+        "pca_radius_factor": round(pca_radius, 3),
         "flipped_fraction": round(flipped, 4),
         "outward_fraction": round(outward, 4),
         "orientation_subset": int(n_sub),
@@ -1082,26 +1268,3 @@ def point_to_vertex(points: np.ndarray, mesh_vertices: np.ndarray) -> tuple[np.n
         d, i = cKDTree(mv).query(pts[ok])
         index[ok], dist[ok] = i, d
     return index, dist
-
-
-def surface_variation(points: np.ndarray, k: int = 20, sample: int = 2000, seed: int = 0) -> float:
-    """Median local surface variation ``l0 / (l0 + l1 + l2)`` of k-neighbourhoods.
-
-    ~0 for points on a surface, ~1/3 for points filling a volume: a cheap
-    test that the input is a scan at all (and not, say, all outliers).
-
-    Args:
-        points: (n, 3) float, finite.
-        k: neighbourhood size.
-        sample: neighbourhoods evaluated (a random subset, seeded).
-        seed: seed of that subset.
-
-    Returns:
-        The median ratio, in [0, 1/3].
-    """
-    rng = np.random.default_rng(seed)
-    centers = points[rng.choice(len(points), size=min(sample, len(points)), replace=False)]
-    _, nbr = cKDTree(points).query(centers, k=min(k, len(points)))
-    local = points[nbr] - points[nbr].mean(axis=1, keepdims=True)
-    evals = np.linalg.eigvalsh(np.einsum("sni,snj->sij", local, local))
-    return float(np.median(evals[:, 0] / np.maximum(evals.sum(axis=1), 1e-300)))

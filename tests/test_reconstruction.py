@@ -193,6 +193,31 @@ def test_clean_voxel_returns_input_representatives_and_merge_map(noisy_sphere):
     assert np.isin(full, survivors).mean() > 0.99
 
 
+def test_clean_reports_the_dropped_clusters():
+    """A large part that falls apart from the body (a leg on a sparse view) must show in the figures."""
+    rng = np.random.default_rng(9)
+    body, _ = _sphere_cloud(n=20_000, seed=9)
+    leg, _ = _sphere_cloud(n=4_000, seed=10, radius=0.45)
+    speck, _ = _sphere_cloud(n=1_000, seed=11, radius=0.22)
+    p = rng.permutation(np.vstack([body, leg + [3.0, 0, 0], speck + [0, 3.0, 0]]))
+    res, fig = clean_points(p)
+    assert fig["clusters_found"] == 3 and fig["points_kept"] > 0.95 * 20_000
+    sizes = fig["dropped_clusters"]
+    assert len(sizes) == 2 and sizes[0] > 0.9 * 4_000 and 0.9 * 1_000 < sizes[1] <= 1_000
+    reached = fig["points_in"] - fig["statistical_removed"] - fig["radius_removed"]
+    assert fig["dropped_cluster_fractions"] == [round(c / reached, 4) for c in sizes]
+    assert fig["dropped_fraction"] == pytest.approx(sum(sizes) / reached, abs=1e-4)
+    # Counted in input points also when downsampling merges them into representatives.
+    _, vfig = clean_points(p, voxel_factor=3.0)
+    assert vfig["dropped_clusters"][0] == pytest.approx(sizes[0], rel=0.02)
+    # Nothing dropped: empty list, zero fraction.
+    _, one = clean_points(body)
+    assert one["dropped_clusters"] == [] and one["dropped_fraction"] == 0.0
+    # keep_largest=False keeps clusters above min_cluster_fraction and reports the rest.
+    _, most = clean_points(p, keep_largest=False, min_cluster_fraction=0.1)
+    assert len(most["dropped_clusters"]) == 1 and most["dropped_clusters"][0] == sizes[1]
+
+
 def test_clean_errors_name_the_stage():
     with pytest.raises(InputError, match="^clean: .*empty"):
         clean_points(np.zeros((0, 3)))
