@@ -198,6 +198,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             failed += 1
             print(f"scanmatch: error: {scan}: {error}", file=sys.stderr)
             continue
+        for warning in report.get("warnings", []):
+            print(f"scanmatch: warning: {scan}: {warning}", file=sys.stderr)
         flagged += bool(_warn_if_flagged(scan, report["stages"]["match"].get("confidence"), True))
         target = Path(report["outputs"])
         line = f"{scan}: {report['seconds']:.1f} s -> {target}/mesh_to_template.map, scan_to_template.map, report.json"

@@ -314,23 +314,63 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
 CONFIDENCE_SOURCES = 16
 
 
-def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray) -> MapAssessment:
-    """How sure the map ``match`` (p,) of ``partial`` onto ``full`` is (see :mod:`scanmatch.confidence`).
+class MapJudge:
+    """Assesses maps between two prepared shapes (see :mod:`scanmatch.confidence`).
 
-    Distances are edge-path lengths (:func:`~scanmatch.mesh.graph_distances`): cheap, and unlike the
-    heat method not thrown off by badly shaped triangles or a scan's boundaries, which would make
-    correct maps look distorted.
+    What does not depend on the map is built once: the part's sources and
+    their distances, the full shape's edge graph, the orientation test's
+    triangles. Distances are edge-path lengths
+    (:func:`~scanmatch.mesh.graph_distances`): cheap, and unlike the heat
+    method not thrown off by badly shaped triangles or a scan's boundaries,
+    which would make correct maps look distorted.
     """
-    from .confidence import assess_map
-    from .correspondence import orientation_score
-    from .mesh import edge_length_graph, graph_distances
 
-    mesh_p, mesh_f = partial.mesh, full.mesh
-    sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
-    part_d = graph_distances(edge_length_graph(mesh_p.vertices, mesh_p.faces), sources)
-    full_d = graph_distances(edge_length_graph(mesh_f.vertices, mesh_f.faces), match[sources])
-    score = orientation_score(mesh_p.vertices, mesh_p.faces, mesh_f.vertices, mesh_f.faces, match)
-    return assess_map(part_d, full_d, match, common_unit(mesh_f), score)
+    def __init__(self, partial: PreparedShape, full: PreparedShape) -> None:
+        from .correspondence import orientation_scorer
+        from .mesh import edge_length_graph, graph_distances
+
+        mesh_p, mesh_f = partial.mesh, full.mesh
+        self.sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
+        self.part_distances = graph_distances(edge_length_graph(mesh_p.vertices, mesh_p.faces), self.sources)
+        self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces)
+        self.orientation = orientation_scorer(mesh_p.vertices, mesh_p.faces, mesh_f.vertices, mesh_f.faces)
+        self.unit = common_unit(mesh_f)
+
+    def __call__(self, match: np.ndarray) -> MapAssessment:
+        """The assessment of one (p,) map."""
+        from .confidence import assess_map
+        from .mesh import graph_distances
+
+        full_distances = graph_distances(self.full_graph, match[self.sources])
+        return assess_map(self.part_distances, full_distances, match, self.unit, self.orientation(match))
+
+
+def refine_from_map(partial: PreparedShape, full: PreparedShape, match: np.ndarray, opts: MatchOptions) -> np.ndarray:
+    """The matcher's refinement rounds started from a point map (p,) instead of a solver candidate.
+
+    The point map (e.g. after the pipeline mirrored swapped limbs, region by
+    region) is turned into the basis transform that fits it best on the
+    refinement samples (Procrustes), refined like any candidate, with the
+    orientation term when the options have it, and mapped again: the edits
+    become one smooth map again, and what they left half repaired is pulled
+    to the nearest consistent solution.
+
+    Returns:
+        (p,) int64 the refined map.
+    """
+    problem = spectral_problem(partial, full, opts)
+    phi, psi, samples = partial.basis, full.basis, problem.samples
+    start = corr.procrustes_stiefel(psi.evecs[match[samples]], phi.evecs[samples, :problem.rank],
+                                    np.ones(len(samples)))
+    with threadpool_limits(limits=1, user_api="blas"):
+        refined, _ = _refine(phi, psi, problem.evals, start[None], problem.rank, samples, opts, opts.refine_rounds,
+                             problem.orientation)
+        return corr.spectral_map(phi.evecs, psi.evecs, refined[0])[0]
+
+
+def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray) -> MapAssessment:
+    """How sure the map ``match`` (p,) of ``partial`` onto ``full`` is (see :class:`MapJudge`)."""
+    return MapJudge(partial, full)(match)
 
 
 @dataclass(frozen=True, eq=False)

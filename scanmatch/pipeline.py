@@ -325,8 +325,8 @@ def _stage_clean(up: dict, params: dict) -> tuple[dict, dict]:
     figures["surface_variation_k"] = shape["variation_k"]
     if variation > 0.15:  # scans score ~0.05 (noise), points filling a volume ~0.3
         raise InputError(f"the kept points do not lie on a surface (median local surface variation "
-                         f"{variation:.2f} or more in neighbourhoods of {shape['variation_k']} to "
-                         f"{shape['scale_k']} points, expected < 0.15): is the input all outliers?")
+                         f"{variation:.2f} at the best neighbourhood size tried, {shape['variation_k']} points; "
+                         f"expected < 0.15): is the input all outliers?")
     figures["principal_extent_ratios"] = _check_surface_extent(points)
     arrays = {"kept_index": kept["kept_index"], "merged_into": kept["merged_into"]}
     return arrays, figures
@@ -381,7 +381,7 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
 
 def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
     from .correspondence import orientation_scorer, repair_symmetric_swaps, resolve_orientation
-    from .matching import MatchOptions, assess_match, geodesic_solver, match_partial, part_geodesics
+    from .matching import MatchOptions, assess_match, geodesic_solver, match_partial, part_geodesics, refine_from_map
 
     params = dict(params)
     orientation = params.pop("orientation")
@@ -401,6 +401,11 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         match, swaps = repair_symmetric_swaps(
             mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
             match, symmetry, orientation=score)
+        if swaps["regions_mirrored"] or info["flipped"]:
+            # Mirrored regions leave seams and half-turned limbs: refining from the edited map makes it
+            # one smooth map again (the refinement's orientation term settles the turned limbs).
+            match = refine_from_map(result.partial, result.full, match, options)
+            swaps["refined_after_repair"] = True
         # Distortions in the common unit (sqrt of the template's area), comparable across scans.
         unit = float(np.sqrt(surface_area(template.vertices, template.faces)))
         for key in ("distortion_before", "distortion_after"):
@@ -462,6 +467,24 @@ def _template(config: PipelineConfig) -> tuple[Mesh, np.ndarray | None]:
         symmetry = io.read_map(config.inputs.template_symmetry, n_expected=template.n_vertices,
                                n_target=template.n_vertices)
     return template, symmetry
+
+
+#: A cluster dropped by cleaning that holds more than this fraction of the points is warned about:
+#: debris is small, a limb cut off by a gap in a sparse view is not.
+DROPPED_CLUSTER_WARNING = 0.05
+
+
+def scan_warnings(stages: dict[str, dict]) -> list[str]:
+    """Things a user must know about a finished scan, one line each, from its stage figures."""
+    warnings = []
+    fractions = stages.get("clean", {}).get("dropped_cluster_fractions") or []
+    sizes = stages.get("clean", {}).get("dropped_clusters") or []
+    big = [(n, f) for n, f in zip(sizes, fractions) if f > DROPPED_CLUSTER_WARNING]
+    if big:
+        listed = ", ".join(f"{n} points ({f:.0%})" for n, f in big)
+        warnings.append(f"cleaning dropped {len(big)} large cluster(s) apart from the body: {listed}; a limb "
+                        f"separated by a gap in the scan? (clean.keep_largest: false keeps them)")
+    return warnings
 
 
 #: A detected template symmetry of lower quality is not used: the mirror test and the swap repair
@@ -619,6 +642,7 @@ def match_scan(points: np.ndarray, template: Mesh, *, faces: np.ndarray | None =
     from .export import scan_point_map
 
     scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, matched["map"])
+    figures["warnings"] = scan_warnings(figures)
     return ScanMatch(mesh, matched["map"], scan_map, figures, matched.get("confidence"))
 
 
@@ -687,6 +711,9 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         "seconds": round(time.perf_counter() - t_run, 3),
         "stages": {r.name: {"seconds": round(r.seconds, 3), "cached": r.cached, **r.figures} for r in records},
     }
+    report["warnings"] = scan_warnings(report["stages"])
+    for warning in report["warnings"]:
+        log.warning(warning)
     if cfg.inputs.scan_ground_truth:
         from .export import score_scan_map
 

@@ -52,9 +52,10 @@ def test_partial_match_is_accurate(bumpy, bumpy_part):
     assert res.objective == res.candidate_objectives[best]
     np.testing.assert_array_equal(res.Q, res.candidates[best])
     # Reports and benchmarks read the stages from a plain dict of seconds.
-    assert type(res.timings) is dict and all(type(v) is float and v >= 0 for v in res.timings.values())
+    assert type(res.timings) is dict and all(type(v) is float and v > 0 for v in res.timings.values())
     assert set(res.timings) == {"laplacian", "eigen", "descriptors", "prepare", "orientation", "solver", "refine",
-                                "map", "total"}
+                                "map", "confidence", "total"}
+    assert res.assessment is not None and res.report()["confidence"]["flagged"] == res.assessment.flagged
 
 
 def test_map_invariant_to_rigid_motion_and_common_scale(bumpy, bumpy_part):
@@ -195,7 +196,7 @@ def test_timings_add_up_per_stage():
         pass
     with timed(timings, "map"):
         pass
-    assert list(timings) == ["solver", "map"] and timings["solver"] >= 1.0 and timings["map"] >= 0.0
+    assert list(timings) == ["solver", "map"] and timings["solver"] > 1.0 and timings["map"] > 0.0
     assert add_timings(timings, {"solver": 2.0, "refine": 0.5}) is timings
     assert timings["refine"] == 0.5 and timings["solver"] >= 3.0
 

@@ -137,7 +137,8 @@ def test_in_memory_entry_gives_the_runs_maps(finished_run, scan_inputs):
     assert np.array_equal(result.mesh_map, io.read_map(finished_run / "mesh_to_template.map"))
     assert np.array_equal(result.scan_map, io.read_map(finished_run / "scan_to_template.map"))
     assert result.mesh.n_vertices == io.read_mesh(finished_run / "mesh.ply").n_vertices
-    assert set(result.report) == {"template_symmetry", "clean", "normals", "reconstruct", "remesh", "match"}
+    assert set(result.report) == {"template_symmetry", "clean", "normals", "reconstruct", "remesh", "match",
+                                  "warnings"}
 
 
 @pytest.mark.parametrize("points, message", [
@@ -177,3 +178,11 @@ def test_a_triangle_soup_is_rebuilt_from_its_points(scan_inputs):
     body = io.read_mesh(scan_inputs["template"])
     assert _surface_mesh_problem(body.vertices, body.faces) is None
     assert "non-manifold" in _surface_mesh_problem(body.vertices, np.concatenate([body.faces] * 3))
+
+
+def test_a_large_dropped_cluster_is_warned_about():
+    from scanmatch.pipeline import scan_warnings
+
+    assert scan_warnings({"clean": {"dropped_clusters": [40, 3], "dropped_cluster_fractions": [0.01, 0.001]}}) == []
+    warned, = scan_warnings({"clean": {"dropped_clusters": [9000, 40], "dropped_cluster_fractions": [0.12, 0.01]}})
+    assert "9000 points (12%)" in warned and "40 points" not in warned
