@@ -26,11 +26,13 @@ import numpy as np
 #: sqrt(template area)) has confidence 0: the scale of a limb laid on its mirror limb.
 DISTORTION_ZERO_CONFIDENCE = 0.15
 #: A map whose mean distortion exceeds this (same unit) is flagged: above what partiality,
-#: holes and another body shape cause in correct maps, below maps torn in many places.
-DISTORTION_FLAG = 0.085
-#: A map is flagged when more than this fraction of its vertices has confidence below 1/2:
-#: one limb on the wrong side is a small part of a body, but its distortion is large.
-LOW_CONFIDENCE_FLAG = 0.1
+#: holes and another body shape cause in most correct maps, below maps torn in many places
+#: (set on FAUST scans, inter-subject FAUST scans and TOPKIDS; docs/benchmarks.md).
+DISTORTION_FLAG = 0.075
+#: A map is flagged when more than this fraction of its vertices has confidence below 1/2.
+#: Topological merges (a hand glued to a hip) lower the confidence around the glue of correct
+#: maps too, so the bar is high: it catches maps torn nearly everywhere.
+LOW_CONFIDENCE_FLAG = 0.5
 #: A map whose orientation score is below this is flagged: a correct map keeps the
 #: handedness of most test triangles, a whole-body mirror reverses nearly all of them
 #: (the score of correct maps varies with the meshes' quality, so the bar is low).

@@ -36,15 +36,27 @@ def test_a_whole_body_mirror_is_flagged_by_orientation(body):
     assert result.figures["distortion"] < 0.01  # a mirror is an isometry: distortion alone cannot see it
 
 
-def test_one_arm_on_the_other_side_is_flagged_where_it_is(body):
+def _swapped(body, region):
     mesh, symmetry = body[0], body[1]
+    match = np.arange(mesh.n_vertices)
+    match[region] = symmetry[region]
+    return _assess(body, match)
+
+
+def test_one_arm_on_the_other_side_shows_where_it_is(body):
+    mesh = body[0]
     x = mesh.vertices[:, 0]
     arm = x > 0.35 * x.max()
-    swapped = np.arange(mesh.n_vertices)
-    swapped[arm] = symmetry[arm]
-    result = _assess(body, swapped)
-    assert result.flagged and result.score < 0.5
+    result = _swapped(body, arm)
+    assert result.score < _assess(body, np.arange(mesh.n_vertices)).score
     # Low confidence sits on the arms (distances cannot tell which of the two is the wrong one),
-    # not on the legs.
+    # not on the legs. One arm is a small share of the body: the map as a whole is not flagged.
     legs = mesh.vertices[:, 1] < np.percentile(mesh.vertices[:, 1], 30)
     assert result.vertex_confidence[arm].mean() < 0.5 < 0.8 < result.vertex_confidence[legs].mean()
+
+
+def test_half_the_body_on_the_wrong_side_is_flagged(body):
+    mesh = body[0]
+    x = mesh.vertices[:, 0]
+    result = _swapped(body, x > 0.02)  # the left half laid on the right one: the body folded
+    assert result.flagged and result.score < 0.5
