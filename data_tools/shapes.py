@@ -97,3 +97,20 @@ def ridged_sphere(subdivisions: int = 4) -> tuple[np.ndarray, np.ndarray]:
     r = (1.0 + 0.15 * np.sin(7.0 * x + 1.0) * np.cos(5.0 * y - 0.5)
          + 0.1 * np.sin(9.0 * z + 2.0 * x) + 0.08 * np.cos(6.0 * y + 4.0 * z))
     return v * r[:, None], f
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n area-uniform samples (n, 3) of a triangle mesh and their (n, 3) unit face normals."""
+    from scanmatch.mesh import face_areas
+
+    a = face_areas(vertices, faces)
+    fi = rng.choice(len(faces), size=n, p=a / a.sum())
+    r1, r2 = rng.random((2, n))
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    points = np.einsum("ij,ijk->ik", bary, vertices[faces[fi]])
+    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
+    normals = np.cross(v1 - v0, v2 - v0)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return points, normals[fi]

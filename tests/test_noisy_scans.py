@@ -14,6 +14,7 @@ import open3d as o3d
 import pytest
 
 from data_tools.humanoid import rest_body
+from data_tools.shapes import sample_surface
 from data_tools.virtual_scan import REFERENCE_HEIGHT, virtual_scan
 from scanmatch.errors import InputError
 from scanmatch.mesh import face_areas
@@ -45,18 +46,10 @@ def _distance(mesh, points: np.ndarray) -> np.ndarray:
 def _surface_samples(mesh, spacing: float, noise: float, rng: np.random.Generator) -> np.ndarray:
     """Area-uniform samples of ``mesh`` with median neighbour distance ``spacing`` (before the
     noise), displaced along their face normal by Gaussian noise of deviation ``noise``."""
-    v, f = mesh.vertices, mesh.faces
-    a = face_areas(v, f)
     # Uniform density rho has median nearest-neighbour distance sqrt(ln 2 / (pi rho)).
-    n = int(np.log(2.0) / (np.pi * spacing ** 2) * a.sum())
-    fi = rng.choice(len(f), size=n, p=a / a.sum())
-    r1, r2 = rng.random((2, n))
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    p = np.einsum("ij,ijk->ik", bary, v[f[fi]])
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
-    return p + rng.normal(scale=noise, size=(n, 1)) * fn[fi]
+    n = int(np.log(2.0) / (np.pi * spacing ** 2) * face_areas(mesh.vertices, mesh.faces).sum())
+    p, normals = sample_surface(mesh.vertices, mesh.faces, n, rng)
+    return p + rng.normal(scale=noise, size=(n, 1)) * normals
 
 
 @pytest.fixture(scope="module")

@@ -13,9 +13,9 @@ import inspect
 import numpy as np
 import pytest
 
-from data_tools.shapes import icosphere, torus
+from data_tools.shapes import icosphere, sample_surface, torus
 from scanmatch.errors import InputError
-from scanmatch.mesh import Mesh, face_areas, validate_mesh
+from scanmatch.mesh import Mesh, validate_mesh
 from scanmatch.options import CleanOptions, NormalsOptions, ReconstructOptions, RemeshOptions
 from scanmatch.reconstruction import (
     clean_points,
@@ -33,15 +33,7 @@ from scanmatch.reconstruction import (
 
 def _sample(v: np.ndarray, f: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """n area-uniform samples of a triangle mesh and their face normals."""
-    a = face_areas(v, f)
-    fi = rng.choice(len(f), size=n, p=a / a.sum())
-    r1, r2 = rng.random((2, n))
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    p = np.einsum("ij,ijk->ik", bary, v[f[fi]])
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
-    return p, fn[fi]
+    return sample_surface(v, f, n, rng)
 
 
 def _with_outliers(p: np.ndarray, n_out: int, rng: np.random.Generator, pad: float = 0.5):
