@@ -452,7 +452,7 @@ def run_speed(data: str | None, out: str, repeats: int = 5) -> int:
     pairs = [p for p in shrec16_pairs(data_dir, ["cuts", "holes"]) if p[1] != "wolf"]
     chosen = [pairs[0], pairs[len(pairs) // 3], pairs[-1]]
     # Python caches bytecode on a module's first import; with PYTHONDONTWRITEBYTECODE set
-    # (as on some CI machines) it would recompile the package in every timed run (~0.08 s).
+    # (as on some CI machines) it would recompile the package in every timed run.
     # Compiling it once here makes each run start like a user's second one.
     compileall.compile_dir(str(Path(__file__).parent), quiet=2)  # a read-only install: nothing lost
     results = []

@@ -327,7 +327,7 @@ def run() -> None:
     Every output is complete when main returns (files are written to a
     temporary name and renamed; child processes are joined), so the
     interpreter's teardown, which frees the run's arrays and modules one by
-    one (~0.14 s after a 10k-vertex match here), is skipped.
+    one, is skipped: it costs a noticeable share of a small match and saves nothing.
     """
     code = main()
     try:

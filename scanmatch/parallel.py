@@ -4,8 +4,9 @@ A match has independent pieces of work (the two shapes' eigenbases and SHOT
 fields; a third solver start that may not be needed). A forked child
 inherits the loaded modules and every input array (copy on write), so it
 starts in milliseconds; small results come back through a pipe, large arrays
-through :func:`shared_array` memory the child writes into (a 10k x 352 SHOT
-field through the pipe cost ~0.1 s of pickling and copying). Results are
+through :func:`shared_array` memory the child writes into (a SHOT field
+through the pipe would be pickled and copied, a cost of the same order as
+the work saved). Results are
 the same bits as running the function here.
 """
 

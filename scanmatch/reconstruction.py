@@ -571,8 +571,9 @@ def _orientation_signs(points: np.ndarray, normals: np.ndarray, spacing: float, 
     """Signs (n,) of ``normals`` making them consistently outward.
 
     Hoppe-style propagation along a minimum spanning tree of the kNN graph
-    (Open3D's consistent-tangent-plane does the same but takes ~11 s for
-    110k points; this is vectorised: ~1.5 s for 200k). The edge cost
+    (Open3D's consistent-tangent-plane does the same with a Python-level
+    loop per point, several times slower on scan-sized clouds; this one is
+    vectorised). The edge cost
     ``1 - |n_i.n_j| + |n_i.e| + |n_j.e|`` (``e`` the unit edge direction) is
     low along one smooth surface and higher between two facing surfaces (an
     arm close to the torso): their normals are parallel too, but the edge
@@ -669,7 +670,7 @@ def estimate_normals(points: np.ndarray, normals: np.ndarray | None = None, *,
     (normalised; rows that are zero or non-finite are re-estimated).
     Orientation ``'outward'``: minimum-spanning-tree sign propagation and a
     divergence-theorem global sign per connected piece (see
-    :func:`_orientation_signs`; ~2.4 s in all for 200k points on 2 cores);
+    :func:`_orientation_signs`);
     ``'keep'`` keeps the PCA / scanner signs. Defaults:
     :class:`~scanmatch.options.NormalsOptions`.
 
