@@ -122,20 +122,20 @@ def _cmd_match(args: argparse.Namespace) -> int:
     print(f"wrote {args.out} ({len(result.map)} matches, k={result.k}, r={result.rank}{sure}, "
           f"{result.timings['total']:.2f} s)")
     assessment = result.assessment.report() if result.assessment is not None else None
-    return _warn_if_flagged(str(args.partial), assessment, args.strict)
+    return EXIT_FLAGGED if _warn_if_flagged(str(args.partial), assessment) and args.strict else 0
 
 
 #: Exit code of ``--strict`` when a map is probably wrong (2 stays bad input, 1 an internal error).
 EXIT_FLAGGED = 3
 
 
-def _warn_if_flagged(name: str, confidence: dict | None, strict: bool) -> int:
-    """One warning line for a map flagged as probably wrong; the exit code (3 with ``--strict``)."""
+def _warn_if_flagged(name: str, confidence: dict | None) -> bool:
+    """One warning line for a map flagged as probably wrong; whether it was."""
     if not confidence or not confidence.get("flagged"):
-        return 0
+        return False
     print(f"scanmatch: warning: {name}: the map is probably wrong (confidence {confidence['score']:.2f}): "
           f"{'; '.join(confidence['reasons'])}", file=sys.stderr)
-    return EXIT_FLAGGED if strict else 0
+    return True
 
 
 def _check_output_path(path: str | None, flag: str) -> None:
@@ -200,7 +200,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             continue
         for warning in report.get("warnings", []):
             print(f"scanmatch: warning: {scan}: {warning}", file=sys.stderr)
-        flagged += bool(_warn_if_flagged(scan, report["stages"]["match"].get("confidence"), True))
+        flagged += _warn_if_flagged(scan, report["stages"]["match"].get("confidence"))
         target = Path(report["outputs"])
         line = f"{scan}: {report['seconds']:.1f} s -> {target}/mesh_to_template.map, scan_to_template.map, report.json"
         ev = report.get("evaluation")

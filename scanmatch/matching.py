@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -99,6 +99,7 @@ class MatchResult:
     candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (the lowest wins by default)
     chosen: int | None = None                       # index of the winner in candidates (either pick)
     assessment: MapAssessment | None = None         # how sure the map is (``options.assess``)
+    problem: SpectralProblem | None = None          # the spectral problem solved (reused by refine_from_map)
 
     def report(self) -> dict:
         """The scalar figures of the match, timings rounded to 0.1 ms (for JSON reports)."""
@@ -325,7 +326,10 @@ class MapJudge:
     which would make correct maps look distorted.
     """
 
-    def __init__(self, partial: PreparedShape, full: PreparedShape) -> None:
+    def __init__(self, partial: PreparedShape, full: PreparedShape,
+                 orientation: Callable[[np.ndarray], float] | None = None) -> None:
+        """``orientation``: the shapes' :func:`~scanmatch.correspondence.orientation_scorer` when
+        the caller has one already."""
         from .correspondence import orientation_scorer
         from .mesh import edge_length_graph, graph_distances
 
@@ -333,7 +337,8 @@ class MapJudge:
         self.sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
         self.part_distances = graph_distances(edge_length_graph(mesh_p.vertices, mesh_p.faces), self.sources)
         self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces)
-        self.orientation = orientation_scorer(mesh_p.vertices, mesh_p.faces, mesh_f.vertices, mesh_f.faces)
+        self.orientation = orientation or orientation_scorer(mesh_p.vertices, mesh_p.faces, mesh_f.vertices,
+                                                             mesh_f.faces)
         self.unit = common_unit(mesh_f)
 
     def __call__(self, match: np.ndarray) -> MapAssessment:
@@ -345,7 +350,7 @@ class MapJudge:
         return assess_map(self.part_distances, full_distances, match, self.unit, self.orientation(match))
 
 
-def refine_from_map(partial: PreparedShape, full: PreparedShape, match: np.ndarray, opts: MatchOptions) -> np.ndarray:
+def refine_from_map(result: MatchResult, match: np.ndarray, opts: MatchOptions) -> np.ndarray:
     """The matcher's refinement rounds started from a point map (p,) instead of a solver candidate.
 
     The point map (e.g. after the pipeline mirrored swapped limbs, region by
@@ -355,11 +360,15 @@ def refine_from_map(partial: PreparedShape, full: PreparedShape, match: np.ndarr
     become one smooth map again, and what they left half repaired is pulled
     to the nearest consistent solution.
 
+    Args:
+        result: the :func:`match_partial` result the map came from (its
+            prepared shapes and spectral problem are reused).
+
     Returns:
         (p,) int64 the refined map.
     """
-    problem = spectral_problem(partial, full, opts)
-    phi, psi, samples = partial.basis, full.basis, problem.samples
+    problem = result.problem
+    phi, psi, samples = result.partial.basis, result.full.basis, problem.samples
     start = corr.procrustes_stiefel(psi.evecs[match[samples]], phi.evecs[samples, :problem.rank],
                                     np.ones(len(samples)))
     with threadpool_limits(limits=1, user_api="blas"):
@@ -368,9 +377,10 @@ def refine_from_map(partial: PreparedShape, full: PreparedShape, match: np.ndarr
         return corr.spectral_map(phi.evecs, psi.evecs, refined[0])[0]
 
 
-def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray) -> MapAssessment:
+def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray,
+                 orientation: Callable[[np.ndarray], float] | None = None) -> MapAssessment:
     """How sure the map ``match`` (p,) of ``partial`` onto ``full`` is (see :class:`MapJudge`)."""
-    return MapJudge(partial, full)(match)
+    return MapJudge(partial, full, orientation)(match)
 
 
 @dataclass(frozen=True, eq=False)
@@ -489,7 +499,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
-                       timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best)
+                       timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best,
+                       problem=problem)
 
 
 @dataclass

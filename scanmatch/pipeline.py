@@ -30,7 +30,7 @@ from . import __version__, io
 from .config import PipelineConfig, apply_overrides, load_pipeline, validate_config
 from .errors import InputError, ScanmatchError
 from .matching import PART_AREA_BOUNDS
-from .mesh import Mesh, check_coordinate_range, surface_area
+from .mesh import Mesh, check_coordinate_range
 
 STAGES = ("load", "clean", "normals", "reconstruct", "remesh", "match", "export")
 log = logging.getLogger("scanmatch.pipeline")
@@ -295,21 +295,24 @@ def _surface_mesh_problem(points: np.ndarray, faces: np.ndarray) -> str | None:
     return None
 
 
-def _stage_mesh_as_surface(load: dict) -> tuple[dict, dict, dict]:
-    """The scan's own faces as its surface: (clean arrays, mesh arrays, figures).
-
-    Every vertex on a face is kept (the repair stage removes small pieces and
-    closes holes); vertices on no face are left unmatched like outliers.
-    """
+def _stage_clean_mesh(load: dict) -> tuple[dict, dict]:
+    """The clean stage of a scan used as its own surface: every vertex on a face is kept (the
+    repair stage removes small pieces and closes holes); vertices on no face are left unmatched
+    like outliers."""
     points, faces = load["points"], load["faces"]
     used = np.zeros(len(points), dtype=bool)
     used[faces.ravel()] = True
     kept = np.flatnonzero(used)
     position = -np.ones(len(points), dtype=np.int64)
     position[kept] = np.arange(len(kept))
-    clean = {"kept_index": kept, "merged_into": position}
-    mesh = {"vertices": points[kept], "faces": position[faces]}
-    return clean, mesh, {"kept": int(len(kept)), "removed_unreferenced": int(len(points) - len(kept))}
+    return ({"kept_index": kept, "merged_into": position},
+            {"kept": int(len(kept)), "removed_unreferenced": int(len(points) - len(kept))})
+
+
+def _stage_surface_from_faces(load: dict, clean: dict) -> tuple[dict, dict]:
+    """The reconstruct stage of a scan used as its own surface: its faces on the kept vertices."""
+    vertices = load["points"][clean["kept_index"]]
+    return {"vertices": vertices, "faces": clean["merged_into"][load["faces"]]}, {"path": "input mesh"}
 
 
 def _stage_clean(up: dict, params: dict) -> tuple[dict, dict]:
@@ -381,7 +384,15 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
 
 def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
     from .correspondence import orientation_scorer, repair_symmetric_swaps, resolve_orientation
-    from .matching import MatchOptions, assess_match, geodesic_solver, match_partial, part_geodesics, refine_from_map
+    from .matching import (
+        MatchOptions,
+        assess_match,
+        common_unit,
+        geodesic_solver,
+        match_partial,
+        part_geodesics,
+        refine_from_map,
+    )
 
     params = dict(params)
     orientation = params.pop("orientation")
@@ -391,6 +402,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     result = match_partial(mesh, template, dataclasses.replace(options, assess=False))
     figures = result.report()
     match = result.map
+    score = None
     if orientation == "auto" and symmetry is not None:
         # The whole-body mirror test (orientation), then limb swaps (geodesic distortion);
         # the matcher's geodesic solvers are reused.
@@ -404,16 +416,16 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         if swaps["regions_mirrored"] or info["flipped"]:
             # Mirrored regions leave seams and half-turned limbs: refining from the edited map makes it
             # one smooth map again (the refinement's orientation term settles the turned limbs).
-            match = refine_from_map(result.partial, result.full, match, options)
+            match = refine_from_map(result, match, options)
             swaps["refined_after_repair"] = True
         # Distortions in the common unit (sqrt of the template's area), comparable across scans.
-        unit = float(np.sqrt(surface_area(template.vertices, template.faces)))
+        unit = common_unit(template)
         for key in ("distortion_before", "distortion_after"):
             swaps[key] = round(swaps[key] / unit, 6)
         figures["orientation"] = {**info, **swaps}
     arrays = {"map": match}
     if options.assess:
-        assessment = assess_match(result.partial, result.full, match)
+        assessment = assess_match(result.partial, result.full, match, score)
         figures["confidence"] = assessment.report()
         arrays["confidence"] = assessment.vertex_confidence
     return arrays, figures
@@ -553,11 +565,10 @@ def _scan_stages(cfg: PipelineConfig, load: dict, load_key: str, template: Mesh,
         "a point cloud" if "faces" not in load else _surface_mesh_problem(load["points"], load["faces"])
     if problem is None:
         # A finished scanner mesh: rebuilding it from its vertices would only lose detail and open holes.
-        surface = _stage_mesh_as_surface(load)
-        clean, k_clean = stage("clean", {"path": "input mesh"}, load_key, lambda: (surface[0], surface[2]))
+        clean, k_clean = stage("clean", {"path": "input mesh"}, load_key, lambda: _stage_clean_mesh(load))
         _check_common_units(load["points"][clean["kept_index"]], template)
         recon, k_recon = stage("reconstruct", {"path": "input mesh"}, k_clean,
-                               lambda: (surface[1], {"path": "input mesh"}))
+                               lambda: _stage_surface_from_faces(load, clean))
     else:
         clean_params = cfg.clean.model_dump()
         clean, k_clean = stage("clean", clean_params, load_key, lambda: _stage_clean(load, clean_params))
