@@ -177,7 +177,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .config import load_pipeline
     from .pipeline import plan, run_pipeline
 
-    config = load_pipeline(args.pipeline, args.set)
+    config = load_pipeline(args.pipeline, [*(args.set or []), *_run_flag_overrides(args)])
     if args.print_config:
         import yaml
 
@@ -190,17 +190,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"{row['scan']} -> {row['out']}: {state}")
         print(f"pipeline {args.pipeline} is valid")
         return 0
-    results = run_pipeline(config, out, force=set(args.force or []),
-                           show_progress=args.progress or sys.stderr.isatty())
-    failed = flagged = 0
-    for scan, report, error in results:
+    counts = {"failed": 0, "flagged": 0}
+
+    def print_result(result: tuple[str, dict | None, str | None]) -> None:
+        """One scan's lines, printed as it finishes."""
+        scan, report, error = result
         if error:
-            failed += 1
-            print(f"scanmatch: error: {scan}: {error}", file=sys.stderr)
-            continue
+            counts["failed"] += 1
+            print(f"scanmatch: error: {scan}: {error}", file=sys.stderr, flush=True)
+            return
         for warning in report.get("warnings", []):
             print(f"scanmatch: warning: {scan}: {warning}", file=sys.stderr)
-        flagged += _warn_if_flagged(scan, report["stages"]["match"].get("confidence"))
+        counts["flagged"] += _warn_if_flagged(scan, report["stages"]["match"].get("confidence"))
         target = Path(report["outputs"])
         line = f"{scan}: {report['seconds']:.1f} s -> {target}/mesh_to_template.map, scan_to_template.map, report.json"
         ev = report.get("evaluation")
@@ -208,11 +209,38 @@ def _cmd_run(args: argparse.Namespace) -> int:
             line += f"; mean geodesic error x100 {ev['error_direct_x100']:.2f} (direct)"
             if "error_symmetric_x100" in ev:
                 line += f", {ev['error_symmetric_x100']:.2f} (symmetric)"
-        print(line)
-    if failed:
-        print(f"scanmatch: {failed} of {len(results)} scans failed", file=sys.stderr)
+        print(line, flush=True)
+
+    force = set(args.force or [])
+    results = run_pipeline(config, out, force=force, show_progress=args.progress or sys.stderr.isatty(),
+                           on_result=print_result)
+    if len(results) > 1:
+        print(f"batch table: {out / 'batch.csv'}")
+    if counts["failed"]:
+        print(f"scanmatch: {counts['failed']} of {len(results)} scans failed", file=sys.stderr)
         return 2
-    return EXIT_FLAGGED if flagged and args.strict else 0
+    return EXIT_FLAGGED if counts["flagged"] and args.strict else 0
+
+
+def _run_flag_overrides(args: argparse.Namespace) -> list[str]:
+    """``run.*`` overrides from the ``--executor`` and ``--scheduler`` flags of ``scanmatch run``."""
+    import json
+
+    return [f"run.{key}={json.dumps(value)}" for key, value in
+            (("executor", args.executor), ("scheduler", args.scheduler)) if value is not None]
+
+
+def _add_run_section_flags(parser: argparse.ArgumentParser) -> None:
+    """``--executor`` and ``--scheduler``: the pipeline's ``run`` keys, with their help and choices."""
+    import typing
+
+    from .config import RunConfig
+
+    for key in ("executor", "scheduler"):
+        field = RunConfig.model_fields[key]
+        choices = typing.get_args(field.annotation) if typing.get_origin(field.annotation) is typing.Literal else None
+        parser.add_argument(f"--{key}", choices=choices, default=None,
+                            help=f"run.{key}: {field.description} (default: {field.default})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -265,7 +293,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="progress bars on stderr even when it is not a terminal (they are drawn on a terminal anyway)")
     r.add_argument("--print-config", action="store_true",
                    help="print the full effective configuration (every key, defaults included) as YAML and exit")
-    r.add_argument("--force", action="append", metavar="STAGE", help="recompute STAGE and everything after it")
+    r.add_argument("--force", action="append", metavar="STAGE", nargs="?", const="load",
+                   help="recompute STAGE and everything after it (alone: every stage); a batch then reruns the "
+                        "scans it finished before instead of skipping them")
+    _add_run_section_flags(r)
     r.set_defaults(func=_cmd_run)
 
     return parser

@@ -133,6 +133,16 @@ class ExportConfig(_Section):
 class RunConfig(_Section):
     jobs: int = Field(0, ge=0, description="parallel scans in a batch (0 = number of cores)")
     out: str | None = None
+    executor: Literal["local", "dask"] = Field(
+        "local", description="where a batch's scans run: local worker processes, or a Dask cluster")
+    scheduler: str | None = Field(
+        None, description="dask: the address of a running scheduler (tcp://host:8786) or its scheduler file "
+                          "(.json); unset: a LocalCluster of `jobs` worker processes, or run.cluster")
+    cluster: str | None = Field(
+        None, description="dask: a cluster class started for the batch and scaled to `jobs` workers, e.g. "
+                          "dask_jobqueue.SLURMCluster")
+    cluster_options: dict[str, Any] = Field(
+        default_factory=dict, description="dask: keyword arguments of run.cluster (or of the LocalCluster)")
 
 
 class PipelineConfig(_Section):

@@ -37,9 +37,20 @@ def usable_cpu_count() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+_BATCH_WORKER = False
+
+
+def mark_batch_worker() -> None:
+    """Declare this process one of a batch's workers (a Dask worker started without
+    :mod:`multiprocessing`, say): ``workers: 0`` then never forks a helper in it."""
+    global _BATCH_WORKER
+    _BATCH_WORKER = True
+
+
 def in_worker_process() -> bool:
-    """Whether this process was started by :mod:`multiprocessing` (a batch worker)."""
-    return mp.parent_process() is not None
+    """Whether this process is a batch worker: marked so (:func:`mark_batch_worker`), or started
+    by :mod:`multiprocessing`."""
+    return _BATCH_WORKER or mp.parent_process() is not None
 
 
 def side_jobs_allowed(workers: int) -> bool:

@@ -441,6 +441,7 @@ class ScanJob:
     scan: Path
     out: Path
     force: set[str] = field(default_factory=set)
+    fingerprint: str = ""  # what the outputs depend on (scanmatch.batch.job_fingerprint): a rerun's test
 
 
 #: Scan extent / template extent outside these bounds means different units (mm against m is 1000):
@@ -721,6 +722,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         "outputs": str(out), "template_symmetry": symmetry_figures,
         "seconds": round(time.perf_counter() - t_run, 3),
         "stages": {r.name: {"seconds": round(r.seconds, 3), "cached": r.cached, **r.figures} for r in records},
+        "template_vertices": template.n_vertices, "fingerprint": job.fingerprint,
     }
     report["warnings"] = scan_warnings(report["stages"])
     for warning in report["warnings"]:
@@ -745,20 +747,6 @@ def plan(config: PipelineConfig, out: Path) -> list[dict]:
         done = (target / "report.json").exists()
         rows.append({"scan": str(scan), "out": str(target), "finished_before": done})
     return rows
-
-
-def _run_job_in_worker(job: ScanJob) -> tuple[str, dict | None, str | None]:
-    """A batch worker's task: one scan, every failure contained in its result."""
-    from threadpoolctl import threadpool_limits
-
-    with _run_log(job.out), threadpool_limits(limits=1):
-        try:
-            return str(job.scan), run_scan(job), None
-        except ScanmatchError as exc:
-            return str(job.scan), None, str(exc)
-        except Exception as exc:  # noqa: BLE001 - one scan's bug must not stop the batch
-            log.exception("internal error")
-            return str(job.scan), None, f"internal error: {type(exc).__name__}: {exc}"
 
 
 @contextlib.contextmanager
@@ -790,13 +778,6 @@ def _run_log(out: Path) -> Iterator[None]:
             lg.setLevel(level)
             lg.propagate = propagate
         handler.close()
-
-
-def _worker_start(parent_pid: int) -> None:
-    """Batch worker set-up: end with the parent, however it ends."""
-    from .parallel import die_with_parent
-
-    die_with_parent(parent_pid)
 
 
 class OutputLock:
@@ -837,9 +818,11 @@ class OutputLock:
 
 
 def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, overrides: list[str] | None = None,
-                 force: set[str] | None = None,
-                 show_progress: bool = False) -> list[tuple[str, dict | None, str | None]]:
-    """Run a pipeline over every scan of its ``inputs.scan``; a batch runs on local processes.
+                 force: set[str] | None = None, show_progress: bool = False,
+                 on_result: Callable[[tuple[str, dict | None, str | None]], None] | None = None,
+                 ) -> list[tuple[str, dict | None, str | None]]:
+    """Run a pipeline over every scan of its ``inputs.scan``; a batch runs on ``run.executor``
+    (:mod:`scanmatch.batch`, which also writes ``OUT/batch.csv``).
 
     Args:
         pipeline: a loaded configuration, a pipeline file, or the name of a
@@ -847,13 +830,16 @@ def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, over
         out: output folder (one sub-folder per scan in a batch).
         overrides: ``section.key=value`` strings (as ``--set``), applied to a
             file or name before validation.
-        force: stages to recompute, with everything after them.
+        force: stages to recompute, with everything after them (a batch then
+            reruns its finished scans too, instead of skipping them).
         show_progress: progress bars on stderr.
+        on_result: called with each scan's (scan, report, error) as it
+            finishes (in a batch: in completion order).
 
     Returns:
-        (scan, report or None, error or None) per scan. One scan's failure
-        does not stop the others, and a finished scan's outputs are complete
-        on disk before the next one is reported.
+        (scan, report or None, error or None) per scan, in input order. One
+        scan's failure does not stop the others, and a finished scan's
+        outputs are complete on disk before it is reported.
     """
     if isinstance(pipeline, PipelineConfig):
         if overrides:
@@ -873,8 +859,21 @@ def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, over
     jobs = [ScanJob(config, s, target, force) for s, target in zip(scans, scan_output_dirs(scans, out))]
     with OutputLock(out):
         if len(jobs) == 1:
-            return [_run_single(jobs[0], show_progress)]
-        return _run_batch(jobs, config.run.jobs, show_progress)
+            result = _run_single(jobs[0], show_progress)
+            if on_result:
+                on_result(result)
+            return [result]
+        from .batch import BATCH_TABLE, job_fingerprint, run_batch
+
+        for job in jobs:
+            job.fingerprint = job_fingerprint(job)
+
+        def outcome_tuple(outcome) -> tuple[str, dict | None, str | None]:
+            return outcome.scan, outcome.report if outcome.status != "failed" else None, outcome.error
+
+        outcomes = run_batch(jobs, config.run, show_progress, on_result=on_result and (
+            lambda outcome: on_result(outcome_tuple(outcome))), table_path=out / BATCH_TABLE, resume=not force)
+        return [outcome_tuple(o) for o in outcomes]
 
 
 def _run_single(job: ScanJob, show_progress: bool) -> tuple[str, dict | None, str | None]:
@@ -895,43 +894,3 @@ def _run_single(job: ScanJob, show_progress: bool) -> tuple[str, dict | None, st
             return str(job.scan), run_scan(job, progress), None
     finally:
         bar.close()
-
-
-def _run_batch(jobs: list[ScanJob], jobs_setting: int,
-               show_progress: bool) -> list[tuple[str, dict | None, str | None]]:
-    """Scans on local worker processes; a failing or crashing scan fails alone.
-
-    Workers end with this process (however it ends); on Ctrl-C or SIGTERM
-    the running scans are stopped, not waited for.
-    """
-    import multiprocessing as mp
-    import sys
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from concurrent.futures.process import BrokenProcessPool
-
-    from tqdm import tqdm
-
-    from .parallel import usable_cpu_count
-
-    workers = jobs_setting or usable_cpu_count()
-    # Children inherit these before any numerical library starts its threads.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    results = []
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                               initializer=_worker_start, initargs=(os.getpid(),))
-    try:
-        futures = {pool.submit(_run_job_in_worker, job): job for job in jobs}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="batch", unit="scan", file=sys.stderr,
-                        disable=not show_progress):
-            try:
-                results.append(fut.result())
-            except BrokenProcessPool:
-                results.append((str(futures[fut].scan), None, "its worker process died (out of memory or killed?)"))
-    except BaseException:
-        for process in list(getattr(pool, "_processes", {}).values()):  # stop, not wait for, running scans
-            process.kill()
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    return results
