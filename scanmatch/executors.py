@@ -159,7 +159,10 @@ class DaskExecutor:
             except (OSError, TimeoutError, ValueError) as exc:
                 raise InputError(f"run.scheduler {scheduler}: cannot connect ({exc})") from None
             return
-        self._exit.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": 1}))
+        # One task per worker thread at a time: a worker's death then makes only the task it was running
+        # suspect (queued ones would count a failure too), and that task gets one retry.
+        self._exit.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": 1,
+                                                  "distributed.scheduler.worker-saturation": 1.0}))
         pin_worker_threads()
         if cluster:
             self._cluster = _cluster_class(cluster)(**(cluster_options or {}))

@@ -27,7 +27,7 @@ from scanmatch.pipeline import ScanJob
 
 
 def flaky_task(kind: str, marker: str) -> str:
-    """``ok``; ``raise``; ``die-once`` (kills its process on the first call only); ``die`` (always)."""
+    """``ok...``; ``raise``; ``die-once`` (kills its process on the first call only); ``die`` (always)."""
     if kind == "raise":
         raise ValueError("a bug")
     if kind == "die" or (kind == "die-once" and not os.path.exists(marker)):
@@ -38,19 +38,19 @@ def flaky_task(kind: str, marker: str) -> str:
 
 
 def _run_flaky(executor, tmp_path: Path) -> dict[str, tuple]:
-    kinds = ["ok", "die-once", "ok", "raise", "die", "ok"]
+    kinds = ["ok0", "die-once", "raise", "die", "ok4"]
     items = [(kind, str(tmp_path / f"marker-{i}")) for i, kind in enumerate(kinds)]
     with executor:
-        results = {kinds[r.index] + str(r.index): (r.value, r.error) for r in executor.run(flaky_task, items)}
+        results = {kinds[r.index]: (r.value, r.error) for r in executor.run(flaky_task, items)}
     assert len(results) == len(kinds)
     return results
 
 
 def _check_flaky(results: dict[str, tuple]) -> None:
-    for name in ("ok0", "ok2", "ok5", "die-once1"):
+    for name in ("ok0", "ok4", "die-once"):
         assert results[name][0] and results[name][1] is None, (name, results[name])
-    assert results["die4"] == (None, DIED_TWICE)
-    assert results["raise3"][0] is None and "ValueError: a bug" in results["raise3"][1]
+    assert results["die"] == (None, DIED_TWICE)
+    assert results["raise"][0] is None and "ValueError: a bug" in results["raise"][1]
 
 
 def test_local_workers_that_die_fail_only_their_task(tmp_path):
@@ -138,10 +138,13 @@ def test_a_rerun_skips_finished_scans_and_force_reruns_them(local_batch, batch_i
     assert (out / "subjA" / "0001" / "report.json").stat().st_mtime_ns == finished
     assert "1 of 3 scans failed" in capsys.readouterr().err
     # A changed option is another result: that scan runs again.
-    sets = _batch_args(scan_inputs, batch_inputs[:2], out, "--set", "export.corr=true", "--force", "match")
+    sets = _batch_args(scan_inputs, batch_inputs[:2], out, "--set", "export.corr=true")
     assert main(sets) == 0
     assert [row["status"] for row in read_batch_table(out / "batch.csv")] == ["done", "done"]
     assert (out / "subjA" / "0001" / "mesh_to_template.corr").is_file()
+    assert main(sets) == 0 and read_batch_table(out / "batch.csv")[0]["status"] == "finished before"
+    assert main([*sets, "--force", "export"]) == 0  # --force: run again, even what was finished
+    assert [row["status"] for row in read_batch_table(out / "batch.csv")] == ["done", "done"]
 
 
 def _kill_first_attempt(folder: Path, stop: threading.Event) -> None:
