@@ -147,6 +147,9 @@ class PreparedShape:
     descriptors: np.ndarray
     geodesic_solver: object = None  # built on first use (the pipeline's swap repair)
     points: np.ndarray | None = None  # (n, 3) canonical positions (the eigenbasis' frame)
+    # As the full shape of a match: its orientation term's (q, m) directions and (m, k, k) operators by m,
+    # built on first use (a template's serve every scan matched to it: see scanmatch.template_cache).
+    orientation_operators: dict = field(default_factory=dict)
 
     @property
     def positions(self) -> np.ndarray:
@@ -271,13 +274,17 @@ def descriptor_radius(full: Mesh, options: MatchOptions, unit: float | None = No
 PART_AREA_BOUNDS = (1e-3, 10.0)
 
 
-def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None) -> MatchResult:
+def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None,
+                  prepared_full: PreparedShape | None = None) -> MatchResult:
     """Dense map from a partial shape to a full shape (FSPM, part-to-full).
 
     Args:
         partial: the part (scan), a connected triangle mesh.
         full: the full shape (template), a connected triangle mesh.
         options: see :class:`MatchOptions`.
+        prepared_full: ``full`` prepared already with these options (a
+            template matched to many scans: :func:`scanmatch.template_cache.prepare_template`);
+            only the part is prepared then. The map is the same bits.
 
     Returns:
         MatchResult with ``map`` of shape (partial.n_vertices,).
@@ -301,7 +308,12 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     unit = common_unit(full)
     radius = descriptor_radius(full, opts, unit)
     with timed(timings, "prepare"):  # wall time; the stages inside are summed over both shapes
-        prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
+        if prepared_full is None:
+            prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
+        else:
+            if prepared_full.mesh.n_vertices != full.n_vertices or prepared_full.basis.k != opts.k:
+                raise InputError(f"prepared_full: prepared for another mesh or k (k = {prepared_full.basis.k})")
+            prepared_partial = prepare_shape(partial, opts, unit, radius, timings)
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
     if opts.assess:
@@ -423,9 +435,8 @@ def spectral_problem(partial: PreparedShape, full: PreparedShape, opts: MatchOpt
         timings: receives the ``orientation`` seconds.
     """
     phi, psi = partial.basis, full.basis
-    A, B = phi.project(partial.descriptors), psi.project(full.descriptors)
-    norm = np.linalg.norm(B, axis=0).mean()
-    A, B = A / norm, B / norm
+    B, norm = normalised_coefficients(full)
+    A = phi.project(partial.descriptors) / norm
     r = estimate_rank(phi, psi, partial.area / full.area, opts.k, opts.rank_rule, opts.rank_cap)
     with timed({} if timings is None else timings, "orientation"):
         orientation = orientation_term(partial, full, A, B, r, opts)
@@ -457,14 +468,33 @@ def orientation_term(partial: PreparedShape, full: PreparedShape, A: np.ndarray,
     if opts.orientation_weight <= 0:
         return None
     count = min(opts.orientation_functions, B.shape[1], B.shape[0])
-    directions = np.linalg.svd(B, full_matrices=False)[2][:count].T     # (q, count)
-    phi, psi = partial.basis, full.basis
+    directions, O_full = full_orientation_operators(full, B, count)
+    phi = partial.basis
     # The part's operators are only ever used on its first r basis functions.
     O_part = orientation_operators(partial.positions, partial.mesh.faces, phi.evecs[:, :r],
                                    phi.evecs @ (A @ directions))
-    O_full = orientation_operators(full.positions, full.mesh.faces, psi.evecs, psi.evecs @ (B @ directions))
     scale = float(np.linalg.norm(O_full, axis=(1, 2)).mean())
     return OrientationTerm(full=O_full / scale, part=O_part / scale)
+
+
+def full_orientation_operators(full: PreparedShape, B: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The full shape's side of :func:`orientation_term`, which depends on nothing else: the (q, count)
+    descriptor directions (leading right singular vectors of its normalised coefficients ``B``, (k, q))
+    and its (count, k, k) operators, computed once per shape and kept in ``full.orientation_operators``."""
+    if count not in full.orientation_operators:
+        directions = np.linalg.svd(B, full_matrices=False)[2][:count].T     # (q, count)
+        psi = full.basis
+        operators = orientation_operators(full.positions, full.mesh.faces, psi.evecs, psi.evecs @ (B @ directions))
+        full.orientation_operators[count] = (directions, operators)
+    return full.orientation_operators[count]
+
+
+def normalised_coefficients(full: PreparedShape) -> tuple[np.ndarray, float]:
+    """The full shape's (k, q) descriptor coefficients over their mean column norm, and that norm
+    (the scale both shapes' coefficients are divided by)."""
+    B = full.basis.project(full.descriptors)
+    norm = np.linalg.norm(B, axis=0).mean()
+    return B / norm, norm
 
 
 def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray:

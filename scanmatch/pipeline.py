@@ -393,13 +393,16 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         part_geodesics,
         refine_from_map,
     )
+    from .template_cache import prepare_template
 
     params = dict(params)
     orientation = params.pop("orientation")
     options = MatchOptions(**params)
     mesh = Mesh(up["vertices"], up["faces"], name="mesh.ply")
+    # The template's side is prepared once per process and on disk (every scan of a batch shares it).
+    prepared = prepare_template(template, options)
     # The map is judged once it is final, after the mirror handling below.
-    result = match_partial(mesh, template, dataclasses.replace(options, assess=False))
+    result = match_partial(mesh, template, dataclasses.replace(options, assess=False), prepared_full=prepared.shape)
     figures = result.report()
     match = result.map
     score = None
@@ -867,6 +870,7 @@ def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, over
 
         for job in jobs:
             job.fingerprint = job_fingerprint(job)
+        _prepare_batch_template(config)
 
         def outcome_tuple(outcome) -> tuple[str, dict | None, str | None]:
             return outcome.scan, outcome.report if outcome.status != "failed" else None, outcome.error
@@ -874,6 +878,19 @@ def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, over
         outcomes = run_batch(jobs, config.run, show_progress, on_result=on_result and (
             lambda outcome: on_result(outcome_tuple(outcome))), table_path=out / BATCH_TABLE, resume=not force)
         return [outcome_tuple(o) for o in outcomes]
+
+
+def _prepare_batch_template(config: PipelineConfig) -> None:
+    """The template's side of every match, prepared here once before the workers start: they
+    load it from the disk cache (:mod:`scanmatch.template_cache`) instead of each preparing it."""
+    from threadpoolctl import threadpool_limits
+
+    from .matching import MatchOptions
+    from .template_cache import prepare_template
+
+    params = {k: v for k, v in config.match.model_dump().items() if k != "orientation"}
+    with threadpool_limits(limits=1, user_api="blas"):
+        prepare_template(_template(config)[0], MatchOptions(**params))
 
 
 def _run_single(job: ScanJob, show_progress: bool) -> tuple[str, dict | None, str | None]:
