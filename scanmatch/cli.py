@@ -243,6 +243,38 @@ def _add_run_section_flags(parser: argparse.ArgumentParser) -> None:
                             help=f"run.{key}: {field.description} (default: {field.default})")
 
 
+def _megabytes(n: int) -> str:
+    return f"{n / 1e6:.2f} MB"
+
+
+def _cmd_cache(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .errors import InputError
+    from .stage_cache import cache_usage, parse_date, prune
+
+    root = Path(args.dir)
+    if not root.is_dir():
+        raise InputError(f"{root}: no such output folder")
+    if args.action == "show":
+        usage = cache_usage(root)
+        for scan in usage["scans"]:
+            stages = ", ".join(f"{name} {_megabytes(n)}" for name, n in sorted(scan["stages"].items()))
+            print(f"{scan['out']}: {_megabytes(scan['bytes'])} in {scan['files']} files ({stages})"
+                  f"{'' if scan['finished'] else ' [not finished]'}")
+        count = len(usage["scans"])
+        per_scan = f", {_megabytes(usage['bytes_per_scan'])} per scan" if count else ""
+        print(f"{count} scan folders, {_megabytes(usage['total_bytes'])} of stage cache"
+              f"{per_scan}")
+        return 0
+    older = parse_date(args.older_than) if args.older_than else None
+    done = prune(root, keep_final=args.keep_final, older_than=older, dry_run=args.dry_run)
+    verb = "would delete" if args.dry_run else "deleted"
+    print(f"{verb} {done['files']} stage files ({_megabytes(done['bytes'])}), kept {done['kept_files']}; "
+          f"final outputs untouched")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -298,6 +330,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "scans it finished before instead of skipping them")
     _add_run_section_flags(r)
     r.set_defaults(func=_cmd_run)
+
+    c = sub.add_parser("cache", help="show or prune the stage caches of a run's output folder")
+    c.add_argument("action", choices=["show", "prune"])
+    c.add_argument("dir", help="output folder (a batch's or one scan's)")
+    c.add_argument("--keep-final", action="store_true",
+                   help="prune: keep the stages each finished scan's outputs come from (a rerun recomputes "
+                        "nothing); delete intermediate and superseded ones")
+    c.add_argument("--older-than", metavar="DATE", help="prune: only files written before DATE (2026-12-01)")
+    c.add_argument("--dry-run", action="store_true", help="prune: say what would be deleted, delete nothing")
+    c.set_defaults(func=_cmd_cache)
 
     return parser
 

@@ -20,7 +20,7 @@ import logging
 import os
 import re
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -149,21 +149,32 @@ class StageStore:
         return self.dir / f"{stage}-{key[:16]}.npz"
 
     def load(self, stage: str, key: str) -> tuple[dict, dict] | None:
+        from .stage_cache import read_entry
+
         path = self.path(stage, key)
         if not path.exists():
             return None
         try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files if k != "__figures__"}
-                figures = json.loads(str(data["__figures__"]))
-            return arrays, figures
+            return read_entry(path)
         except Exception:  # unreadable: recompute rather than trust it
             return None
 
+    def figures(self, stage: str, key: str) -> dict | None:
+        """A stored stage's figures, its arrays left on disk (None when it is not stored)."""
+        from .stage_cache import read_figures
+
+        path = self.path(stage, key)
+        return read_figures(path) if path.exists() else None
+
     def save(self, stage: str, key: str, arrays: dict, figures: dict) -> None:
+        """Store a stage's output, compressed (:mod:`scanmatch.stage_cache`; some stages are not stored)."""
+        from .stage_cache import UNSTORED_STAGES, write_entry
+
+        if stage in UNSTORED_STAGES:
+            return
         self.dir.mkdir(parents=True, exist_ok=True)
         with io.atomic_write(self.path(stage, key), "wb") as fh:
-            np.savez(fh, __figures__=np.array(json.dumps(figures, default=_json_default)), **arrays)
+            write_entry(fh, arrays, json.dumps(figures, default=_json_default))
 
 
 def _json_default(obj):
@@ -671,30 +682,38 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     t_run = time.perf_counter()
     template, symmetry = _template(cfg)
 
+    lazy: dict[str, tuple[str, _LazyArrays]] = {}
+
     def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
         nonlocal forced
         forced = forced or name in job.force
-        key = _stage_key(name, params, upstream)
+        key, is_forced = _stage_key(name, params, upstream), forced
         if progress:
             progress(name)
-        t0 = time.perf_counter()
-        hit = None if forced else store.load(name, key)
-        if hit is None:
-            try:
-                arrays, figures = compute()
-            except ScanmatchError as exc:
-                raise InputError(f"stage {name}: {exc}") from None
-            # Kept with the stage's output, so that a later run loading it can tell what it saved.
-            figures["computed_seconds"] = round(time.perf_counter() - t0, 3)
-            store.save(name, key, arrays, figures)
-            cached = False
-        else:
-            arrays, figures = hit
-            cached = True
-        records.append(StageRecord(name, key, cached, time.perf_counter() - t0, figures))
-        log.info("%s: %s in %.2f s %s", name, "cached" if cached else "done", records[-1].seconds,
-                 json.dumps(figures, default=_json_default))
-        return arrays, key
+
+        def materialize() -> dict:
+            t0 = time.perf_counter()
+            hit = None if is_forced else store.load(name, key)
+            if hit is None:
+                try:
+                    arrays, figures = compute()
+                except ScanmatchError as exc:
+                    raise InputError(f"stage {name}: {exc}") from None
+                # Kept with the stage's output, so that a later run loading it can tell what it saved.
+                figures["computed_seconds"] = round(time.perf_counter() - t0, 3)
+                store.save(name, key, arrays, figures)
+                cached = False
+            else:
+                arrays, figures = hit
+                cached = True
+            records.append(StageRecord(name, key, cached, time.perf_counter() - t0, figures))
+            log.info("%s: %s in %.2f s %s", name, "cached" if cached else "done", records[-1].seconds,
+                     json.dumps(figures, default=_json_default))
+            return arrays
+
+        # Loaded or computed when first read: the stages before a cached one are then not needed at all.
+        lazy[name] = (key, _LazyArrays(materialize))
+        return lazy[name][1], key
 
     scale = cfg.inputs.scan_scale()
     load, k_load = stage("load", {"scan": file_digest(job.scan), "scale": scale}, "",
@@ -720,11 +739,16 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
                                     matched["map"], template, cfg.export.model_dump(), matched.get("confidence"))
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
+    for name, (key, arrays) in lazy.items():
+        if not arrays.materialized:  # a stage whose output no later stage needed this time
+            records.append(StageRecord(name, key, False, 0.0, {**(store.figures(name, key) or {}), "used": False}))
+    records.sort(key=lambda r: STAGES.index(r.name))
     report = {
         "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),
         "outputs": str(out), "template_symmetry": symmetry_figures,
         "seconds": round(time.perf_counter() - t_run, 3),
-        "stages": {r.name: {"seconds": round(r.seconds, 3), "cached": r.cached, **r.figures} for r in records},
+        "stages": {r.name: {"seconds": round(r.seconds, 3), "cached": r.cached, **r.figures, "key": r.key[:16]}
+                   for r in records},
         "template_vertices": template.n_vertices, "fingerprint": job.fingerprint,
     }
     report["warnings"] = scan_warnings(report["stages"])
@@ -737,8 +761,37 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         given = symmetry if cfg.inputs.template_symmetry else None
         report["evaluation"] = score_scan_map(out / "scan_to_template.map", cfg.inputs.scan_ground_truth,
                                               template, given)
+    from .stage_cache import stage_bytes
+
+    report["cache_bytes"] = stage_bytes(out)
     io.write_json(out / "report.json", report)
     return report
+
+
+class _LazyArrays(Mapping):
+    """A stage's arrays, loaded or computed by ``materialize`` when first read."""
+
+    def __init__(self, materialize: Callable[[], dict]) -> None:
+        self._materialize = materialize
+        self._arrays: dict | None = None
+
+    @property
+    def materialized(self) -> bool:
+        return self._arrays is not None
+
+    def _get(self) -> dict:
+        if self._arrays is None:
+            self._arrays = self._materialize()
+        return self._arrays
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._get()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._get())
+
+    def __len__(self) -> int:
+        return len(self._get())
 
 
 def plan(config: PipelineConfig, out: Path) -> list[dict]:

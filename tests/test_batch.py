@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -176,3 +177,27 @@ def test_dask_batch_gives_the_local_maps_bit_for_bit_and_survives_a_killed_worke
     for folder in ("subjA/0001", "subjB/0001"):
         assert _final_outputs(out / folder) == _final_outputs(local_out / folder)
         assert not list((out / folder).rglob("*.tmp"))
+
+
+def test_prune_leaves_final_outputs_and_a_later_run_works(local_batch, batch_inputs, scan_inputs, tmp_path, capsys):
+    out = tmp_path / "pruned"
+    shutil.copytree(local_batch[0], out)
+    scans = [out / "subjA" / "0001", out / "subjB" / "0001"]
+    finals = [_final_outputs(folder) for folder in scans]
+    rows = read_batch_table(local_batch[0] / "batch.csv")
+    assert all(0 < int(row["cache_bytes"]) == sum(f.stat().st_size for f in (Path(row["out"]) / ".stages").iterdir())
+               for row in rows[:2])
+    assert main(["cache", "prune", str(out), "--older-than", "2000-01-01"]) == 0  # nothing that old
+    assert main(["cache", "prune", str(out), "--keep-final"]) == 0
+    assert sorted(p.name.split("-")[0] for p in (scans[0] / ".stages").iterdir()) == ["clean", "match", "remesh"]
+    assert main(["cache", "show", str(out)]) == 0
+    assert "2 scan folders" in capsys.readouterr().out
+    args = _batch_args(scan_inputs, batch_inputs[:2], out)
+    assert main([*args, "--force", "export"]) == 0  # everything from the kept stages: nothing recomputed
+    for folder, final in zip(scans, finals):
+        stages = json.loads((folder / "report.json").read_text())["stages"]
+        assert _final_outputs(folder) == final and all(stages[s]["cached"] for s in ("clean", "remesh", "match"))
+    assert main(["cache", "prune", str(out)]) == 0
+    assert not any(scans[0].joinpath(".stages").iterdir())
+    assert [_final_outputs(folder) for folder in scans] == finals
+    assert main(args) == 0 and read_batch_table(out / "batch.csv")[0]["status"] == "finished before"

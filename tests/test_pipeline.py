@@ -58,7 +58,10 @@ def test_rerun_uses_cache_and_force_recomputes(finished_run, run_small):
     before = (finished_run / "mesh_to_template.map").read_text()
     assert run_small(finished_run) == 0
     report = json.loads((finished_run / "report.json").read_text())
-    assert all(report["stages"][s]["cached"] for s in ("load", "clean", "normals", "reconstruct", "remesh", "match"))
+    assert all(report["stages"][s]["cached"] for s in ("clean", "remesh", "match"))
+    # The scan file is the load stage's cache; the stages before a cached one are not even read.
+    assert not report["stages"]["load"]["cached"]
+    assert report["stages"]["normals"]["used"] is False and report["stages"]["reconstruct"]["used"] is False
     # A cached stage reports this run's time (loading it) and, apart, what computing it took.
     assert report["stages"]["match"]["seconds"] < report["stages"]["match"]["computed_seconds"]
     assert (finished_run / "mesh_to_template.map").read_text() == before
