@@ -156,6 +156,16 @@ def _check_output_path(path: str | None, flag: str) -> None:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from . import bench
 
+    if args.methods and args.suite not in ("shrec16-partial", "part-to-part"):
+        from .errors import InputError
+
+        raise InputError(f"--methods is for shrec16-partial and part-to-part, not {args.suite}")
+    if args.suite == "shrec16-partial" and args.methods:
+        from .comparison import compare_methods, parse_methods, shrec16_scored_pairs
+
+        compare_methods(shrec16_scored_pairs(args.data, args.sets, args.limit, args.stride, args.pose_seed),
+                        parse_methods(args.methods), _match_options(args), args.out, "SHREC'16 partial")
+        return 0
     if args.suite == "shrec16-partial":
         return bench.run_shrec16_partial(args.data, args.out, _match_options(args),
                                          sets=args.sets, limit=args.limit, seed=args.pose_seed)
@@ -246,6 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None,
                    help="at most this many shapes per set, or kids for shrec16-topology (quick runs)")
+    b.add_argument("--methods", help="shrec16-partial, part-to-part: compare these methods (comma-separated, "
+                                     "e.g. fspm,pfm,jad,fmap) on the same pairs, scored alike")
+    b.add_argument("--stride", type=int, default=1,
+                   help="every STRIDE-th shape of each set only (a spread-out subset for slow methods)")
     b.add_argument("--pose-seed", type=int, default=0,
                    help="seed of the rigid motion applied to partial shapes (shrec16-partial, shrec16-topology)")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")

@@ -16,6 +16,7 @@ solves and refines one candidate per seed; :func:`_pick` chooses the winner.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -100,12 +101,17 @@ class MatchResult:
     chosen: int | None = None                       # index of the winner in candidates (either pick)
     assessment: MapAssessment | None = None         # how sure the map is (``options.assess``)
     problem: SpectralProblem | None = None          # the spectral problem solved (reused by refine_from_map)
+    method: str = "fspm"                            # the method that made the map (MatchOptions.method)
+    P: np.ndarray | None = None                     # fspm-p2p: the part's (k, r) basis transform
+    details: dict = field(default_factory=dict)     # method-specific figures (e.g. the ranks a sweep tried)
 
     def report(self) -> dict:
         """The scalar figures of the match, timings rounded to 0.1 ms (for JSON reports)."""
-        report = {"k": self.k, "rank": self.rank, "iterations": self.iterations,
+        report = {"method": self.method, "k": self.k, "rank": self.rank, "iterations": self.iterations,
                   "refine_iterations": self.refine_iterations, "objective": self.objective,
                   "timings": {key: round(v, 4) for key, v in self.timings.items()}}
+        if self.details:
+            report["details"] = self.details
         if self.assessment is not None:
             report["confidence"] = self.assessment.report()
         return report
@@ -300,9 +306,16 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
                          f"share units (millimetres against metres gives 1e6)")
     unit = common_unit(full)
     radius = descriptor_radius(full, opts, unit)
+    if opts.method == "pfm":
+        opts = dataclasses.replace(opts, k=opts.pfm_k)  # PFM's own basis size (its released code's)
     with timed(timings, "prepare"):  # wall time; the stages inside are summed over both shapes
         prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
-    result = match_prepared(prepared_partial, prepared_full, opts)
+    if opts.method == "fspm":
+        result = match_prepared(prepared_partial, prepared_full, opts)
+    else:
+        from .methods import match_baseline
+
+        result = match_baseline(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
     if opts.assess:
         with timed(timings, "confidence"):

@@ -116,10 +116,17 @@ class RemeshOptions:
     iterations: int = option(5, "isotropic remeshing iterations", ge=1)
 
 
+#: The matching methods (:mod:`scanmatch.baselines` has all but fspm, the matcher's own).
+MATCH_METHODS = ("fspm", "fspm-p2p", "pfm", "jad", "fmap")
+
+
 @dataclass
 class MatchOptions:
     """Every knob of :func:`scanmatch.matching.match_partial` (defaults measured on SHREC'16 partial)."""
 
+    method: str = option("fspm", "fspm (part-to-full, eq. 14), fspm-p2p (part-to-part, eq. 16), pfm (partial "
+                                 "functional maps), jad (joint diagonalisation, eq. 8), fmap (eq. 5 + ZoomOut)",
+                         choices=MATCH_METHODS)
     k: int = option(50, "eigenbasis size", ge=5, le=300)
     laplacian: str = option("cotangent", "cotangent, or robust (tufted Laplacian for non-manifold meshes)",
                             choices=("cotangent", "robust"))
@@ -151,6 +158,12 @@ class MatchOptions:
     orientation_weight: float = option(2.0, "weight of the orientation-preserving term (0 = off)", ge=0)
     orientation_functions: int = option(8, "descriptor directions the orientation term uses", ge=1)
     seed: int = option(0, "seed of the random starts")
+    pfm_k: int = option(90, "pfm: eigenbasis size (its released code's 90)", ge=5, le=300)
+    pfm_alternations: int = option(6, "pfm: alternations of the map and part steps (its released code's 6)",
+                                   ge=1)
+    p2p_rank_sweep: tuple[float, ...] = option((), "fspm-p2p: also solve at these multiples of the area-ratio "
+                                                   "rank and keep the lowest objective per basis function "
+                                                   "(empty: the area-ratio rank alone)", gt=0)
     assess: bool = option(True, "measure how sure the map is (geodesic distortion, orientation) and flag a map "
                                 "that is probably wrong", cli="--no-assess")
     cache: bool = option(True, "read and write the eigenbasis cache", cli="--no-cache")

@@ -1,0 +1,231 @@
+"""Several matching methods side by side on one benchmark, scored by one evaluator.
+
+``scanmatch bench shrec16-partial --methods fspm,pfm,jad,fmap`` and the
+part-to-part suite land here. Every method gets the same pairs, the same
+rigid motions, the same prepared inputs (:func:`scanmatch.matching.match_partial`
+with ``method`` set) and the same scoring; the outputs are the paper's
+Figure 10 (cumulative curves per method), Figure 11 (mean error against the
+fraction of missing area) and a table with the direct error (a left/right
+flip counts as an error) beside the symmetric one (the Princeton protocol,
+which forgives it), the flipped shapes and the time per pair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import evaluation as ev
+from . import io
+from .errors import InputError
+from .matching import MatchOptions, match_partial
+from .mesh import Mesh, surface_area
+from .options import MATCH_METHODS
+
+#: Upper edges of Figure 11's bins of missing area (fraction of the full shape).
+MISSING_AREA_BINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+THRESHOLDS = np.linspace(0.0, 0.25, 101)
+
+
+def parse_methods(text: str | None) -> list[str]:
+    """``"fspm,pfm"`` -> ["fspm", "pfm"] (None: [])."""
+    if not text:
+        return []
+    methods = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in MATCH_METHODS]
+    if unknown or not methods:
+        raise InputError(f"--methods: unknown method {', '.join(unknown) or repr(text)}; choose from "
+                         f"{', '.join(MATCH_METHODS)}")
+    return list(dict.fromkeys(methods))
+
+
+@dataclass
+class ScoredPair:
+    """One benchmark pair: the part (already moved), the full shape, and how to score a map of it.
+
+    Attributes:
+        group: the pair's set (``cuts``, ``holes``, ``part-to-part``).
+        name: the pair's name.
+        partial, full: the meshes.
+        score: ``map (p,) -> (direct (p,), symmetric-forgiven (p,), flipped)`` errors.
+        missing_area: 1 - area(part) / area(full).
+    """
+
+    group: str
+    name: str
+    partial: Mesh
+    full: Mesh
+    score: object
+    missing_area: float
+
+
+def barycentric_scorer(geo: np.ndarray, full: Mesh, gt: tuple[np.ndarray, np.ndarray],
+                       sym: tuple[np.ndarray, np.ndarray] | None):
+    """The SHREC'16 scorer of one pair: direct errors, the better of direct and mirrored, flipped."""
+    full_area = surface_area(full.vertices, full.faces)
+
+    def score(match: np.ndarray):
+        direct = ev.point_errors(geo, full.faces, match, *gt, full_area)
+        mirrored = None if sym is None else ev.point_errors(geo, full.faces, match, *sym, full_area)
+        forgiven, flipped = ev.symmetric_best(direct, mirrored)
+        return direct, forgiven, flipped
+
+    return score
+
+
+def compare_methods(pairs: Iterable[ScoredPair], methods: list[str], options: MatchOptions, out: str,
+                    title: str) -> dict:
+    """Run every method on every pair, score, and write the tables and figures into ``out``.
+
+    Writes ``per_pair.csv`` (one row per pair and method), ``summary.json``,
+    ``summary.txt``, ``cumulative_<group>.png`` (Figure 10, per group) and
+    ``missing_area.png`` (Figure 11).
+
+    Returns:
+        The summary: per method and group, the mean direct and forgiven
+        errors x100 (mean over pairs of the per-pair mean), fractions under
+        0.05 / 0.10, flipped pairs and the median seconds per pair.
+    """
+    from tqdm import tqdm
+
+    from .bench import write_rows_csv
+
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    errors: dict[tuple[str, str], list[np.ndarray]] = {}
+    pairs = list(pairs)
+    bar = tqdm(total=len(pairs) * len(methods), desc=title, unit="match", file=sys.stderr)
+    for pair in pairs:
+        for method in methods:
+            bar.set_postfix_str(f"{pair.name} {method}")
+            result = match_partial(pair.partial, pair.full, dataclasses.replace(options, method=method))
+            direct, forgiven, flipped = pair.score(result.map)
+            rows.append({"group": pair.group, "pair": pair.name, "method": method,
+                         "vertices": pair.partial.n_vertices, "missing_area": round(pair.missing_area, 4),
+                         "rank": result.rank, "error_direct": float(np.nanmean(direct)),
+                         "error": float(np.nanmean(forgiven)), "flipped": bool(flipped),
+                         "seconds": round(result.timings["total"], 3),
+                         "solver_refine_s": round(result.timings.get("solver", 0.0)
+                                                  + result.timings.get("refine", 0.0), 3)})
+            errors.setdefault((method, pair.group), []).append(forgiven[np.isfinite(forgiven)])
+            errors.setdefault((method, f"{pair.group} direct"), []).append(direct[np.isfinite(direct)])
+            bar.update()
+    bar.close()
+    write_rows_csv(out_dir / "per_pair.csv", rows)
+    summary = {"options": dataclasses.asdict(options), "methods": methods,
+               "pairs": sorted({(r["group"], r["pair"]) for r in rows}), "results": {}}
+    for method in methods:
+        for group in dict.fromkeys(r["group"] for r in rows):
+            members = [r for r in rows if r["method"] == method and r["group"] == group]
+            pooled = np.concatenate(errors[(method, group)])
+            summary["results"].setdefault(method, {})[group] = {
+                "pairs": len(members),
+                "mean_direct_x100": round(100 * float(np.mean([r["error_direct"] for r in members])), 2),
+                "mean_error_x100": round(100 * float(np.mean([r["error"] for r in members])), 2),
+                "under_0.05": round(float((pooled <= 0.05).mean()), 4),
+                "under_0.10": round(float((pooled <= 0.10).mean()), 4),
+                "flipped": int(sum(r["flipped"] for r in members)),
+                "median_seconds": round(statistics.median(r["seconds"] for r in members), 3),
+                "median_solver_refine_s": round(statistics.median(r["solver_refine_s"] for r in members), 3),
+            }
+    io.write_json(out_dir / "summary.json", summary)
+    text = summary_text(summary)
+    with io.atomic_write(out_dir / "summary.txt", "w") as fh:
+        fh.write(text)
+    for group in dict.fromkeys(r["group"] for r in rows):
+        curves = {f"{m} ({summary['results'][m][group]['mean_error_x100']:.1f})":
+                  (THRESHOLDS, ev.cumulative_curve(np.concatenate(errors[(m, group)]), THRESHOLDS))
+                  for m in methods}
+        curves.update({f"{m} direct ({summary['results'][m][group]['mean_direct_x100']:.1f})":
+                       (THRESHOLDS, ev.cumulative_curve(np.concatenate(errors[(m, f'{group} direct')]),
+                                                        THRESHOLDS)) for m in methods})
+        ev.plot_cumulative_curves(curves, out_dir / f"cumulative_{group}.png", f"{title}: {group}")
+    plot_missing_area(rows, methods, out_dir / "missing_area.png", title)
+    print(text, end="")
+    print(f"wrote {out_dir}/per_pair.csv, summary.json, summary.txt, cumulative_*.png, missing_area.png")
+    return summary
+
+
+def summary_text(summary: dict) -> str:
+    """The summary as a fixed-width table (one row per method and group)."""
+    lines = [f"{'method':10s} {'group':14s} {'pairs':>5s} {'direct':>7s} {'forgiven':>8s} {'<0.05':>6s} "
+             f"{'<0.10':>6s} {'flipped':>7s} {'s/pair':>7s} {'solve s':>7s}"]
+    for method, groups in summary["results"].items():
+        for group, s in groups.items():
+            lines.append(f"{method:10s} {group:14s} {s['pairs']:5d} {s['mean_direct_x100']:7.2f} "
+                         f"{s['mean_error_x100']:8.2f} {s['under_0.05']:6.3f} {s['under_0.10']:6.3f} "
+                         f"{s['flipped']:7d} {s['median_seconds']:7.2f} {s['median_solver_refine_s']:7.2f}")
+    return "\n".join(lines) + "\n"
+
+
+def missing_area_curve(rows: list[dict], method: str) -> tuple[np.ndarray, np.ndarray]:
+    """Figure 11's points for one method: bin centres (%) and the mean forgiven error of the
+    method's pairs in each bin of missing area (empty bins left out)."""
+    lower, centres, means = 0.0, [], []
+    for upper in MISSING_AREA_BINS:
+        errs = [r["error"] for r in rows if r["method"] == method and lower <= r["missing_area"] < upper]
+        if errs:
+            centres.append(50.0 * (lower + upper))
+            means.append(float(np.mean(errs)))
+        lower = upper
+    return np.array(centres), np.array(means)
+
+
+def plot_missing_area(rows: list[dict], methods: list[str], path: Path, title: str) -> None:
+    """Figure 11: mean geodesic error against the percentage of missing area, one line per method."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.0, 4.0), dpi=150)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for method in methods:
+        x, y = missing_area_curve(rows, method)
+        ax.plot(x, y, marker="o", linewidth=2.0, label=method)
+    ax.set_xlabel("% missing area")
+    ax.set_ylabel("Mean geodesic error")
+    ax.set_title(f"{title}: error vs partiality")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper left", fontsize="small")
+    fig.tight_layout()
+    with io.atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png")
+
+
+def shrec16_scored_pairs(data: str | None, sets: list[str] | None, limit: int | None, stride: int,
+                         seed: int) -> Iterator[ScoredPair]:
+    """The SHREC'16 partial pairs (every ``stride``-th of each set, at most ``limit`` per set), each
+    part moved by the same seeded rigid motion as ``bench shrec16-partial``."""
+    from .bench import _rigid_motion, shrec16_pairs
+
+    if not data:
+        raise InputError("--data is required for shrec16-partial (folder with cuts/, holes/, null/)")
+    if stride < 1:
+        raise InputError(f"--stride must be >= 1, got {stride}")
+    pairs = shrec16_pairs(Path(data), sets or ["cuts", "holes"])
+    geodesics: dict[str, np.ndarray] = {}
+    taken: dict[str, int] = {}
+    for i, (set_name, cls, partial_path, null_path) in enumerate(pairs):
+        position = sum(1 for p in pairs[:i] if p[0] == set_name)
+        if position % stride or (limit and taken.get(set_name, 0) >= limit):
+            continue
+        taken[set_name] = taken.get(set_name, 0) + 1
+        full = io.read_mesh(null_path)
+        if cls not in geodesics:
+            geodesics[cls] = ev.cached_geodesic_matrix(full.vertices, full.faces)
+        partial = io.read_mesh(partial_path)
+        gt = io.read_baryc_gt(partial_path.with_suffix(".baryc_gt"))
+        sym = io.read_baryc_gt(partial_path.with_suffix(".baryc_gt_sym"))
+        # The same motion as run_shrec16_partial gives this pair (its index in the full list).
+        R, t = _rigid_motion(seed * 100003 + i)
+        moved = Mesh(partial.vertices @ R.T + t, partial.faces, name=partial.name)
+        ratio = surface_area(partial.vertices, partial.faces) / surface_area(full.vertices, full.faces)
+        yield ScoredPair(set_name, partial_path.stem, moved, full,
+                         barycentric_scorer(geodesics[cls], full, gt, sym), 1.0 - ratio)

@@ -1,0 +1,175 @@
+"""The baseline methods as matchers: prepared shapes in, a :class:`~scanmatch.matching.MatchResult` out.
+
+Thin adapters between :func:`scanmatch.matching.match_partial` (which
+prepares both shapes exactly as for FSPM: the same units, eigenbases and
+SHOT fields) and the numerical cores of :mod:`scanmatch.baselines`. Every
+method reads the same normalised spectral problem
+(:func:`~scanmatch.matching.spectral_problem`) and, except ``fmap`` (which
+has ZoomOut), is refined by the same rounds as FSPM: the trusted matches of
+the refinement samples become heat-kernel data, the method re-solves
+warm-started, ``refine_rounds`` times.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from . import baselines as bl
+from . import correspondence as corr
+from .matching import (
+    MatchResult,
+    PreparedShape,
+    SpectralProblem,
+    _reference_rows,
+    descriptor_start,
+    spectral_problem,
+    timed,
+)
+from .options import MatchOptions
+
+#: A method's point map: (transform, part eigenvector rows, full eigenvector rows) -> (matches, residuals).
+PointMap = Callable[[object, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+#: A method's re-solve on heat-kernel data: (A_h (k, a), B_h (k, a), full anchor vertices (a,), transform) -> transform.
+Resolve = Callable[[np.ndarray, np.ndarray, np.ndarray, object], object]
+
+
+def refine_rounds(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions,
+                  transform: object, point_map: PointMap, resolve: Resolve) -> object:
+    """FSPM's refinement for any method: ``opts.refine_rounds`` rounds of anchors -> heat kernels -> re-solve.
+
+    The samples are ``problem.samples``; anchors keep the ``refine_keep``
+    best-fitting matches; full-shape matches are searched among the same
+    fixed vertex subset as FSPM's refinement, so the rounds cost the same on
+    any mesh.
+    """
+    phi, psi = partial.basis, full.basis
+    t_heat = opts.heat_time / psi.evals[-1]
+    reference = _reference_rows(psi.evecs.shape[0])
+    phi_samples, psi_reference = phi.evecs[problem.samples], psi.evecs[reference]
+    for _ in range(opts.refine_rounds):
+        match, residual = point_map(transform, phi_samples, psi_reference)
+        anchors = corr.select_anchors(problem.samples, residual, opts.refine_keep)
+        targets = reference[match[anchors]]
+        A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, problem.samples[anchors], t_heat)
+        B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, targets, t_heat)
+        transform = resolve(A_h, B_h, targets, transform)
+    return transform
+
+
+def _jad(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions):
+    def point_map(Q, phi_rows, psi_rows):
+        return corr.spectral_map(phi_rows, psi_rows, Q)
+
+    def resolve(A_h, B_h, targets, Q):
+        return bl.solve_jad(problem.evals, A_h, B_h, opts.mu, Q, steps=bl.JAD_REFINE_ITERATIONS)
+
+    k = len(problem.evals)
+    Q = bl.solve_jad(problem.evals, problem.A, problem.B, opts.mu, np.eye(k))
+    return Q, point_map, resolve, {}
+
+
+def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions):
+    evals_m = partial.basis.evals / full.basis.evals[-1]  # one scale for both spectra
+
+    def point_map(PQ, phi_rows, psi_rows):
+        P, Q = PQ
+        return corr.nearest_rows(phi_rows @ P, psi_rows @ Q)
+
+    def resolve(A_h, B_h, targets, PQ):
+        res = bl.solve_part_to_part(evals_m, problem.evals, A_h, B_h, PQ[0].shape[1], opts.mu, *PQ,
+                                    max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+        return res.P, res.Q
+
+    k = len(problem.evals)
+    rank = bl.part_to_part_rank(partial.area, full.area, k, opts.rank_cap)
+    ranks = sorted({int(np.clip(round(rank * f), 2, k)) for f in opts.p2p_rank_sweep}) or [rank]
+    best, tried = None, {}
+    for r in ranks:
+        # Started where FSPM's first start is: the part's own first r eigenfunctions, and the
+        # full shape's transform that best fits the descriptors to them (Procrustes).
+        P0 = np.eye(k)[:, :r]
+        res = bl.solve_part_to_part(evals_m, problem.evals, problem.A, problem.B, r, opts.mu, P0,
+                                    descriptor_start(problem.A[:r], problem.B),
+                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter)
+        # Objectives of different ranks are compared per basis function (the data term grows with r).
+        score = res.objective / r
+        tried[r] = round(score, 6)
+        if best is None or score < best[0]:
+            best = (score, res)
+    res = best[1]
+    return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried}
+
+
+def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions):
+    psi = full.basis
+    shape = bl.PfmShape.of(psi.evecs, psi.mass, full.positions, full.mesh.faces)
+    part_area = partial.area / full.area
+    # The same normalisation as the spectral problem's coefficients.
+    norm = float(np.linalg.norm(psi.project(full.descriptors), axis=0).mean())
+
+    def point_map(Cv, phi_rows, psi_rows):
+        return bl.pfm_matches(phi_rows, psi_rows, Cv[0])
+
+    def resolve(A_h, B_h, targets, Cv):
+        # The heat kernels on the full shape's vertices: Psi B_h (the coefficients are exact).
+        return bl.solve_pfm(A_h, psi.evecs @ B_h, shape, part_area, problem.rank, 1, *Cv)
+
+    C, v = bl.solve_pfm(problem.A, full.descriptors / norm, shape, part_area, problem.rank, opts.pfm_alternations)
+    return (C, v), point_map, resolve, {}
+
+
+def _final_map(method: str, transform: object, phi: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    if method == "jad":
+        return corr.spectral_map(phi, psi, transform)[0]
+    if method == "fspm-p2p":
+        return corr.nearest_rows(phi @ transform[0], psi @ transform[1])[0]
+    return bl.pfm_matches(phi, psi, transform[0])[0]
+
+
+SOLVERS = {"jad": _jad, "fspm-p2p": _p2p, "pfm": _pfm}
+
+
+def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptions) -> MatchResult:
+    """Match two prepared shapes with ``opts.method`` (any of :data:`~scanmatch.options.MATCH_METHODS`
+    but ``fspm``).
+
+    Returns:
+        MatchResult whose ``Q`` is the method's main transform (jad: the
+        (k, k) orthogonal Q; fspm-p2p: the full shape's (k, r) Q, the part's
+        P in ``P``; pfm: the (k, k) map C; fmap: the final ZoomOut map C);
+        no candidates; timings with solver, refine, map and total seconds.
+    """
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    plain = dataclasses.replace(opts, orientation_weight=0.0)  # no method here has the orientation term
+    phi, psi = partial.basis, full.basis
+    extra: dict = {}
+    with threadpool_limits(limits=1, user_api="blas"):
+        problem = spectral_problem(partial, full, plain)
+        if opts.method == "fmap":
+            k0 = min(bl.ZOOMOUT_START, opts.k)
+            with timed(timings, "solver"):
+                C0 = bl.fit_functional_map(problem.A[:k0], problem.B[:k0])
+                match, _ = bl.functional_map_matches(phi.evecs[:, :k0], psi.evecs[:, :k0], C0)
+            with timed(timings, "refine"):
+                C, match = bl.zoomout(phi.evecs, psi.evecs, phi.mass, match, k0, opts.k)
+            transform, rank = C, opts.k
+        else:
+            with timed(timings, "solver"):
+                transform, point_map, resolve, extra = SOLVERS[opts.method](partial, full, problem, opts)
+            with timed(timings, "refine"):
+                transform = refine_rounds(partial, full, problem, opts, transform, point_map, resolve)
+            with timed(timings, "map"):
+                match = _final_map(opts.method, transform, phi.evecs, psi.evecs)
+            rank = extra.get("rank", problem.rank)
+    timings["total"] = time.perf_counter() - t_start
+    Q = transform[1] if opts.method == "fspm-p2p" else transform[0] if opts.method == "pfm" else transform
+    return MatchResult(map=match, Q=Q, k=phi.k, rank=int(rank), iterations=0, refine_iterations=0,
+                       objective=float("nan"), timings=timings, problem=problem, method=opts.method,
+                       P=transform[0] if opts.method == "fspm-p2p" else None,
+                       details={key: value for key, value in extra.items() if key != "rank"})
