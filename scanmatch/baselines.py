@@ -202,10 +202,14 @@ def solve_part_to_part(evals_m: np.ndarray, evals_n: np.ndarray, A: np.ndarray, 
     return PartToPartResult(P, Q, part_to_part_objective(P, Q, evals_m, evals_n, A, B, mu), it)
 
 
-def part_to_part_rank(area_m: float, area_n: float, k: int, cap: float) -> int:
-    """The part-to-part rank of the reference code: ``round(min(a_N / a_M, a_M / a_N) * k)``, capped."""
+def part_to_part_rank(area_m: float, area_n: float, k: int) -> int:
+    """The part-to-part rank of the reference code: ``round(min(a_N / a_M, a_M / a_N) * k)``.
+
+    Unlike the part-to-full rank it is not capped below k: the ratio never
+    exceeds 1, and on cut FAUST pairs the error fell as r rose to k.
+    """
     ratio = min(area_n / area_m, area_m / area_n)
-    return int(np.clip(round(ratio * k), 2, max(2, round(cap * k))))
+    return int(np.clip(round(ratio * k), 2, k))
 
 
 # ----------------------------------------------------------------------------- functional maps (eq. 5)
@@ -257,7 +261,7 @@ def slanted_mask(k: int, rank: int, sigma: float = PFM_MASK_SIGMA) -> np.ndarray
     return np.exp(-sigma * np.hypot(i, j)) * distance
 
 
-def _eta(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def eta(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """PFM's saturation ``eta(v) = (tanh(6 v - 3) + 1) / 2`` into [0, 1] and its derivative."""
     t = np.tanh(6.0 * v - 3.0)
     return 0.5 * (t + 1.0), 3.0 * (1.0 - t * t)
@@ -355,24 +359,27 @@ def pfm_v_step(CA: np.ndarray, G: np.ndarray, shape: PfmShape, part_area: float,
     Returns:
         (n,) v (the part is eta(v)).
     """
-    psi, mass = shape.psi, shape.mass
+    mass = shape.mass
     m = len(shape.face_area)
+    # The two (n, k) x (k, q) products per evaluation are nearly all of PFM's cost: in float32
+    # they take half the time, and the optimiser only needs the gradient's direction that precisely.
+    psi32, G32 = shape.psi.astype(np.float32), G.astype(np.float32)
 
     def fun(v):
-        eta, deta = _eta(v)
-        R = CA - psi.T @ ((mass * eta)[:, None] * G)
+        part, deta = eta(v)
+        R = CA - (psi32.T @ ((mass * part).astype(np.float32)[:, None] * G32)).astype(np.float64)
         data, Rn = _l21_smooth(R)
-        g_eta = -mass * np.einsum("ij,ij->i", psi @ Rn, G)
-        gap = part_area - float(mass @ eta)
+        g_eta = -mass * np.einsum("ij,ij->i", psi32 @ Rn.astype(np.float32), G32).astype(np.float64)
+        gap = part_area - float(mass @ part)
         g_eta += -2.0 * weights["area"] * gap * mass
-        grads = (shape.grad @ eta).reshape(m, 3)
+        grads = (shape.grad @ part).reshape(m, 3)
         norms = np.sqrt((grads * grads).sum(axis=1) + 1e-12)
-        xi_v = np.exp(-((eta - 0.5) ** 2) / (2 * 0.25 ** 2))
+        xi_v = np.exp(-((part - 0.5) ** 2) / (2 * 0.25 ** 2))
         xi = shape.face_mean @ xi_v
         length = float((shape.face_area * xi * norms).sum())
         g_eta += weights["length"] * (shape.grad.T @ ((shape.face_area * xi / norms)[:, None] * grads).ravel())
         g_eta += weights["length"] * (shape.face_mean.T @ (shape.face_area * norms)) * xi_v * (
-            -(eta - 0.5) / 0.25 ** 2)
+            -(part - 0.5) / 0.25 ** 2)
         value = data + weights["area"] * gap * gap + weights["length"] * length
         return value, g_eta * deta
 
@@ -404,8 +411,8 @@ def solve_pfm(A: np.ndarray, G: np.ndarray, shape: PfmShape, part_area: float, r
     C = (mask.max() - mask) / mask.max() if C0 is None else C0
     v = np.ones(len(shape.mass)) if v0 is None else v0
     for _ in range(alternations):
-        eta, _ = _eta(v)
-        C = pfm_c_step(shape.psi.T @ ((shape.mass * eta)[:, None] * G), A, C, mask, rank, weights)
+        part, _ = eta(v)
+        C = pfm_c_step(shape.psi.T @ ((shape.mass * part)[:, None] * G), A, C, mask, rank, weights)
         v = pfm_v_step(C @ A, G, shape, part_area, v, weights)
     return C, v
 

@@ -166,6 +166,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         compare_methods(shrec16_scored_pairs(args.data, args.sets, args.limit, args.stride, args.pose_seed),
                         parse_methods(args.methods), _match_options(args), args.out, "SHREC'16 partial")
         return 0
+    if args.suite == "part-to-part":
+        from .comparison import compare_methods, parse_methods, part_to_part_pairs
+
+        compare_methods(part_to_part_pairs(args.data, args.limit), parse_methods(args.methods or "fspm-p2p"),
+                        _match_options(args), args.out, "FAUST part-to-part")
+        return 0
     if args.suite == "shrec16-partial":
         return bench.run_shrec16_partial(args.data, args.out, _match_options(args),
                                          sets=args.sets, limit=args.limit, seed=args.pose_seed)
@@ -247,11 +253,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_match)
 
     b = sub.add_parser("bench", help="benchmarks on real data")
-    b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed"])
+    b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed",
+                                     "part-to-part"])
     b.add_argument("--data", help="dataset folder (shrec16-partial, speed, scaling: the SHREC'16 folder with "
                                   "cuts/, holes/, null/; shrec16-topology: the TOPKIDS folder with kid00.off, "
                                   "kidXX.off, kidXX_ref.txt, kidXX_sym.txt; faust-scans: pair folders made by "
-                                  "data_tools.faust_scans)")
+                                  "data_tools.faust_scans; part-to-part: pair folders made by "
+                                  "data_tools.faust_cuts)")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None,

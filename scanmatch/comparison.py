@@ -229,3 +229,55 @@ def shrec16_scored_pairs(data: str | None, sets: list[str] | None, limit: int | 
         ratio = surface_area(partial.vertices, partial.faces) / surface_area(full.vertices, full.faces)
         yield ScoredPair(set_name, partial_path.stem, moved, full,
                          barycentric_scorer(geodesics[cls], full, gt, sym), 1.0 - ratio)
+
+
+#: The files of one part-to-part pair folder (``python -m data_tools.faust_cuts`` writes them).
+PART_PAIR_FILES = ("a.ply", "b.ply", "b_full.ply", "b_vertices.map", "gt.map", "gt_sym.map")
+
+
+def vertex_scorer(geo: np.ndarray, full_area: float, part_b_vertices: np.ndarray, gt: np.ndarray,
+                  gt_sym: np.ndarray):
+    """The part-to-part scorer: a map of part A onto part B is scored on the whole of B.
+
+    Args:
+        geo: (n, n) geodesics of the uncut B; full_area: its area.
+        part_b_vertices: (p_b,) each part-B vertex's index on the uncut B.
+        gt, gt_sym: (p_a,) each part-A vertex's uncut-B vertex (direct, mirrored); only the
+            A vertices whose ground truth lies on part B are scored.
+    """
+    on_b = np.zeros(geo.shape[0], dtype=bool)
+    on_b[part_b_vertices] = True
+    direct_gt, mirrored_gt = np.where(on_b[gt], gt, -1), np.where(on_b[gt_sym], gt_sym, -1)
+
+    def score(match: np.ndarray):
+        pred = part_b_vertices[match]
+        direct = ev.vertex_gt_errors(geo, pred, direct_gt, full_area)
+        forgiven, flipped = ev.symmetric_best(direct, ev.vertex_gt_errors(geo, pred, mirrored_gt, full_area))
+        return direct, forgiven, flipped
+
+    return score
+
+
+def part_to_part_pairs(data: str | None, limit: int | None = None) -> Iterator[ScoredPair]:
+    """The pair folders of a part-to-part benchmark folder, in name order (at most ``limit``)."""
+    if not data:
+        raise InputError("--data is required for part-to-part (a folder made by python -m data_tools.faust_cuts)")
+    folder = Path(data)
+    folders = sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
+    if not folders:
+        raise InputError(f"{folder}: no pair folders (make them with `python -m data_tools.faust_cuts --out "
+                         f"{folder}`)")
+    for pair_dir in folders[:limit] if limit else folders:
+        missing = [name for name in PART_PAIR_FILES if not (pair_dir / name).is_file()]
+        if missing:
+            raise InputError(f"{pair_dir}: a part-to-part pair needs {', '.join(PART_PAIR_FILES)}; missing "
+                             f"{', '.join(missing)}")
+        part_a, part_b, full_b = (io.read_mesh(pair_dir / name) for name in PART_PAIR_FILES[:3])
+        b_vertices = io.read_map(pair_dir / "b_vertices.map", part_b.n_vertices, full_b.n_vertices)
+        gt, gt_sym = (io.read_map(pair_dir / name, part_a.n_vertices, full_b.n_vertices)
+                      for name in ("gt.map", "gt_sym.map"))
+        full_area = surface_area(full_b.vertices, full_b.faces)
+        geo = ev.cached_geodesic_matrix(full_b.vertices, full_b.faces)
+        yield ScoredPair("part-to-part", pair_dir.name, part_a, part_b,
+                         vertex_scorer(geo, full_area, b_vertices, gt, gt_sym),
+                         1.0 - surface_area(part_a.vertices, part_a.faces) / full_area)

@@ -86,7 +86,7 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
         return res.P, res.Q
 
     k = len(problem.evals)
-    rank = bl.part_to_part_rank(partial.area, full.area, k, opts.rank_cap)
+    rank = bl.part_to_part_rank(partial.area, full.area, k)
     ranks = sorted({int(np.clip(round(rank * f), 2, k)) for f in opts.p2p_rank_sweep}) or [rank]
     best, tried = None, {}
     for r in ranks:
@@ -116,8 +116,14 @@ def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
         return bl.pfm_matches(phi_rows, psi_rows, Cv[0])
 
     def resolve(A_h, B_h, targets, Cv):
-        # The heat kernels on the full shape's vertices: Psi B_h (the coefficients are exact).
-        return bl.solve_pfm(A_h, psi.evecs @ B_h, shape, part_area, problem.rank, 1, *Cv)
+        # A C-step on the heat-kernel data restricted to the part found by the descriptor
+        # solve: re-solving the vertex-sized part as well would cost every round about as
+        # much as the whole descriptor solve, for a part the anchors barely move.
+        C, v = Cv
+        part, _ = bl.eta(v)
+        weighted = psi.evecs.T @ ((psi.mass * part)[:, None] * (psi.evecs @ B_h))
+        return bl.pfm_c_step(weighted, A_h, C, bl.slanted_mask(len(C), problem.rank), problem.rank,
+                             bl.pfm_weights(A_h.shape[1])), v
 
     C, v = bl.solve_pfm(problem.A, full.descriptors / norm, shape, part_area, problem.rank, opts.pfm_alternations)
     return (C, v), point_map, resolve, {}
