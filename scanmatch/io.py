@@ -40,10 +40,15 @@ import numpy as np
 
 from .errors import InputError
 from .mesh import Mesh
+from .texture import MeshTexture
 
 __all__ = [
     "atomic_write",
     "read_mesh",
+    "read_textured_mesh",
+    "read_image",
+    "write_png",
+    "write_textured_obj",
     "write_mesh",
     "read_baryc_gt",
     "read_vts",
@@ -456,6 +461,11 @@ def _parse_ply_header(data: bytes, path: Path) -> tuple[str, list[_PlyElement], 
 
 
 def _read_ply(path: Path) -> Mesh:
+    return _read_ply_parsed(path)[0]
+
+
+def _read_ply_parsed(path: Path) -> tuple[Mesh, dict[str, dict], bytes]:
+    """The mesh, every element's parsed columns and the raw header (its comments name texture files)."""
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -499,7 +509,7 @@ def _read_ply(path: Path) -> Mesh:
         if key is None:
             raise InputError(f"{path}: PLY face element has no 'vertex_indices' list")
         faces = face[key]
-    return Mesh(vertices=vertices, faces=faces, name=path.name, extras=extras)
+    return Mesh(vertices=vertices, faces=faces, name=path.name, extras=extras), parsed, data[:offset]
 
 
 def _polys_to_tris(polys: Any, path: Path) -> np.ndarray:
@@ -598,7 +608,9 @@ def _ply_ascii_list_element(tokens: list[str], pos: int, el: _PlyElement,
         if ok:
             for p in el.props:
                 a = cols[p.name]
-                if p.is_list:
+                if p.is_list and p.dtype.startswith("f"):
+                    res[p.name] = a  # a float list (per-corner texcoord) keeps its values
+                elif p.is_list:
                     if a.size and not np.all(a == np.round(a)):
                         raise InputError(f"{path}: non-integer index in PLY {el.name!r}")
                     a = a.astype(np.int64)
@@ -613,7 +625,8 @@ def _ply_ascii_list_element(tokens: list[str], pos: int, el: _PlyElement,
             for p in el.props:
                 if p.is_list:
                     k = int(float(tokens[pos]))
-                    lists[p.name].append([int(float(t)) for t in tokens[pos + 1:pos + 1 + k]])
+                    cast = float if p.dtype.startswith("f") else lambda t: int(float(t))
+                    lists[p.name].append([cast(t) for t in tokens[pos + 1:pos + 1 + k]])
                     if len(lists[p.name][-1]) != k:
                         raise IndexError
                     pos += 1 + k
@@ -677,7 +690,7 @@ def _ply_binary_list_element(data: bytes, offset: int, el: _PlyElement, order: s
             for p in el.props:
                 a = arr[p.name]
                 if p.is_list:
-                    a = a.astype(np.int64).reshape(el.count, -1)
+                    a = a.astype(np.float64 if p.dtype.startswith("f") else np.int64).reshape(el.count, -1)
                     res[p.name] = _polys_to_tris(a, path) if p.name.startswith("vertex_ind") else a
                 else:
                     res[p.name] = a.astype(p.dtype)
@@ -706,7 +719,14 @@ def _ply_binary_list_element(data: bytes, offset: int, el: _PlyElement, order: s
 
 # ---- OBJ ------------------------------------------------------------------ #
 
+_ObjParsed = tuple[list[str], list[str], list[str], np.ndarray, np.ndarray, np.ndarray]
+
 def _read_obj(path: Path) -> Mesh:
+    return _read_obj_parsed(path)[0]
+
+
+def _read_obj_parsed(path: Path) -> tuple[Mesh, str, _ObjParsed]:
+    """The mesh, the file's text and its parsed rows (per-corner ``vt`` indices for textures)."""
     text = _read_text(path)
     parsed = _obj_fast(text)
     if parsed is None:
@@ -736,10 +756,7 @@ def _read_obj(path: Path) -> Mesh:
     normals = _obj_per_vertex(vn_rows, 3, faces, tri_vn, n, path, "vn")
     if normals is not None:
         extras["normals"] = normals
-    return Mesh(vertices=vertices, faces=faces, name=path.name, extras=extras)
-
-
-_ObjParsed = tuple[list[str], list[str], list[str], np.ndarray, np.ndarray, np.ndarray]
+    return Mesh(vertices=vertices, faces=faces, name=path.name, extras=extras), text, parsed
 
 
 def _obj_fast(text: str) -> _ObjParsed | None:
@@ -850,6 +867,19 @@ def _obj_general(text: str, path: Path) -> _ObjParsed:
     return v_rows, vt_rows, vn_rows, faces, _fan(poly_vt).reshape(-1, 3), _fan(poly_vn).reshape(-1, 3)
 
 
+def _obj_attribute_table(rows: list[str], width: int, path: Path, what: str) -> np.ndarray:
+    """The first ``width`` values of each ``vt`` / ``vn`` row, (len(rows), width) float64."""
+    table = _uniform_block(rows, np.float64)
+    if table is None or table.shape[1] < width:
+        try:
+            table = np.array([r.split()[:width] for r in rows], dtype=np.float64)
+        except ValueError:
+            raise InputError(f"{path}: malformed '{what}' line") from None
+        if table.ndim != 2 or table.shape[1] != width:
+            raise InputError(f"{path}: a '{what}' line has fewer than {width} values")
+    return table[:, :width]
+
+
 def _obj_per_vertex(rows: list[str], width: int, faces: np.ndarray, tri_attr: np.ndarray,
                     n: int, path: Path, what: str) -> np.ndarray | None:
     """Per-vertex vt/vn from an OBJ, or None when it cannot be per-vertex.
@@ -866,15 +896,7 @@ def _obj_per_vertex(rows: list[str], width: int, faces: np.ndarray, tri_attr: np
     """
     if not rows or n == 0:
         return None
-    table = _uniform_block(rows, np.float64)
-    if table is None or table.shape[1] < width:
-        try:
-            table = np.array([r.split()[:width] for r in rows], dtype=np.float64)
-        except ValueError:
-            raise InputError(f"{path}: malformed '{what}' line") from None
-        if table.ndim != 2 or table.shape[1] != width:
-            raise InputError(f"{path}: a '{what}' line has fewer than {width} values")
-    table = table[:, :width]
+    table = _obj_attribute_table(rows, width, path, what)
     has = tri_attr >= 0
     if not has.any():
         return table.copy() if len(table) == n else None
@@ -891,6 +913,238 @@ def _obj_per_vertex(rows: list[str], width: int, faces: np.ndarray, tri_attr: np
     ok = assign >= 0
     out[ok] = table[assign[ok]]
     return out
+
+
+# ---- Textures (UVs, MTL, images) ------------------------------------------ #
+
+#: map_Kd options and how many values each takes (the MTL spec's list); -s and -o change the UVs.
+_MAP_OPTIONS = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1, "-imfchan": 1,
+                "-mm": 2, "-o": 3, "-s": 3, "-t": 3, "-texres": 1, "-type": 1}
+
+
+def read_textured_mesh(path: PathLike) -> tuple[Mesh, MeshTexture | None]:
+    """A mesh (exactly as :func:`read_mesh` reads it) and its texture, when the file has one.
+
+    OBJ: per-corner ``vt`` indices (seams kept: one ``v`` per position, several
+    UVs), ``mtllib`` / ``usemtl`` and the material's ``map_Kd`` image (its
+    ``-s`` / ``-o`` options applied to the UVs). PLY: per-corner ``texcoord``
+    face lists or per-vertex ``u v`` / ``s t``, and the ``comment TextureFile``
+    image (MeshLab's convention). Other formats and files without UVs give
+    ``None``. Image paths are relative to the file that names them.
+
+    Raises:
+        InputError: one line: a missing MTL or image file, a bad MTL or image,
+            UV indices out of range, several texture images (one is supported:
+            bake them into one atlas first).
+    """
+    path = _require_file(path)
+    ext = path.suffix.lower()
+    if ext == ".obj":
+        mesh, text, parsed = _read_obj_parsed(path)
+        _check_faces(mesh.faces, mesh.n_vertices, path, base_hint=False)
+        return mesh, _obj_texture(path, text, parsed)
+    if ext == ".ply":
+        mesh, elements, header = _read_ply_parsed(path)
+        _check_faces(mesh.faces, mesh.n_vertices, path)
+        return mesh, _ply_texture(path, mesh, elements, header)
+    return read_mesh(path), None
+
+
+def _obj_texture(path: Path, text: str, parsed: _ObjParsed) -> MeshTexture | None:
+    _, vt_rows, _, faces, tri_vt, _ = parsed
+    if not vt_rows or not len(faces) or not (tri_vt >= 0).any():
+        return None
+    table = _obj_attribute_table(vt_rows, 2, path, "vt")
+    if tri_vt.max() >= len(table):
+        raise InputError(f"{path}: a face uses UV (vt) {int(tri_vt.max()) + 1} but there are {len(table)}")
+    missing = int((tri_vt < 0).any(axis=1).sum())
+    if missing:
+        warnings.warn(f"{path}: {missing} of {len(faces)} faces have no UVs (vt); the texture is ignored",
+                      stacklevel=3)
+        return None
+    face_uv = table[tri_vt]
+    libraries = re.findall(r"^[ \t]*mtllib[ \t]+(.+?)[ \t]*$", text, flags=re.M)
+    used = _obj_face_materials(text, len(faces))
+    images: dict[str, tuple[Path, np.ndarray, np.ndarray]] = {}
+    for lib in libraries:
+        for name, entry in _read_mtl(path.parent / lib, path).items():
+            images.setdefault(name, entry)
+    if not used and len(images) == 1:  # no usemtl: viewers take the library's only textured material
+        used = list(images)
+    textured = sorted({images[m][0] for m in used if m in images})
+    if not textured:
+        return MeshTexture(face_uv=face_uv)
+    if len(textured) > 1:
+        raise InputError(f"{path}: its materials use {len(textured)} texture images "
+                         f"({', '.join(p.name for p in textured)}); one is supported: bake them into one atlas")
+    name = next(m for m in used if m in images and images[m][0] == textured[0])
+    image_path, scale, offset = images[name]
+    return MeshTexture(face_uv=face_uv * scale + offset, image=read_image(image_path), image_path=str(image_path))
+
+
+def _obj_face_materials(text: str, n_triangles: int) -> list[str]:
+    """The ``usemtl`` names the file's faces use (in order of first use)."""
+    names = re.findall(r"^[ \t]*usemtl[ \t]+(.+?)[ \t]*$", text, flags=re.M)
+    return list(dict.fromkeys(names)) if n_triangles else []
+
+
+def _read_mtl(mtl_path: Path, obj_path: Path) -> dict[str, tuple[Path, np.ndarray, np.ndarray]]:
+    """Material name -> (diffuse image path, UV scale (2,), UV offset (2,)) for the materials with a map_Kd."""
+    if not mtl_path.is_file():
+        raise InputError(f"{obj_path}: its material library {mtl_path} does not exist")
+    out: dict[str, tuple[Path, np.ndarray, np.ndarray]] = {}
+    current = None
+    for lineno, raw in enumerate(_read_text(mtl_path).splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        key, _, rest = line.partition(" ")
+        key, rest = key.lower(), rest.strip()
+        if key == "newmtl":
+            if not rest:
+                raise InputError(f"{mtl_path}:{lineno}: 'newmtl' without a name")
+            current = rest
+        elif key == "map_kd":
+            if current is None:
+                raise InputError(f"{mtl_path}:{lineno}: 'map_Kd' before any 'newmtl'")
+            out[current] = _map_kd(rest, mtl_path, lineno)
+    return out
+
+
+def _map_kd(rest: str, mtl_path: Path, lineno: int) -> tuple[Path, np.ndarray, np.ndarray]:
+    tokens = rest.split()
+    scale, offset = np.ones(2), np.zeros(2)
+    i = 0
+    while i < len(tokens) and tokens[i].lower() in _MAP_OPTIONS:
+        option = tokens[i].lower()
+        values = []
+        i += 1
+        while len(values) < _MAP_OPTIONS[option] and i < len(tokens) and _is_float(tokens[i]):
+            values.append(float(tokens[i]))
+            i += 1
+        if option in ("-blendu", "-blendv", "-cc", "-clamp", "-imfchan", "-type"):
+            i += 0 if values else 1  # a word argument (on/off, r/g/b, sphere...)
+        if option in ("-s", "-o") and values:
+            (scale if option == "-s" else offset)[:len(values[:2])] = values[:2]
+    name = " ".join(tokens[i:])
+    if not name:
+        raise InputError(f"{mtl_path}:{lineno}: 'map_Kd' without an image file name")
+    image = mtl_path.parent / name.replace("\\", "/")
+    if not image.is_file():
+        raise InputError(f"{mtl_path}:{lineno}: texture image {image} does not exist")
+    return image, scale, offset
+
+
+def _is_float(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _ply_texture(path: Path, mesh: Mesh, elements: dict[str, dict], header: bytes) -> MeshTexture | None:
+    face = elements.get("face", {})
+    corner = next((face[k] for k in ("texcoord", "texcoords", "tex_coords") if k in face), None)
+    if corner is not None and mesh.n_faces:
+        face_uv = _fan_corner_uvs(corner, path)
+        if len(face_uv) != mesh.n_faces:
+            raise InputError(f"{path}: {len(face_uv)} per-corner texcoord triangles for {mesh.n_faces} faces")
+    elif "uv" in mesh.extras and mesh.n_faces:
+        face_uv = np.asarray(mesh.extras["uv"], dtype=np.float64)[mesh.faces]
+    else:
+        return None
+    if not np.isfinite(face_uv).all():
+        raise InputError(f"{path}: texture coordinates hold NaN or infinite values")
+    names = re.findall(rb"^comment[ \t]+TextureFile[ \t]+(.+?)[ \t]*\r?$", header, flags=re.M)
+    if not names:
+        return MeshTexture(face_uv=face_uv)
+    if len(set(names)) > 1:
+        raise InputError(f"{path}: it names {len(set(names))} texture files; one is supported: bake them into one")
+    image = path.parent / names[0].decode("utf-8", "replace")
+    if not image.is_file():
+        raise InputError(f"{path}: texture image {image} does not exist")
+    return MeshTexture(face_uv=face_uv, image=read_image(image), image_path=str(image))
+
+
+def _fan_corner_uvs(rows: Any, path: Path) -> np.ndarray:
+    """Per-polygon (u, v) lists fan-triangulated like the faces -> (m, 3, 2)."""
+    if isinstance(rows, np.ndarray) and rows.ndim == 2 and rows.shape[1] == 6:
+        return rows.astype(np.float64).reshape(-1, 3, 2)
+    tris = []
+    for i, row in enumerate(rows.tolist() if isinstance(rows, np.ndarray) else rows):
+        if len(row) < 6 or len(row) % 2:
+            raise InputError(f"{path}: face {i} has {len(row)} texcoord values (need 2 per corner)")
+        uv = np.asarray(row, dtype=np.float64).reshape(-1, 2)
+        tris.extend((uv[0], uv[j], uv[j + 1]) for j in range(1, len(uv) - 1))
+    return np.asarray(tris, dtype=np.float64).reshape(-1, 3, 2)
+
+
+def read_image(path: PathLike) -> np.ndarray:
+    """An image file as (H, W, C) uint8, C = 3 (RGB) or 4 (RGBA), row 0 at the top (pillow).
+
+    Raises:
+        InputError: missing or unreadable file.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = _require_file(path)
+    try:
+        with Image.open(path) as img:
+            img.load()
+            mode = "RGBA" if ("A" in img.getbands() or "transparency" in img.info) else "RGB"
+            return np.asarray(img.convert(mode), dtype=np.uint8).copy()
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable image ({exc})") from None
+
+
+def write_png(path: PathLike, image: np.ndarray) -> None:
+    """Write an (H, W, 3 or 4) uint8 image (or (H, W) grey / bool mask) as PNG, atomically (pillow)."""
+    from PIL import Image
+
+    arr = np.asarray(image)
+    if arr.dtype == bool:
+        arr = arr.astype(np.uint8) * 255
+    if arr.dtype != np.uint8 or arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (3, 4)):
+        raise ValueError(f"write_png needs (H, W), (H, W, 3) or (H, W, 4) uint8, got {arr.dtype} {arr.shape}")
+    with atomic_write(path, "wb") as fh:
+        Image.fromarray(arr).save(fh, format="PNG")
+
+
+def write_textured_obj(path: PathLike, mesh: Mesh, face_uv: np.ndarray, face_material: np.ndarray,
+                       materials: list[tuple[str, str]]) -> None:
+    """An OBJ with per-corner UVs and its MTL (``path`` with ``.mtl``), both atomically, MTL first.
+
+    Args:
+        path: the ``.obj`` file.
+        mesh: the vertices and faces, written in their order (``v`` line i = vertex i).
+        face_uv: (m, 3, 2) float UV of each corner.
+        face_material: (m,) int index into ``materials`` of each face.
+        materials: (material name, image file name relative to the OBJ) pairs.
+            The images themselves are written by the caller, before this.
+    """
+    path = Path(path)
+    face_uv = np.asarray(face_uv, dtype=np.float64)
+    if face_uv.shape != (mesh.n_faces, 3, 2):
+        raise ValueError(f"face_uv must be ({mesh.n_faces}, 3, 2), got {face_uv.shape}")
+    mtl = path.with_suffix(".mtl")
+    with atomic_write(mtl, "w") as f:
+        f.write("# written by scanmatch\n")
+        for name, image in materials:
+            f.write(f"newmtl {name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd {image}\n\n")
+    corners = np.arange(3 * mesh.n_faces).reshape(-1, 3) + 1
+    with atomic_write(path, "w") as f:
+        f.write(f"# written by scanmatch\nmtllib {mtl.name}\n")
+        f.write("".join(f"v {r}\n" for r in _fmt_rows(mesh.vertices)))
+        f.write("".join(f"vt {u:.7f} {v:.7f}\n" for u, v in face_uv.reshape(-1, 2).tolist()))
+        # Faces keep the mesh's order (face i of mesh.ply is face i here); a material line
+        # starts every run of faces with the same material.
+        face_material = np.asarray(face_material, dtype=np.int64)
+        starts = np.flatnonzero(np.diff(face_material, prepend=-1) != 0).tolist() + [mesh.n_faces]
+        for begin, end in zip(starts[:-1], starts[1:]):
+            f.write(f"usemtl {materials[int(face_material[begin])][0]}\n")
+            f.write("".join(f"f {a}/{d} {b}/{e} {c}/{g}\n" for (a, b, c), (d, e, g)
+                            in zip((mesh.faces[begin:end] + 1).tolist(), corners[begin:end].tolist())))
 
 
 # ---- XYZ / PTS ------------------------------------------------------------ #
