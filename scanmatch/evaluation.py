@@ -419,3 +419,61 @@ def plot_cumulative_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
     fmt = path.suffix.lstrip(".").lower() or "png"
     with atomic_write(path, "wb") as f:
         fig.savefig(f, format=fmt)
+
+
+def texture_fidelity(template_vertices: np.ndarray, template_faces: np.ndarray, scan_vertices: np.ndarray,
+                     scan_faces: np.ndarray, mesh_map: np.ndarray, scan_texture, atlas, points: np.ndarray,
+                     gt_face: np.ndarray, gt_bary: np.ndarray, point_map: np.ndarray, *, samples: int = 5000,
+                     seed: int = 0) -> dict:
+    """Does the textured scan show the template point the map says, at no extra error?
+
+    Scanner points with ground truth are put on the textured scan mesh
+    (nearest surface point); the texture there names a template point
+    (:func:`scanmatch.texture.exported_template_points`: the UV atlas
+    inverted). Its geodesic distance to the ground-truth point is compared
+    with the map's own error at the same points (``point_map``: the
+    template vertex the map gives each point, as ``scan_to_template.map``).
+
+    Args:
+        template_vertices, template_faces: the template.
+        scan_vertices, scan_faces, mesh_map: the scan mesh and its vertex map.
+        scan_texture: :func:`scanmatch.texture.texture_scan` of it; atlas: the template's.
+        points: (p, 3) scanner points; gt_face, gt_bary: (p,) / (p, 3) their ground truth
+            (template face, -1 = none); point_map: (p,) template vertex per point (-1 = unmatched).
+        samples: at most this many points are scored (a seeded random subset).
+
+    Returns:
+        ``texture_error_x100`` and ``map_error_x100`` (mean geodesic error x100, units of
+        sqrt(template area)), their ``ratio``, ``samples``, ``off_atlas`` (samples whose UV names
+        no template face), ``straddling_faces`` (template-UV faces covering texels off their
+        island: :func:`scanmatch.texture.straddling_faces`) and ``baked_faces``.
+    """
+    from . import texture as tx
+    from .mesh import surface_area
+
+    template_faces = np.asarray(template_faces, dtype=np.int64)
+    point_map = np.asarray(point_map, dtype=np.int64)
+    gt_face = np.asarray(gt_face, dtype=np.int64)
+    candidates = np.flatnonzero((gt_face >= 0) & (point_map >= 0))
+    rng = np.random.default_rng(seed)
+    rows = np.sort(rng.choice(candidates, size=min(samples, len(candidates)), replace=False))
+    s_face, s_bary, _ = tx.closest_points_on_mesh(scan_vertices, scan_faces, np.asarray(points)[rows])
+    t_face, t_bary = tx.exported_template_points(scan_faces, mesh_map, scan_texture, atlas, s_face, s_bary)
+    on = t_face >= 0
+    corners = template_faces[np.maximum(t_face, 0)]
+    sources = np.unique(np.concatenate([corners[on].ravel(), point_map[rows]]))
+    geo = geodesic_from_sources(template_vertices, template_faces, sources)
+    area = surface_area(template_vertices, template_faces)
+    gf, gb = gt_face[rows], np.asarray(gt_bary, dtype=np.float64)[rows]
+    map_err = point_errors(geo, template_faces, point_map[rows], gf, gb, area, geo_sources=sources)
+    lookup = np.searchsorted(sources, corners[on])                                 # (q, 3) rows of geo
+    d = geo[lookup[:, :, None], template_faces[gf[on]][:, None, :]]                # (q, 3 texture, 3 truth)
+    tex_err = np.full(len(rows), np.nan)
+    tex_err[on] = np.einsum("qi,qij,qj->q", t_bary[on], d, gb[on]) / np.sqrt(area)
+    straddling = tx.straddling_faces(scan_texture, atlas)
+    texture_mean, map_mean = float(np.nanmean(tex_err)), float(np.nanmean(map_err))
+    return {"samples": int(len(rows)), "off_atlas": int((~on).sum()),
+            "texture_error_x100": round(100 * texture_mean, 3), "map_error_x100": round(100 * map_mean, 3),
+            "ratio": round(texture_mean / map_mean, 4) if map_mean > 0 else None,
+            "straddling_faces": int(straddling.sum()), "baked_faces": int(scan_texture.straddling),
+            "faces": int(len(scan_texture.face_material))}

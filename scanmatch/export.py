@@ -63,11 +63,13 @@ def scan_point_map(points: np.ndarray, kept_index: np.ndarray, merged_into: np.n
 
 def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged_into: np.ndarray,
                    mesh: Mesh, mesh_map: np.ndarray, template: Mesh, params: dict,
-                   confidence: np.ndarray | None = None) -> dict:
+                   confidence: np.ndarray | None = None, atlas=None, point_colors: np.ndarray | None = None) -> dict:
     """Write the output contract's files into ``out``; returns figures for the report.
 
     ``confidence``: optional (v,) float per mesh vertex, written as
-    ``mesh_to_template.confidence``.
+    ``mesh_to_template.confidence``. ``atlas``: the template's
+    :func:`template_atlas`, for the textured files (:func:`export_textured`);
+    ``point_colors``: optional (p, 3) RGB in [0, 1] of the input points.
     """
     io.write_mesh(out / "mesh.ply", mesh)
     io.write_map(out / "mesh_to_template.map", mesh_map)
@@ -85,6 +87,12 @@ def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged
     if params.get("corr"):
         face, bary = io.vertex_map_to_corr(template.faces, mesh_map)
         io.write_corr(out / "mesh_to_template.corr", face, bary)
+    bake_colors = point_colors is not None and params.get("scan_colors", True)
+    if atlas is not None and (params.get("textured", True) or bake_colors):
+        rows = kept_index if bake_colors else None
+        figures["texture"] = export_textured(out, mesh, mesh_map, atlas, textured=params.get("textured", True),
+                                             points=None if rows is None else points[rows],
+                                             colors=None if rows is None else point_colors[rows])
     return figures
 
 
@@ -128,3 +136,79 @@ def score_scan_map(map_path: Path, gt_path: str | Path, template: Mesh,
         both = np.isfinite(direct) & np.isfinite(sym)
         result["mirror_fraction"] = round(float(np.mean(sym[both] < direct[both])), 4) if both.any() else None
     return result
+
+
+#: The textured scan's files (in a sequence, the same names in every frame's folder).
+TEXTURED_OBJ = "mesh_textured.obj"
+TEXTURED_IMAGE = "mesh_textured.png"
+TEXTURED_SEAM_IMAGE = "mesh_textured_seams.png"
+SCAN_COLORS_IMAGE = "template_scan_colors.png"
+SCAN_COLORS_MASK = "template_scan_colors_mask.png"
+
+
+def template_atlas(template_path: str | Path, texture_size: int):
+    """The template's :class:`~scanmatch.texture.TemplateAtlas`: its own texture, or a generated one
+    (cached on disk; see :func:`scanmatch.texture.cached_default_texture`). Prepare once per template."""
+    from . import texture as tx
+
+    template, texture = io.read_textured_mesh(template_path)
+    generated = texture is None or texture.image is None
+    if generated:
+        texture = tx.cached_default_texture(template.vertices, template.faces,
+                                            None if texture is None else texture.face_uv, texture_size)
+    atlas = tx.prepare_template_atlas(template.vertices, template.faces, texture)
+    atlas.generated = generated
+    return atlas
+
+
+def export_textured(out: Path, mesh: Mesh, mesh_map: np.ndarray, atlas, *, points: np.ndarray | None = None,
+                    colors: np.ndarray | None = None, textured: bool = True) -> dict:
+    """Write the scan textured through its map (and the scanner's colours in the template's texture).
+
+    Files, each written atomically; the OBJ last, so that an OBJ on disk
+    always finds its MTL and images:
+
+    - ``mesh_textured.png`` (the template's image), ``mesh_textured_seams.png``
+      (the seam-straddling faces, baked; only when there are any),
+      ``mesh_textured.mtl`` and ``mesh_textured.obj`` (``v`` lines = ``mesh.ply``'s
+      vertices, faces in its order);
+    - with ``points`` and ``colors`` (the scanner's (p, 3) points and RGB in
+      [0, 1]): ``template_scan_colors.png`` (RGBA in the template's texture
+      space, alpha 0 = unseen) and ``template_scan_colors_mask.png``.
+
+    Args:
+        atlas: :func:`template_atlas` of the template.
+
+    Returns:
+        Figures for the report.
+    """
+    import shutil
+
+    from . import texture as tx
+
+    scan_texture = tx.texture_scan(mesh.vertices, mesh.faces, mesh_map, atlas)
+    figures = {"straddling_faces": scan_texture.straddling, "generated_template_texture": atlas.generated}
+    if textured:
+        image = atlas.texture.image
+        source = Path(atlas.texture.image_path) if atlas.texture.image_path else None
+        if source is not None and source.suffix.lower() == ".png":
+            with open(source, "rb") as src, io.atomic_write(out / TEXTURED_IMAGE, "wb") as dst:
+                shutil.copyfileobj(src, dst)  # the template's own file, not re-encoded
+        else:
+            io.write_png(out / TEXTURED_IMAGE, image)
+        materials = [("template", TEXTURED_IMAGE)]
+        if scan_texture.seam_image is not None:
+            io.write_png(out / TEXTURED_SEAM_IMAGE, scan_texture.seam_image)
+            materials.append(("seams", TEXTURED_SEAM_IMAGE))
+        io.write_textured_obj(out / TEXTURED_OBJ, mesh, scan_texture.face_uv, scan_texture.face_material, materials)
+        if scan_texture.seam_image is None:
+            (out / TEXTURED_SEAM_IMAGE).unlink(missing_ok=True)  # a previous run's, no longer referenced
+    if points is not None and colors is not None:
+        h, w = atlas.texture.image.shape[:2]
+        rgba, seen = tx.bake_scan_colors(mesh.vertices, mesh.faces, scan_texture.face_uv,
+                                         scan_texture.face_material == 0, points, colors, h, w)
+        io.write_png(out / SCAN_COLORS_IMAGE, rgba)
+        io.write_png(out / SCAN_COLORS_MASK, seen)
+        atlas_texels, _ = tx.rasterize_uv(atlas.texture.face_uv, h, w)
+        figures["scan_colors_seen_fraction"] = round(float(seen[atlas_texels >= 0].mean()), 4)
+    return figures

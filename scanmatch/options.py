@@ -166,6 +166,21 @@ class MatchOptions:
         check_options(self)
 
 
+@dataclass
+class ExportOptions:
+    """The files written for every scan (:func:`scanmatch.export.export_results`)."""
+
+    colored_ply: bool = option(True, "mesh_colored.ply + template_colored.ply: same colour = same point")
+    corr: bool = option(False, "also write mesh_to_template.corr (SHREC'16 format)")
+    textured: bool = option(True, "mesh_textured.obj + .mtl + .png: the scan mesh wearing the template's texture "
+                                  "through the map")
+    texture_size: int = option(1024, "side in texels of the texture generated for a template without one (an "
+                                     "xatlas atlas painted with the correspondence colours and grid lines)",
+                               ge=64, le=8192)
+    scan_colors: bool = option(True, "when the scan has per-point RGB: bake it into the template's texture space "
+                                     "(template_scan_colors.png, unseen texels transparent, and a mask)")
+
+
 #: The commands (``scanmatch match``, ``run``, ``bench``) own their process, so
 #: they may fork a helper onto the second core; a library call must not unless
 #: asked (forking once BLAS, OpenMP or Open3D threads run is unsafe).

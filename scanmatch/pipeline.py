@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import glob
 import hashlib
 import inspect
@@ -250,10 +251,12 @@ def _stage_load(scan_path: Path, scale: float = 1.0) -> tuple[dict, dict]:
     arrays = {"points": mesh.vertices * scale if scale != 1.0 else mesh.vertices}
     if "normals" in mesh.extras:
         arrays["normals"] = np.asarray(mesh.extras["normals"], dtype=np.float64)
+    if "colors" in mesh.extras:  # the scanner's RGB, baked into the template's texture at export
+        arrays["colors"] = np.asarray(mesh.extras["colors"], dtype=np.float64)
     if mesh.n_faces:
         arrays["faces"] = mesh.faces
     figures = {"points": mesh.n_vertices, "faces": mesh.n_faces, "has_normals": "normals" in mesh.extras,
-               "scale": scale}
+               "has_colors": "colors" in mesh.extras, "scale": scale}
     return arrays, figures
 
 
@@ -481,6 +484,20 @@ def _template(config: PipelineConfig) -> tuple[Mesh, np.ndarray | None]:
     return template, symmetry
 
 
+@functools.lru_cache(maxsize=2)
+def _cached_template_atlas(path: str, digest: str, texture_size: int):
+    from .export import template_atlas
+
+    del digest  # part of the cache key: an edited template file is read again
+    return template_atlas(path, texture_size)
+
+
+def _template_atlas(config: PipelineConfig):
+    """The template's texture atlas, prepared once per process (a batch worker reuses it for every scan)."""
+    path = Path(config.inputs.template)
+    return _cached_template_atlas(str(path), file_digest(path), config.export.texture_size)
+
+
 #: A cluster dropped by cleaning that holds more than this fraction of the points is warned about:
 #: debris is small, a limb cut off by a gap in a sparse view is not.
 DROPPED_CLUSTER_WARNING = 0.05
@@ -666,6 +683,8 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     forced = False
     t_run = time.perf_counter()
     template, symmetry = _template(cfg)
+    if cfg.export.textured:  # a bad template texture fails now, not after the costly stages
+        _template_atlas(cfg)
 
     def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
         nonlocal forced
@@ -713,8 +732,10 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     t0 = time.perf_counter()
     from .export import export_results
 
+    atlas = _template_atlas(cfg) if cfg.export.textured or (cfg.export.scan_colors and "colors" in load) else None
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
-                                    matched["map"], template, cfg.export.model_dump(), matched.get("confidence"))
+                                    matched["map"], template, cfg.export.model_dump(), matched.get("confidence"),
+                                    atlas=atlas, point_colors=load.get("colors"))
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     report = {
         "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),

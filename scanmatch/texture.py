@@ -12,6 +12,7 @@ Pure numerics (arrays in, arrays out; files are read and written by
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,35 +91,52 @@ def rasterize_uv(face_uv: np.ndarray, height: int, width: int) -> tuple[np.ndarr
         ``face`` (H, W) int64, -1 where no triangle covers the texel, and
         ``bary`` (H, W, 3) float64 barycentric weights of the texel centre in it.
     """
-    face_uv = np.asarray(face_uv, dtype=np.float64)
     face = np.full((height, width), -1, dtype=np.int64)
     bary = np.zeros((height, width, 3))
+    for ids, r, c, w in covered_texels(face_uv, height, width):
+        face[r, c] = ids
+        bary[r, c] = w
+    return face, bary
+
+
+def covered_texels(face_uv: np.ndarray, height: int, width: int) -> Iterator[tuple[np.ndarray, ...]]:
+    """Every (triangle, texel) pair where the texel centre is inside the triangle, in batches.
+
+    Yields:
+        ``(face, row, column, bary)``: (q,) int64 triangle indices in face
+        order, (q,) texel rows and columns (repeats wrapped into the grid),
+        (q, 3) barycentric weights of the texel centres.
+    """
+    face_uv = np.asarray(face_uv, dtype=np.float64)
     if len(face_uv) == 0:
-        return face, bary
+        return
     px, py = uv_to_pixel(face_uv, height, width)                        # (m, 3) each
     x_lo, x_hi = np.ceil(px.min(1)).astype(np.int64), np.floor(px.max(1)).astype(np.int64)
     y_lo, y_hi = np.ceil(py.min(1)).astype(np.int64), np.floor(py.max(1)).astype(np.int64)
     nx, ny = np.maximum(x_hi - x_lo + 1, 0), np.maximum(y_hi - y_lo + 1, 0)
     # A triangle repeating over the whole image more than once covers every texel once already.
     nx, ny = np.minimum(nx, 2 * width), np.minimum(ny, 2 * height)
-    area2 = (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (px[:, 2] - px[:, 0]) * (py[:, 1] - py[:, 0])
+    area2 = _signed_area2(px, py)
     counts = np.where(np.abs(area2) > 1e-12, nx * ny, 0)
     cum = np.cumsum(counts)
     cuts = np.searchsorted(cum, np.arange(1, int(cum[-1]) // _RASTER_BATCH + 1) * _RASTER_BATCH, side="right")
     splits = np.unique(np.concatenate([[0], np.minimum(cuts + 1, len(counts)), [len(counts)]]))
     for start, stop in zip(splits[:-1].tolist(), splits[1:].tolist()):
         ids = np.repeat(np.arange(start, stop), counts[start:stop])
-        if len(ids):
-            first = np.cumsum(counts[start:stop]) - counts[start:stop]
-            local = np.arange(len(ids)) - np.repeat(first, counts[start:stop])
-            x = x_lo[ids] + local % nx[ids]
-            y = y_lo[ids] + local // nx[ids]
-            w = _barycentric_2d(px[ids], py[ids], x.astype(np.float64), y.astype(np.float64), area2[ids])
-            inside = np.all(w >= -1e-9, axis=1)
-            r, c = y[inside] % height, x[inside] % width
-            face[r, c] = ids[inside]
-            bary[r, c] = w[inside]
-    return face, bary
+        if not len(ids):
+            continue
+        first = np.cumsum(counts[start:stop]) - counts[start:stop]
+        local = np.arange(len(ids)) - np.repeat(first, counts[start:stop])
+        x = x_lo[ids] + local % nx[ids]
+        y = y_lo[ids] + local // nx[ids]
+        w = _barycentric_2d(px[ids], py[ids], x.astype(np.float64), y.astype(np.float64), area2[ids])
+        inside = np.all(w >= -1e-9, axis=1)
+        yield ids[inside], y[inside] % height, x[inside] % width, w[inside]
+
+
+def _signed_area2(px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """(q,) twice the signed area of 2D triangles with corners (px, py) (q, 3)."""
+    return (px[:, 1] - px[:, 0]) * (py[:, 2] - py[:, 0]) - (px[:, 2] - px[:, 0]) * (py[:, 1] - py[:, 0])
 
 
 def _barycentric_2d(px: np.ndarray, py: np.ndarray, x: np.ndarray, y: np.ndarray, area2: np.ndarray) -> np.ndarray:
@@ -150,7 +168,7 @@ def dilate_into_background(image: np.ndarray, covered: np.ndarray, texels: int) 
 # --------------------------------------------------------------------------- #
 
 def closest_points_on_mesh(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
-                           candidates: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                           candidates: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest surface point of each query point: its face, barycentric weights and distance.
 
     The exact point-triangle distance is taken over the ``candidates``
@@ -360,10 +378,9 @@ def invert_atlas(face_uv: np.ndarray, raster: np.ndarray, uv: np.ndarray) -> tup
         # The face may sit in another repeat of the image than the UV: move the UV next to it.
         shift = np.round(tri.mean(axis=1) - uv)
         moved = uv + shift
-        area2 = (tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1]) - \
-            (tri[:, 2, 0] - tri[:, 0, 0]) * (tri[:, 1, 1] - tri[:, 0, 1])
         with np.errstate(divide="ignore", invalid="ignore"):
-            bary = _barycentric_2d(tri[..., 0], tri[..., 1], moved[:, 0], moved[:, 1], area2)
+            bary = _barycentric_2d(tri[..., 0], tri[..., 1], moved[:, 0], moved[:, 1],
+                                   _signed_area2(tri[..., 0], tri[..., 1]))
         # On a tie (a UV on the image border), the face in the UV's own repeat wins.
         outside = np.where((face >= 0) & np.isfinite(bary).all(axis=1),
                            np.maximum(-np.nan_to_num(bary.min(axis=1)), 0) + 1e-9 * np.abs(shift).sum(axis=1),
@@ -541,7 +558,7 @@ def texture_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, mesh_map: np
 
     Faces whose corners fit in one UV island of the template get template
     UVs (exact: the template's image is reused texel for texel); the few
-    that straddle a seam (:func:`scan_corner_uvs`) get their own cell in a
+    that straddle a seam (:func:`scan_corner_uvs`, :func:`off_island`) get their own cell in a
     small second image, baked texel by texel from the template points they
     correspond to (:func:`template_points`), so that no face stretches
     across the atlas.
@@ -555,6 +572,9 @@ def texture_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, mesh_map: np
     scan_faces = np.asarray(scan_faces, dtype=np.int64)
     corner_uv, ok = scan_corner_uvs(scan_faces, mesh_map, atlas.vertices, atlas.faces, atlas.texture.face_uv,
                                     atlas.layout, atlas.raster)
+    # The probes miss a triangle that cuts across a notch of its island: all its texels are checked.
+    rows = np.flatnonzero(ok)
+    ok[rows[off_island(corner_uv[rows], atlas)]] = False
     material = (~ok).astype(np.int64)
     seam_image = None
     if (~ok).any():
@@ -616,7 +636,7 @@ def _seam_cell_size(rows: np.ndarray, scan_faces: np.ndarray, mesh_map: np.ndarr
     area = 0.5 * np.linalg.norm(np.cross(xyz[:, 1] - xyz[:, 0], xyz[:, 2] - xyz[:, 0]), axis=1)
     texels_per_length = float(np.median(atlas.layout.uv_per_length)) * max(atlas.texture.image.shape[:2])
     leg = np.sqrt(2 * max(float(np.median(area)), 1e-30)) * texels_per_length  # right triangle of that area
-    return int(np.clip(np.ceil(leg) + 3, 6, 32))
+    return int(np.clip(np.ceil(leg) + 3, 6, 16))
 
 
 # --------------------------------------------------------------------------- #
@@ -708,3 +728,133 @@ def cached_default_texture(vertices: np.ndarray, faces: np.ndarray, face_uv: np.
     except OSError:  # a read-only cache folder costs a parametrisation next time, nothing more
         pass
     return texture
+
+
+# --------------------------------------------------------------------------- #
+# The other direction: the scanner's colours in the template's texture space
+# --------------------------------------------------------------------------- #
+
+#: Scanner colours are taken from points at most this many point spacings from the scan surface
+#: point a texel shows; farther, the texel is unseen (the scan has a hole there).
+SCAN_COLOUR_REACH = 3.0
+
+
+def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv: np.ndarray, use: np.ndarray,
+                     points: np.ndarray, colors: np.ndarray, height: int, width: int,
+                     max_distance: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The scan's per-point colours baked into the template's texture space (one image per scan or frame).
+
+    Every texel covered by a scan face (drawn at its template UVs, as
+    :func:`texture_scan` gives them) shows the scan surface point under it;
+    its colour is the inverse-distance blend of the nearest scanner points.
+    Texels no scan face covers (parts of the template the scan does not
+    see, and the thin bands of seam-straddling faces) and texels whose
+    nearest scanner point is farther than ``max_distance`` are unseen.
+
+    Args:
+        scan_vertices: (vs, 3) float; scan_faces: (ms, 3) int: the scan mesh.
+        face_uv: (ms, 3, 2) float per-corner template UVs of its faces.
+        use: (ms,) bool faces whose ``face_uv`` are in the template's atlas
+            (``ScanTexture.face_material == 0``).
+        points: (p, 3) float the scanner's points; colors: (p, 3) float RGB in [0, 1].
+        height, width: the template texture's size in texels.
+        max_distance: farthest scanner point used, in the scan's units
+            (None: :data:`SCAN_COLOUR_REACH` median point spacings).
+
+    Returns:
+        ``rgba`` (height, width, 4) uint8, alpha 0 on unseen texels, and
+        ``seen`` (height, width) bool.
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    colors = np.asarray(colors, dtype=np.float64)
+    rows = np.flatnonzero(np.asarray(use, dtype=bool))
+    face, bary = rasterize_uv(np.asarray(face_uv, dtype=np.float64)[rows], height, width)
+    covered = face >= 0
+    surface = np.einsum("pi,pij->pj", bary[covered],
+                        np.asarray(scan_vertices, dtype=np.float64)[np.asarray(scan_faces)[rows[face[covered]]]])
+    tree = cKDTree(points)
+    if max_distance is None:
+        spacing = float(np.median(tree.query(points[:: max(1, len(points) // 20000)], k=2)[0][:, 1]))
+        max_distance = SCAN_COLOUR_REACH * spacing
+    k = int(min(4, len(points)))
+    dist, near = tree.query(surface, k=k)
+    dist, near = dist.reshape(len(surface), k), near.reshape(len(surface), k)
+    weight = 1.0 / np.maximum(dist, 1e-12)
+    weight[dist > max_distance] = 0
+    total = weight.sum(axis=1)
+    colour = np.einsum("pk,pkc->pc", weight, colors[near]) / np.maximum(total, 1e-300)[:, None]
+    seen = np.zeros((height, width), dtype=bool)
+    seen[covered] = total > 0
+    rgba = np.zeros((height, width, 4), dtype=np.uint8)
+    texels = np.zeros((int(covered.sum()), 4))
+    texels[:, :3] = colour
+    texels[:, 3] = total > 0
+    rgba[covered] = np.clip(np.rint(texels * 255), 0, 255).astype(np.uint8)
+    rgba[~seen] = 0
+    return rgba, seen
+
+
+def exported_template_points(scan_faces: np.ndarray, mesh_map: np.ndarray, scan_texture: ScanTexture,
+                             atlas: TemplateAtlas, face: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray,
+                                                                                                 np.ndarray]:
+    """The template point the exported texture shows at points of the textured scan (the UV atlas inverted).
+
+    On faces in the template's atlas: the interpolated UV, inverted through
+    the template's atlas (:func:`invert_atlas`). On baked seam faces: the
+    seam-image texel under the interpolated UV holds the colour of one
+    template point (:func:`template_points` of the texel's centre), which is
+    the one returned.
+
+    Args:
+        scan_faces, mesh_map: the scan mesh's faces and its map to the template.
+        scan_texture: :func:`texture_scan` of it; atlas: the template's.
+        face: (p,) int scan face of each point; bary: (p, 3) its weights.
+
+    Returns:
+        ``template_face`` (p,) int64 (-1 where the UV is on no template face) and ``template_bary`` (p, 3).
+    """
+    face = np.asarray(face, dtype=np.int64)
+    uv = np.einsum("pi,pij->pj", np.asarray(bary, dtype=np.float64), scan_texture.face_uv[face])
+    t_face = np.full(len(face), -1, dtype=np.int64)
+    t_bary = np.zeros((len(face), 3))
+    main = scan_texture.face_material[face] == 0
+    t_face[main], t_bary[main] = invert_atlas(atlas.texture.face_uv, atlas.raster, uv[main])
+    seam = ~main
+    if seam.any():
+        h, w = scan_texture.seam_image.shape[:2]
+        x, y = uv_to_pixel(uv[seam], h, w)
+        centre_uv = pixel_to_uv(np.rint(x), np.rint(y), h, w)
+        tri = scan_texture.face_uv[face[seam]]
+        texel_bary = np.clip(_barycentric_2d(tri[..., 0], tri[..., 1], centre_uv[:, 0], centre_uv[:, 1],
+                                             _signed_area2(tri[..., 0], tri[..., 1])), 0, None)
+        texel_bary /= texel_bary.sum(axis=1, keepdims=True)
+        t_face[seam], t_bary[seam] = template_points(scan_faces, mesh_map, atlas.vertices, atlas.faces,
+                                                     face[seam], texel_bary)
+    return t_face, t_bary
+
+
+def straddling_faces(scan_texture: ScanTexture, atlas: TemplateAtlas) -> np.ndarray:
+    """(ms,) bool faces drawn with template UVs whose UV triangle covers texels off its own UV island.
+
+    Every texel of the face's UV triangle (at the atlas raster's resolution)
+    must lie on the island under its centroid: a background texel or another
+    island's is a smear across the atlas. Baked seam faces never straddle.
+    """
+    rows = np.flatnonzero(scan_texture.face_material == 0)
+    out = np.zeros(len(scan_texture.face_material), dtype=bool)
+    out[rows] = off_island(scan_texture.face_uv[rows], atlas)
+    return out
+
+
+def off_island(corner_uv: np.ndarray, atlas: TemplateAtlas) -> np.ndarray:
+    """(q,) bool UV triangles (q, 3, 2) covering a texel that is not on the island under their centroid."""
+    size = atlas.raster.shape[0]
+    islands = np.where(atlas.raster >= 0, atlas.layout.island[np.maximum(atlas.raster, 0)], -1)
+    centre_face, _ = invert_atlas(atlas.texture.face_uv, atlas.raster, corner_uv.mean(axis=1))
+    own = np.where(centre_face >= 0, atlas.layout.island[np.maximum(centre_face, 0)], -1)
+    out = own < 0  # a face whose centroid is on no island is off the atlas whatever its size
+    for ids, r, c, _ in covered_texels(corner_uv, size, size):
+        out[np.unique(ids[islands[r, c] != own[ids]])] = True
+    return out

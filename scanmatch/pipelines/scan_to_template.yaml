@@ -29,6 +29,8 @@ match:                    # the pipeline's matcher defaults: scanmatch/options.p
 export:
   colored_ply: true       # mesh_colored.ply + template_colored.ply: same colour = same point
   corr: false
+  textured: true          # mesh_textured.obj + .mtl + .png (opens textured in MeshLab and Blender)
+  scan_colors: true       # a scan with RGB: its colours in the template's texture (template_scan_colors.png)
 
 run:
   jobs: 0                 # batch workers (0 = one per core)
