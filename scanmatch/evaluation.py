@@ -421,6 +421,39 @@ def plot_cumulative_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
         fig.savefig(f, format=fmt)
 
 
+def surface_point_distances(vertices: np.ndarray, geo: np.ndarray, geo_sources: np.ndarray,
+                            p_corners: np.ndarray, p_bary: np.ndarray, q_corners: np.ndarray,
+                            q_bary: np.ndarray) -> np.ndarray:
+    """Geodesic distances between pairs of surface points given as triangle corners + weights.
+
+    The shortest of the paths point -> a corner of its triangle -> (geodesic)
+    -> a corner of the other's triangle -> the other point, straight inside
+    the triangles; for points on triangles that share a vertex, the straight
+    3D distance when shorter (exact for two points of one flat triangle,
+    where the corner paths overestimate by up to an edge). A vertex is the
+    point with corners (v, v, v).
+
+    Args:
+        vertices: (n, 3); geo: (s, n) rows of geodesic distances from ``geo_sources`` (s,),
+            sorted, holding every vertex of ``p_corners``.
+        p_corners, q_corners: (k, 3) int; p_bary, q_bary: (k, 3) float.
+
+    Returns:
+        (k,) float64 distances in the units of ``vertices``.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    p = np.einsum("ki,kij->kj", p_bary, vertices[p_corners])
+    q = np.einsum("ki,kij->kj", q_bary, vertices[q_corners])
+    to_p = np.linalg.norm(vertices[p_corners] - p[:, None], axis=2)                  # (k, 3)
+    to_q = np.linalg.norm(vertices[q_corners] - q[:, None], axis=2)
+    between = np.asarray(geo[np.searchsorted(geo_sources, p_corners)[:, :, None], q_corners[:, None, :]],
+                         dtype=np.float64)                                          # (k, 3, 3)
+    path = (to_p[:, :, None] + between + to_q[:, None, :]).reshape(len(p), -1).min(axis=1)
+    shared = (p_corners[:, :, None] == q_corners[:, None, :]).any(axis=(1, 2))
+    straight = np.linalg.norm(p - q, axis=1)
+    return np.where(shared, np.minimum(path, straight), path)
+
+
 def texture_fidelity(template_vertices: np.ndarray, template_faces: np.ndarray, scan_vertices: np.ndarray,
                      scan_faces: np.ndarray, mesh_map: np.ndarray, scan_texture, atlas, points: np.ndarray,
                      gt_face: np.ndarray, gt_bary: np.ndarray, point_map: np.ndarray, *, samples: int = 5000,
@@ -432,7 +465,10 @@ def texture_fidelity(template_vertices: np.ndarray, template_faces: np.ndarray, 
     (:func:`scanmatch.texture.exported_template_points`: the UV atlas
     inverted). Its geodesic distance to the ground-truth point is compared
     with the map's own error at the same points (``point_map``: the
-    template vertex the map gives each point, as ``scan_to_template.map``).
+    template vertex the map gives each point, as ``scan_to_template.map``),
+    both measured by :func:`surface_point_distances` (the pipeline's score
+    interpolates distances over the ground-truth triangle instead, which
+    overestimates the distance of a point inside a triangle to itself).
 
     Args:
         template_vertices, template_faces: the template.
@@ -465,11 +501,14 @@ def texture_fidelity(template_vertices: np.ndarray, template_faces: np.ndarray, 
     geo = geodesic_from_sources(template_vertices, template_faces, sources)
     area = surface_area(template_vertices, template_faces)
     gf, gb = gt_face[rows], np.asarray(gt_bary, dtype=np.float64)[rows]
-    map_err = point_errors(geo, template_faces, point_map[rows], gf, gb, area, geo_sources=sources)
-    lookup = np.searchsorted(sources, corners[on])                                 # (q, 3) rows of geo
-    d = geo[lookup[:, :, None], template_faces[gf[on]][:, None, :]]                # (q, 3 texture, 3 truth)
+    truth = template_faces[gf]
+    # The map's point (a vertex) and the texture's are measured the same way (surface_point_distances).
+    map_vertex = np.repeat(point_map[rows][:, None], 3, axis=1)
+    map_err = surface_point_distances(template_vertices, geo, sources, map_vertex, np.full((len(rows), 3), 1 / 3),
+                                      truth, gb) / np.sqrt(area)
     tex_err = np.full(len(rows), np.nan)
-    tex_err[on] = np.einsum("qi,qij,qj->q", t_bary[on], d, gb[on]) / np.sqrt(area)
+    tex_err[on] = surface_point_distances(template_vertices, geo, sources, corners[on], t_bary[on], truth[on],
+                                          gb[on]) / np.sqrt(area)
     straddling = tx.straddling_faces(scan_texture, atlas)
     texture_mean, map_mean = float(np.nanmean(tex_err)), float(np.nanmean(map_err))
     return {"samples": int(len(rows)), "off_atlas": int((~on).sum()),

@@ -734,8 +734,9 @@ def cached_default_texture(vertices: np.ndarray, faces: np.ndarray, face_uv: np.
 # The other direction: the scanner's colours in the template's texture space
 # --------------------------------------------------------------------------- #
 
-#: Scanner colours are taken from points at most this many point spacings from the scan surface
-#: point a texel shows; farther, the texel is unseen (the scan has a hole there).
+#: Scanner colours are taken from points at most this many point spacings (median distance to the
+#: 4th nearest point) from the scan surface point a texel shows; farther, the texel is unseen (the
+#: scan has a hole there).
 SCAN_COLOUR_REACH = 3.0
 
 
@@ -759,7 +760,7 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
         points: (p, 3) float the scanner's points; colors: (p, 3) float RGB in [0, 1].
         height, width: the template texture's size in texels.
         max_distance: farthest scanner point used, in the scan's units
-            (None: :data:`SCAN_COLOUR_REACH` median point spacings).
+            (None: :data:`SCAN_COLOUR_REACH` point spacings).
 
     Returns:
         ``rgba`` (height, width, 4) uint8, alpha 0 on unseen texels, and
@@ -776,7 +777,8 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
                         np.asarray(scan_vertices, dtype=np.float64)[np.asarray(scan_faces)[rows[face[covered]]]])
     tree = cKDTree(points)
     if max_distance is None:
-        spacing = float(np.median(tree.query(points[:: max(1, len(points) // 20000)], k=2)[0][:, 1]))
+        # The 4th neighbour's distance: a spacing that tolerates the uneven sampling of real scanners.
+        spacing = float(np.median(tree.query(points[:: max(1, len(points) // 20000)], k=5)[0][:, -1]))
         max_distance = SCAN_COLOUR_REACH * spacing
     k = int(min(4, len(points)))
     dist, near = tree.query(surface, k=k)
