@@ -647,3 +647,72 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0
+
+
+def exported_scan_texture(run: Path):
+    """The textured scan a run wrote (``mesh_textured.obj`` and its images), read back from the files."""
+    from . import texture as tx
+
+    mesh, face_uv, material, materials = io.read_obj_materials(run / "mesh_textured.obj")
+    names = [name for name, _ in materials]
+    seam = material == names.index("seams") if "seams" in names else np.zeros(len(material), dtype=bool)
+    seam_image = io.read_image(dict(materials)["seams"]) if seam.any() else None
+    return mesh, tx.ScanTexture(face_uv, seam.astype(np.int64), seam_image, int(seam.sum()))
+
+
+def run_texture(data: str | None, out: str, overrides: list[str] | None = None, samples: int = 5000) -> int:
+    """Texture fidelity on scan pairs: does the exported textured scan show what the map says?
+
+    Every pair of ``data`` (as for :func:`run_faust_scans`) runs through the
+    scan pipeline; the textured OBJ it wrote is read back and scored by
+    :func:`scanmatch.evaluation.texture_fidelity`: the texture's error
+    (geodesic distance of the template point the UV names to the ground
+    truth) against the map's own at the same scanner points (target: within
+    10 %), and the faces that straddle a seam (target 0).
+    """
+    from .config import load_pipeline
+    from .evaluation import texture_fidelity
+    from .export import template_atlas
+    from .pipeline import run_pipeline
+
+    if not data:
+        raise InputError("--data is required for texture (a folder made by python -m data_tools.faust_scans)")
+    out_dir = Path(out)
+    rows = []
+    for folder in scan_pairs(Path(data)):
+        name = folder.name
+        run = out_dir / "runs" / name
+        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
+        (_, report, error), = run_pipeline("scan_to_template", run, overrides=[*inputs, *(overrides or [])])
+        if error:
+            raise InputError(f"{name}: {error}")
+        size = load_pipeline("scan_to_template", [*inputs, *(overrides or [])]).export.texture_size
+        atlas = template_atlas(folder / SCAN_PAIR_FILES["template"], size)
+        mesh, scan_texture = exported_scan_texture(run)
+        mesh_map = io.read_map(run / "mesh_to_template.map", n_expected=mesh.n_vertices,
+                               n_target=len(atlas.vertices))
+        points = io.read_mesh(folder / SCAN_PAIR_FILES["scan"]).vertices
+        gt_face, gt_bary = io.read_scan_gt(folder / SCAN_PAIR_FILES["scan_ground_truth"])
+        point_map = io.read_map(run / "scan_to_template.map", n_expected=len(points))
+        fig = texture_fidelity(atlas.vertices, atlas.faces, mesh.vertices, mesh.faces, mesh_map, scan_texture,
+                               atlas, points, gt_face, gt_bary, point_map, samples=samples)
+        row = {"pair": name, **fig, "baked_fraction": round(fig["baked_faces"] / max(fig["faces"], 1), 4),
+               "pipeline_error_direct_x100": report["evaluation"]["error_direct_x100"],
+               "export_seconds": report["stages"]["export"]["seconds"]}
+        rows.append(row)
+        print(f"{name}: texture {fig['texture_error_x100']:.3f}  map {fig['map_error_x100']:.3f}  ratio "
+              f"{fig['ratio']}  straddling {fig['straddling_faces']}  baked {fig['baked_faces']}/{fig['faces']}",
+              flush=True)
+    write_rows_csv(out_dir / "per_pair.csv", rows)
+    texture_mean = float(np.mean([r["texture_error_x100"] for r in rows]))
+    map_mean = float(np.mean([r["map_error_x100"] for r in rows]))
+    summary = {"pairs": len(rows), "samples_per_pair": samples,
+               "mean_texture_error_x100": round(texture_mean, 3), "mean_map_error_x100": round(map_mean, 3),
+               "ratio_of_means": round(texture_mean / map_mean, 4), "max_ratio": max(r["ratio"] for r in rows),
+               "pairs_within_10_percent": int(sum(r["ratio"] <= 1.1 for r in rows)),
+               "straddling_faces": int(sum(r["straddling_faces"] for r in rows)),
+               "median_baked_fraction": round(statistics.median(r["baked_fraction"] for r in rows), 4),
+               "median_export_seconds": round(statistics.median(r["export_seconds"] for r in rows), 2)}
+    io.write_json(out_dir / "summary.json", summary)
+    print(json.dumps(summary, indent=1))
+    return 0

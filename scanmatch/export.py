@@ -186,7 +186,7 @@ def export_textured(out: Path, mesh: Mesh, mesh_map: np.ndarray, atlas, *, point
 
     from . import texture as tx
 
-    scan_texture = tx.texture_scan(mesh.vertices, mesh.faces, mesh_map, atlas)
+    scan_texture = tx.texture_scan(mesh.faces, mesh_map, atlas)
     figures = {"straddling_faces": scan_texture.straddling, "generated_template_texture": atlas.generated}
     if textured:
         image = atlas.texture.image

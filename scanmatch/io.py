@@ -49,6 +49,7 @@ __all__ = [
     "read_image",
     "write_png",
     "write_textured_obj",
+    "read_obj_materials",
     "write_mesh",
     "read_baryc_gt",
     "read_vts",
@@ -954,21 +955,15 @@ def _obj_texture(path: Path, text: str, parsed: _ObjParsed) -> MeshTexture | Non
     _, vt_rows, _, faces, tri_vt, _ = parsed
     if not vt_rows or not len(faces) or not (tri_vt >= 0).any():
         return None
-    table = _obj_attribute_table(vt_rows, 2, path, "vt")
-    if tri_vt.max() >= len(table):
-        raise InputError(f"{path}: a face uses UV (vt) {int(tri_vt.max()) + 1} but there are {len(table)}")
+    table = _obj_uv_table(path, vt_rows, tri_vt)
     missing = int((tri_vt < 0).any(axis=1).sum())
     if missing:
         warnings.warn(f"{path}: {missing} of {len(faces)} faces have no UVs (vt); the texture is ignored",
                       stacklevel=3)
         return None
     face_uv = table[tri_vt]
-    libraries = re.findall(r"^[ \t]*mtllib[ \t]+(.+?)[ \t]*$", text, flags=re.M)
     used = _obj_face_materials(text, len(faces))
-    images: dict[str, tuple[Path, np.ndarray, np.ndarray]] = {}
-    for lib in libraries:
-        for name, entry in _read_mtl(path.parent / lib, path).items():
-            images.setdefault(name, entry)
+    images = _obj_material_images(path, text)
     if not used and len(images) == 1:  # no usemtl: viewers take the library's only textured material
         used = list(images)
     textured = sorted({images[m][0] for m in used if m in images})
@@ -980,6 +975,61 @@ def _obj_texture(path: Path, text: str, parsed: _ObjParsed) -> MeshTexture | Non
     name = next(m for m in used if m in images and images[m][0] == textured[0])
     image_path, scale, offset = images[name]
     return MeshTexture(face_uv=face_uv * scale + offset, image=read_image(image_path), image_path=str(image_path))
+
+
+def read_obj_materials(path: PathLike) -> tuple[Mesh, np.ndarray, np.ndarray, list[tuple[str, Path | None]]]:
+    """An OBJ with several textured materials, as :func:`write_textured_obj` writes it.
+
+    Returns:
+        The mesh, its (m, 3, 2) per-corner UVs, the (m,) index of each face's
+        material (-1 before any ``usemtl``) and the materials' (name, image
+        path or None) in order of first use.
+
+    Raises:
+        InputError: as :func:`read_textured_mesh`, or faces without UVs.
+    """
+    path = _require_file(path)
+    mesh, text, parsed = _read_obj_parsed(path)
+    _, vt_rows, _, faces, tri_vt, _ = parsed
+    if not vt_rows or (tri_vt < 0).any():
+        raise InputError(f"{path}: some faces have no UVs (vt)")
+    table = _obj_uv_table(path, vt_rows, tri_vt)
+    images = _obj_material_images(path, text)
+    names: list[str] = []
+    material = []
+    current = -1
+    for line in text.splitlines():
+        tokens = line.split()
+        if not tokens:
+            continue
+        if tokens[0] == "usemtl" and len(tokens) > 1:
+            name = line.split(None, 1)[1].strip()
+            if name not in names:
+                names.append(name)
+            current = names.index(name)
+        elif tokens[0] == "f":
+            material.extend([current] * max(len(tokens) - 3, 0))  # a polygon fans into corners - 2 triangles
+    if len(material) != mesh.n_faces:
+        raise InputError(f"{path}: {len(material)} face materials for {mesh.n_faces} triangles")
+    return (mesh, table[tri_vt], np.asarray(material, dtype=np.int64),
+            [(n, images[n][0] if n in images else None) for n in names])
+
+
+def _obj_uv_table(path: Path, vt_rows: list[str], tri_vt: np.ndarray) -> np.ndarray:
+    """The ``vt`` rows as (k, 2), checked against the corners' UV indices."""
+    table = _obj_attribute_table(vt_rows, 2, path, "vt")
+    if tri_vt.max() >= len(table):
+        raise InputError(f"{path}: a face uses UV (vt) {int(tri_vt.max()) + 1} but there are {len(table)}")
+    return table
+
+
+def _obj_material_images(path: Path, text: str) -> dict[str, tuple[Path, np.ndarray, np.ndarray]]:
+    """Every ``mtllib``'s textured materials (the first library naming a material wins)."""
+    images: dict[str, tuple[Path, np.ndarray, np.ndarray]] = {}
+    for lib in re.findall(r"^[ \t]*mtllib[ \t]+(.+?)[ \t]*$", text, flags=re.M):
+        for name, entry in _read_mtl(path.parent / lib, path).items():
+            images.setdefault(name, entry)
+    return images
 
 
 def _obj_face_materials(text: str, n_triangles: int) -> list[str]:

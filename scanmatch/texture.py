@@ -552,8 +552,7 @@ class ScanTexture:
     straddling: int
 
 
-def texture_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, mesh_map: np.ndarray,
-                 atlas: TemplateAtlas) -> ScanTexture:
+def texture_scan(scan_faces: np.ndarray, mesh_map: np.ndarray, atlas: TemplateAtlas) -> ScanTexture:
     """Texture a scan mesh with the template's texture through a scan->template vertex map.
 
     Faces whose corners fit in one UV island of the template get template
@@ -563,12 +562,14 @@ def texture_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, mesh_map: np
     correspond to (:func:`template_points`), so that no face stretches
     across the atlas.
 
+    The texture follows the map alone (not the scan's geometry): the same
+    faces and map give the same UVs on every frame of a sequence.
+
     Args:
-        scan_vertices: (vs, 3) float; scan_faces: (ms, 3) int.
+        scan_faces: (ms, 3) int scan triangles.
         mesh_map: (vs,) int template vertex of each scan vertex.
         atlas: :func:`prepare_template_atlas` of the template.
     """
-    del scan_vertices  # the texture follows the map, not the scan's geometry
     scan_faces = np.asarray(scan_faces, dtype=np.int64)
     corner_uv, ok = scan_corner_uvs(scan_faces, mesh_map, atlas.vertices, atlas.faces, atlas.texture.face_uv,
                                     atlas.layout, atlas.raster)

@@ -54,6 +54,31 @@ def test_output_contract(finished_run, scan_inputs):
     assert not list(out.rglob("*.tmp*"))
 
 
+def test_textured_outputs(finished_run):
+    """The scan wears the (generated) template texture: OBJ + MTL + PNG, vertices and faces as mesh.ply."""
+    out = finished_run
+    mesh = io.read_mesh(out / "mesh.ply")
+    textured, face_uv, material, materials = io.read_obj_materials(out / "mesh_textured.obj")
+    np.testing.assert_allclose(textured.vertices, mesh.vertices)
+    assert np.array_equal(textured.faces, mesh.faces)
+    figures = json.loads((out / "report.json").read_text())["stages"]["export"]["texture"]
+    assert figures["generated_template_texture"] is True
+    names = [name for name, _ in materials]
+    assert int((material == names.index("seams")).sum() if "seams" in names else 0) == figures["straddling_faces"]
+    assert all(path is not None and path.is_file() for _, path in materials)
+    assert np.isfinite(face_uv).all()
+
+
+def test_scanner_colours_are_kept_from_load(tmp_path):
+    from scanmatch.pipeline import _stage_load
+
+    points = np.random.default_rng(0).normal(size=(50, 3))
+    io.write_mesh(tmp_path / "scan.ply", io.Mesh(points, np.zeros((0, 3))), colors=np.full((50, 3), 0.5))
+    arrays, figures = _stage_load(tmp_path / "scan.ply")
+    assert figures["has_colors"] and arrays["colors"].shape == (50, 3)
+    np.testing.assert_allclose(arrays["colors"], 128 / 255)
+
+
 def test_rerun_uses_cache_and_force_recomputes(finished_run, run_small):
     before = (finished_run / "mesh_to_template.map").read_text()
     assert run_small(finished_run) == 0

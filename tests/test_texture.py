@@ -39,7 +39,7 @@ def shown_colour(scan_texture: tx.ScanTexture, image: np.ndarray, face: np.ndarr
 
 def test_identity_map_reproduces_the_texture(cylinder_atlas):
     atlas = cylinder_atlas
-    result = tx.texture_scan(atlas.vertices, atlas.faces, np.arange(len(atlas.vertices)), atlas)
+    result = tx.texture_scan(atlas.faces, np.arange(len(atlas.vertices)), atlas)
     assert result.straddling == 0 and result.seam_image is None
     np.testing.assert_array_equal(result.face_uv, atlas.texture.face_uv)  # seam corners keep their side
 
@@ -48,7 +48,7 @@ def test_seam_crossing_faces_are_baked_not_smeared(cylinder_atlas):
     atlas = cylinder_atlas
     vertices, faces = rotated_coarse_cylinder()
     mesh_map = cKDTree(atlas.vertices).query(vertices)[1]
-    result = tx.texture_scan(vertices, faces, mesh_map, atlas)
+    result = tx.texture_scan(faces, mesh_map, atlas)
     # Two faces per row span angle 0, their corners on template vertices on either side of it.
     assert result.straddling == 6 and result.seam_image is not None
     assert not tx.straddling_faces(result, atlas).any()
@@ -107,7 +107,7 @@ def test_template_without_uvs_gets_a_cached_atlas(tmp_path):
     assert np.abs(texture.image[inside][~grid] - expected[~grid]).max() <= 1
     assert 0.05 < grid.mean() < 0.6
     atlas = tx.prepare_template_atlas(vertices, faces, texture)
-    assert tx.texture_scan(vertices, faces, np.arange(len(vertices)), atlas).straddling == 0
+    assert tx.texture_scan(faces, np.arange(len(vertices)), atlas).straddling == 0
 
 
 def test_scanner_colours_baked_into_template_space(cylinder_atlas):
@@ -120,7 +120,7 @@ def test_scanner_colours_baked_into_template_space(cylinder_atlas):
     colours = np.stack([points[:, 2], (np.arctan2(points[:, 1], points[:, 0]) % (2 * np.pi)) / (2 * np.pi),
                         np.zeros(len(points))], axis=1)
     mesh_map = np.arange(len(atlas.vertices))
-    result = tx.texture_scan(atlas.vertices, atlas.faces[lower], mesh_map, atlas)
+    result = tx.texture_scan(atlas.faces[lower], mesh_map, atlas)
     rgba, seen = tx.bake_scan_colors(atlas.vertices, atlas.faces[lower], result.face_uv, result.face_material == 0,
                                      points, colours, 64, 64)
     rows = np.arange(64)
@@ -140,7 +140,7 @@ def test_texture_fidelity_of_an_exact_map(tmp_path):
     vertices, faces, _ = seamed_cylinder(16, 8)
     texture = tx.cached_default_texture(vertices, faces, None, 256, cache_dir=tmp_path)
     atlas = tx.prepare_template_atlas(vertices, faces, texture)
-    result = tx.texture_scan(vertices, faces, np.arange(len(vertices)), atlas)
+    result = tx.texture_scan(faces, np.arange(len(vertices)), atlas)
     rng = np.random.default_rng(2)
     gt_face = rng.integers(0, len(faces), 3000)
     gt_bary = rng.dirichlet([1, 1, 1], 3000)
@@ -153,7 +153,7 @@ def test_texture_fidelity_of_an_exact_map(tmp_path):
     assert figures["texture_error_x100"] <= 1.1 * figures["map_error_x100"]
     # A texture that shows the wrong points is caught: mirror the map through the cylinder's axis.
     mirrored = cKDTree(vertices).query(vertices * np.array([-1, -1, 1]))[1]
-    wrong = tx.texture_scan(vertices, faces, mirrored, atlas)
+    wrong = tx.texture_scan(faces, mirrored, atlas)
     bad = ev.texture_fidelity(vertices, faces, vertices, faces, mirrored, wrong, atlas, points, gt_face, gt_bary,
                               nearest, samples=1000)
     assert bad["texture_error_x100"] > 5 * figures["map_error_x100"]
@@ -198,7 +198,7 @@ def test_faust_same_person_poses_textured_through_ground_truth(shared_data, tmp_
     mesh_map = rows_t[cKDTree(scan.vertices[rows_s]).query(scan.vertices)[1]]
     texture = tx.cached_default_texture(template.vertices, template.faces, None, 256, cache_dir=tmp_path)
     atlas = tx.prepare_template_atlas(template.vertices, template.faces, texture)
-    result = tx.texture_scan(scan.vertices, scan.faces, mesh_map, atlas)
+    result = tx.texture_scan(scan.faces, mesh_map, atlas)
     assert not tx.straddling_faces(result, atlas).any()
     assert result.straddling < 0.25 * len(scan.faces)
     face_of_vertex = np.zeros(template.n_vertices, dtype=np.int64)
