@@ -13,13 +13,14 @@ Modules, one concept each:
 
 - ``options``: every option and its default (one home), with valid ranges
 - ``mesh``: the ``Mesh`` container, validation, areas, normals, topology
-- ``io``: every file format (meshes, maps, ground truth), atomic writes
+- ``io``: every file format (meshes, textures, maps, ground truth), atomic writes
 - ``reconstruction``: cleaning, normals, surface reconstruction, remeshing
 - ``laplacian``: cotangent / robust Laplacian, eigenbasis, cache
 - ``descriptors``: SHOT
 - ``solver``: the FSPM MADMM solver on the Stiefel manifold
 - ``correspondence``: point-wise map recovery, refinement, mirror handling
-- ``evaluation``: geodesic errors (Princeton protocol)
+- ``evaluation``: geodesic errors (Princeton protocol), texture fidelity
+- ``texture``: UV atlases, textures through the map (seams baked), scanner colours on the template
 - ``matching``: the end-to-end matcher gluing the above
 - ``parallel``: side jobs in a forked child (the commands' second core)
 - ``config`` / ``pipeline`` / ``export``: the YAML pipeline, its stages, its files

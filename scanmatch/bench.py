@@ -14,6 +14,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
 
@@ -592,6 +593,26 @@ def scan_pairs(data: Path) -> list[Path]:
     return folders
 
 
+def scan_pair_runs(data: str | None, suite: str, out_dir: Path,
+                   overrides: list[str] | None) -> Iterator[tuple[Path, Path, dict]]:
+    """Every pair folder of a scan benchmark through the scan pipeline: (pair folder, run folder, report).
+
+    Raises:
+        InputError: no ``data``, a bad pair folder, or a pair whose run failed (naming it).
+    """
+    from .pipeline import run_pipeline
+
+    if not data:
+        raise InputError(f"--data is required for {suite} (a folder made by python -m data_tools.faust_scans)")
+    for folder in scan_pairs(Path(data)):
+        run = out_dir / "runs" / folder.name
+        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
+        (_, report, error), = run_pipeline("scan_to_template", run, overrides=[*inputs, *(overrides or [])])
+        if error:
+            raise InputError(f"{folder.name}: {error}")
+        yield folder, run, report
+
+
 def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = None) -> int:
     """Every scan pair of a benchmark folder through the whole scan pipeline, scored.
 
@@ -605,19 +626,10 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
     the matcher's confidence, its flag is checked against the pairs whose
     direct error exceeds :data:`FAILED_ERROR_X100`.
     """
-    from .pipeline import run_pipeline
-
-    if not data:
-        raise InputError("--data is required for faust-scans (a folder made by python -m data_tools.faust_scans)")
     out_dir = Path(out)
     rows = []
-    for folder in scan_pairs(Path(data)):
+    for folder, _, report in scan_pair_runs(data, "faust-scans", out_dir, overrides):
         name = folder.name
-        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
-        (_, report, error), = run_pipeline("scan_to_template", out_dir / "runs" / name,
-                                           overrides=[*inputs, *(overrides or [])])
-        if error:
-            raise InputError(f"{name}: {error}")
         ev_ = report["evaluation"]
         row = {"pair": name, "scan_points": report["stages"]["load"]["points"], "seconds": report["seconds"],
                "direct": ev_["error_direct_x100"], "symmetric": ev_["error_symmetric_x100"],
@@ -673,20 +685,11 @@ def run_texture(data: str | None, out: str, overrides: list[str] | None = None, 
     from .config import load_pipeline
     from .evaluation import texture_fidelity
     from .export import template_atlas
-    from .pipeline import run_pipeline
-
-    if not data:
-        raise InputError("--data is required for texture (a folder made by python -m data_tools.faust_scans)")
     out_dir = Path(out)
     rows = []
-    for folder in scan_pairs(Path(data)):
+    size = load_pipeline("scan_to_template", overrides or []).export.texture_size
+    for folder, run, report in scan_pair_runs(data, "texture", out_dir, overrides):
         name = folder.name
-        run = out_dir / "runs" / name
-        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
-        (_, report, error), = run_pipeline("scan_to_template", run, overrides=[*inputs, *(overrides or [])])
-        if error:
-            raise InputError(f"{name}: {error}")
-        size = load_pipeline("scan_to_template", [*inputs, *(overrides or [])]).export.texture_size
         atlas = template_atlas(folder / SCAN_PAIR_FILES["template"], size)
         mesh, scan_texture = exported_scan_texture(run)
         mesh_map = io.read_map(run / "mesh_to_template.map", n_expected=mesh.n_vertices,

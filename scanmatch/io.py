@@ -6,6 +6,10 @@ with the file's vertex order preserved exactly (correspondence files index
 vertices by their position in the file, so no reader here drops, merges or
 reorders vertices).
 
+Textures (:func:`read_textured_mesh`): per-corner UVs (OBJ ``vt``, PLY
+``texcoord`` lists), MTL ``map_Kd`` images and PLY ``TextureFile`` comments,
+images through pillow; :func:`write_textured_obj` writes OBJ + MTL.
+
 Correspondences and ground truth: SHREC'16 ``.baryc_gt`` / ``.corr``
 (1-based triangle + barycentric weights), FAUST ``.vts`` (1-based vertex
 indices), TOPKIDS ``kidXX_ref.txt`` (1-based vertex pairs) and plain 0-based
