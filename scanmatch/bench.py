@@ -14,6 +14,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
 
@@ -592,6 +593,26 @@ def scan_pairs(data: Path) -> list[Path]:
     return folders
 
 
+def scan_pair_runs(data: str | None, suite: str, out_dir: Path,
+                   overrides: list[str] | None) -> Iterator[tuple[Path, Path, dict]]:
+    """Every pair folder of a scan benchmark through the scan pipeline: (pair folder, run folder, report).
+
+    Raises:
+        InputError: no ``data``, a bad pair folder, or a pair whose run failed (naming it).
+    """
+    from .pipeline import run_pipeline
+
+    if not data:
+        raise InputError(f"--data is required for {suite} (a folder made by python -m data_tools.faust_scans)")
+    for folder in scan_pairs(Path(data)):
+        run = out_dir / "runs" / folder.name
+        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
+        (_, report, error), = run_pipeline("scan_to_template", run, overrides=[*inputs, *(overrides or [])])
+        if error:
+            raise InputError(f"{folder.name}: {error}")
+        yield folder, run, report
+
+
 def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = None) -> int:
     """Every scan pair of a benchmark folder through the whole scan pipeline, scored.
 
@@ -605,19 +626,10 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
     the matcher's confidence, its flag is checked against the pairs whose
     direct error exceeds :data:`FAILED_ERROR_X100`.
     """
-    from .pipeline import run_pipeline
-
-    if not data:
-        raise InputError("--data is required for faust-scans (a folder made by python -m data_tools.faust_scans)")
     out_dir = Path(out)
     rows = []
-    for folder in scan_pairs(Path(data)):
+    for folder, _, report in scan_pair_runs(data, "faust-scans", out_dir, overrides):
         name = folder.name
-        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
-        (_, report, error), = run_pipeline("scan_to_template", out_dir / "runs" / name,
-                                           overrides=[*inputs, *(overrides or [])])
-        if error:
-            raise InputError(f"{name}: {error}")
         ev_ = report["evaluation"]
         row = {"pair": name, "scan_points": report["stages"]["load"]["points"], "seconds": report["seconds"],
                "direct": ev_["error_direct_x100"], "symmetric": ev_["error_symmetric_x100"],
@@ -644,6 +656,66 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
     flag = _flag_summary(rows, "direct")
     if flag:
         summary["flag"] = flag
+    io.write_json(out_dir / "summary.json", summary)
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def exported_scan_texture(run: Path):
+    """The textured scan a run wrote (``mesh_textured.obj`` and its images), read back from the files."""
+    from . import texture as tx
+
+    mesh, face_uv, material, materials = io.read_obj_materials(run / "mesh_textured.obj")
+    names = [name for name, _ in materials]
+    seam = material == names.index("seams") if "seams" in names else np.zeros(len(material), dtype=bool)
+    seam_image = io.read_image(dict(materials)["seams"]) if seam.any() else None
+    return mesh, tx.ScanTexture(face_uv, seam.astype(np.int64), seam_image, int(seam.sum()))
+
+
+def run_texture(data: str | None, out: str, overrides: list[str] | None = None, samples: int = 5000) -> int:
+    """Texture fidelity on scan pairs: does the exported textured scan show what the map says?
+
+    Every pair of ``data`` (as for :func:`run_faust_scans`) runs through the
+    scan pipeline; the textured OBJ it wrote is read back and scored by
+    :func:`scanmatch.evaluation.texture_fidelity`: the texture's error
+    (geodesic distance of the template point the UV names to the ground
+    truth) against the map's own at the same scanner points (target: within
+    10 %), and the faces that straddle a seam (target 0).
+    """
+    from .config import load_pipeline
+    from .evaluation import texture_fidelity
+    from .export import template_atlas
+    out_dir = Path(out)
+    rows = []
+    size = load_pipeline("scan_to_template", overrides or []).export.texture_size
+    for folder, run, report in scan_pair_runs(data, "texture", out_dir, overrides):
+        name = folder.name
+        atlas = template_atlas(folder / SCAN_PAIR_FILES["template"], size)
+        mesh, scan_texture = exported_scan_texture(run)
+        mesh_map = io.read_map(run / "mesh_to_template.map", n_expected=mesh.n_vertices,
+                               n_target=len(atlas.vertices))
+        points = io.read_mesh(folder / SCAN_PAIR_FILES["scan"]).vertices
+        gt_face, gt_bary = io.read_scan_gt(folder / SCAN_PAIR_FILES["scan_ground_truth"])
+        point_map = io.read_map(run / "scan_to_template.map", n_expected=len(points))
+        fig = texture_fidelity(atlas.vertices, atlas.faces, mesh.vertices, mesh.faces, mesh_map, scan_texture,
+                               atlas, points, gt_face, gt_bary, point_map, samples=samples)
+        row = {"pair": name, **fig, "baked_fraction": round(fig["baked_faces"] / max(fig["faces"], 1), 4),
+               "pipeline_error_direct_x100": report["evaluation"]["error_direct_x100"],
+               "export_seconds": report["stages"]["export"]["seconds"]}
+        rows.append(row)
+        print(f"{name}: texture {fig['texture_error_x100']:.3f}  map {fig['map_error_x100']:.3f}  ratio "
+              f"{fig['ratio']}  straddling {fig['straddling_faces']}  baked {fig['baked_faces']}/{fig['faces']}",
+              flush=True)
+    write_rows_csv(out_dir / "per_pair.csv", rows)
+    texture_mean = float(np.mean([r["texture_error_x100"] for r in rows]))
+    map_mean = float(np.mean([r["map_error_x100"] for r in rows]))
+    summary = {"pairs": len(rows), "samples_per_pair": samples,
+               "mean_texture_error_x100": round(texture_mean, 3), "mean_map_error_x100": round(map_mean, 3),
+               "ratio_of_means": round(texture_mean / map_mean, 4), "max_ratio": max(r["ratio"] for r in rows),
+               "pairs_within_10_percent": int(sum(r["ratio"] <= 1.1 for r in rows)),
+               "straddling_faces": int(sum(r["straddling_faces"] for r in rows)),
+               "median_baked_fraction": round(statistics.median(r["baked_fraction"] for r in rows), 4),
+               "median_export_seconds": round(statistics.median(r["export_seconds"] for r in rows), 2)}
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0
