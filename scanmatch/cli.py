@@ -215,6 +215,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return EXIT_FLAGGED if flagged and args.strict else 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from . import pictures
+
+    _check_output_path(args.out, "--out")
+    folder = Path(args.dir)
+    if (folder / "tracks.npz").is_file():
+        path = pictures.write_tracking_video(folder, args.out)
+    else:
+        run = pictures.read_scan_run(folder)
+        path = Path(args.out) if args.out else folder / "contact_sheet.png"
+        pictures.write_png(path, pictures.sheet_of_run(run, title=folder.resolve().name))
+    print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -267,6 +284,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the full effective configuration (every key, defaults included) as YAML and exit")
     r.add_argument("--force", action="append", metavar="STAGE", help="recompute STAGE and everything after it")
     r.set_defaults(func=_cmd_run)
+
+    d = sub.add_parser("render", help="pictures of a run folder: contact_sheet.png (one scan) or tracks.mp4 "
+                                      "(a sequence: the folder holds tracks.npz)")
+    d.add_argument("dir", help="a run folder written by `scanmatch run`")
+    d.add_argument("--out", help="the picture's path (default DIR/contact_sheet.png or DIR/tracks.mp4)")
+    d.set_defaults(func=_cmd_render)
+
 
     return parser
 

@@ -29,6 +29,7 @@ from .errors import InputError
 from .options import (
     PIPELINE_MATCH_DEFAULTS,
     CleanOptions,
+    ExportOptions,
     MatchOptions,
     NormalsOptions,
     ReconstructOptions,
@@ -125,9 +126,7 @@ class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
         return "off" if value is False else value
 
 
-class ExportConfig(_Section):
-    colored_ply: bool = True
-    corr: bool = False
+ExportConfig = _section(ExportOptions)
 
 
 class RunConfig(_Section):

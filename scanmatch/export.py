@@ -11,7 +11,9 @@ Output contract (other tools read these exactly):
 - ``mesh_to_template.confidence``: one line per vertex of ``mesh.ply``, how
   sure its match is, from 0 (its distances to the rest of the body disagree
   with the template's by a limb's width) to 1;
-- optional ``mesh_to_template.corr`` (SHREC'16 format).
+- optional ``mesh_to_template.corr`` (SHREC'16 format);
+- optional ``contact_sheet.png``: scan and template, front and back, same
+  colours as the coloured PLYs (:mod:`scanmatch.pictures`).
 """
 
 from __future__ import annotations
@@ -85,6 +87,11 @@ def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged
     if params.get("corr"):
         face, bary = io.vertex_map_to_corr(template.faces, mesh_map)
         io.write_corr(out / "mesh_to_template.corr", face, bary)
+    if params.get("contact_sheet"):
+        # Last, so that it can show the template coverage of a template_on_scan.npz written above.
+        from .pictures import write_contact_sheet
+
+        write_contact_sheet(out, mesh, mesh_map, template)
     return figures
 
 

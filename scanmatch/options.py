@@ -166,6 +166,17 @@ class MatchOptions:
         check_options(self)
 
 
+@dataclass
+class ExportOptions:
+    """What a pipeline run writes besides the maps (:func:`scanmatch.export.export_results`)."""
+
+    colored_ply: bool = option(True, "write mesh_colored.ply and template_colored.ply (same colour = same point)")
+    corr: bool = option(False, "write mesh_to_template.corr (SHREC'16 format)")
+    # On by default: a picture is what a person checks first, and it costs about a second.
+    contact_sheet: bool = option(True, "write contact_sheet.png: scan and template side by side, front and back, "
+                                       "corresponding points in the same colour")
+
+
 #: The commands (``scanmatch match``, ``run``, ``bench``) own their process, so
 #: they may fork a helper onto the second core; a library call must not unless
 #: asked (forking once BLAS, OpenMP or Open3D threads run is unsafe).

@@ -718,6 +718,8 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     report = {
         "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),
+        # Absolute, so that tools reading the folder later (scanmatch view) find the template from anywhere.
+        "template_file": str(Path(cfg.inputs.template).resolve()),
         "outputs": str(out), "template_symmetry": symmetry_figures,
         "seconds": round(time.perf_counter() - t_run, 3),
         "stages": {r.name: {"seconds": round(r.seconds, 3), "cached": r.cached, **r.figures} for r in records},

@@ -29,6 +29,7 @@ match:                    # the pipeline's matcher defaults: scanmatch/options.p
 export:
   colored_ply: true       # mesh_colored.ply + template_colored.ply: same colour = same point
   corr: false
+  contact_sheet: true     # contact_sheet.png: scan and template, front and back, same colours
 
 run:
   jobs: 0                 # batch workers (0 = one per core)

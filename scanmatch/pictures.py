@@ -1,0 +1,356 @@
+"""Pictures of run folders: the files side of :mod:`scanmatch.render` and :mod:`scanmatch.view`.
+
+Reads what a run wrote (see README "Output contract") and writes
+``contact_sheet.png`` (one scan), ``tracks.mp4`` (a sequence) and
+``view.html`` (either). A run folder is one of:
+
+- a **single-scan folder**: ``mesh.ply``, ``mesh_to_template.map``,
+  ``report.json`` (the template's path), optionally ``template_on_scan.npz``
+  (``visible`` (V,) bool) and ``template_colored.ply``;
+- a **sequence folder**: ``tracks.npz`` (``positions`` (F, V, 3) float32,
+  ``visible`` (F, V) bool, optional ``confidence`` (F, V), ``frames`` (F,)
+  names, ``faces`` (T, 3) template triangles) and one single-scan folder per
+  frame, ``DIR/<frame name>/`` (or ``DIR/<name without extension>/``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import io, render
+from .errors import InputError
+from .export import correspondence_colors
+from .mesh import Mesh
+
+#: Frames per second of the tracking video.
+VIDEO_FPS = 10
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write an (h, w, 3) uint8 RGB image as PNG, atomically."""
+    from PIL import Image
+
+    with io.atomic_write(path, "wb") as fh:
+        Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(fh, format="PNG")
+
+
+def _read_report(folder: Path) -> dict:
+    path = folder / "report.json"
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable report ({exc})") from None
+
+
+def find_template(folder: Path) -> Mesh | None:
+    """The template a run folder was matched against, or None when it cannot be found.
+
+    Tried in order: ``report.json``'s ``template_file`` (absolute, written by
+    every run), its ``template`` (as given on the command line: relative to
+    the folder, then to the current directory), and ``template_colored.ply``
+    (the template's vertices and faces, in its own vertex order).
+    """
+    report = _read_report(folder)
+    candidates = [report.get("template_file"), report.get("template")]
+    for name in candidates:
+        if not name:
+            continue
+        for path in (Path(name), folder / name) if not Path(name).is_absolute() else (Path(name),):
+            if path.is_file():
+                return io.read_mesh(path)
+    colored = folder / "template_colored.ply"
+    return io.read_mesh(colored) if colored.is_file() else None
+
+
+def _template_visible(folder: Path, n_template: int) -> np.ndarray | None:
+    """``template_on_scan.npz``'s ``visible`` (n,) bool when the folder holds it, else None."""
+    path = folder / "template_on_scan.npz"
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            visible = np.asarray(data["visible"], dtype=bool)
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        raise InputError(f"{path}: cannot read 'visible' ({exc})") from None
+    if visible.shape != (n_template,):
+        raise InputError(f"{path}: 'visible' has shape {visible.shape}, the template has {n_template} vertices")
+    return visible
+
+
+@dataclass
+class ScanRun:
+    """One single-scan run folder, read.
+
+    Attributes:
+        mesh: the scan mesh (``mesh.ply``).
+        mesh_map: (v,) int64 template vertex of each mesh vertex.
+        template: the template mesh.
+        template_visible: (n,) bool from ``template_on_scan.npz``, or None.
+        confidence: (v,) float from ``mesh_to_template.confidence``, or None.
+    """
+
+    mesh: Mesh
+    mesh_map: np.ndarray
+    template: Mesh
+    template_visible: np.ndarray | None
+    confidence: np.ndarray | None
+
+
+def read_scan_run(folder: str | os.PathLike, template: Mesh | None = None) -> ScanRun:
+    """Read a single-scan run folder (``template``: use this one instead of looking it up).
+
+    Raises:
+        InputError: a file of the contract is missing or inconsistent.
+    """
+    folder = Path(folder)
+    for name in ("mesh.ply", "mesh_to_template.map"):
+        if not (folder / name).is_file():
+            raise InputError(f"{folder}: no {name}: not a scanmatch run folder")
+    if template is None:
+        template = find_template(folder)
+    if template is None:
+        raise InputError(f"{folder}: cannot find the template (report.json names none that exists, and there is "
+                         f"no template_colored.ply)")
+    mesh = io.read_mesh(folder / "mesh.ply")
+    mesh_map = io.read_map(folder / "mesh_to_template.map", n_expected=mesh.n_vertices, n_target=template.n_vertices)
+    conf_path = folder / "mesh_to_template.confidence"
+    confidence = io.read_values(conf_path, n_expected=mesh.n_vertices) if conf_path.is_file() else None
+    return ScanRun(mesh, mesh_map, template, _template_visible(folder, template.n_vertices), confidence)
+
+
+def sheet_of_run(run: ScanRun, title: str | None = None) -> np.ndarray:
+    """The contact sheet (:func:`scanmatch.render.contact_sheet`) of a read run."""
+    return render.contact_sheet(run.mesh.vertices, run.mesh.faces, run.template.vertices, run.template.faces,
+                                run.mesh_map, correspondence_colors(run.template.vertices),
+                                template_visible=run.template_visible, title=title)
+
+
+def write_contact_sheet(folder: str | os.PathLike, mesh: Mesh, mesh_map: np.ndarray, template: Mesh) -> Path:
+    """Render and write ``folder/contact_sheet.png`` for a scan matched to ``template``; returns its path.
+
+    Uses ``folder/template_on_scan.npz`` (the template vertices the scan
+    covers) when it is there already.
+    """
+    folder = Path(folder)
+    run = ScanRun(mesh, np.asarray(mesh_map), template, _template_visible(folder, template.n_vertices), None)
+    path = folder / "contact_sheet.png"
+    write_png(path, sheet_of_run(run, title=folder.name))
+    return path
+
+
+# ---------------------------------------------------------------- sequences
+
+@dataclass
+class Tracks:
+    """The small arrays of a ``tracks.npz`` (the (F, V, 3) positions stay on disk: :func:`iter_track_positions`).
+
+    Attributes:
+        path: the file.
+        n_frames, n_vertices: F and V.
+        visible: (F, V) bool.
+        confidence: (F, V) float32 or None.
+        frames: (F,) str frame names.
+        faces: (T, 3) int64 template triangles.
+    """
+
+    path: Path
+    n_frames: int
+    n_vertices: int
+    visible: np.ndarray
+    confidence: np.ndarray | None
+    frames: list[str]
+    faces: np.ndarray
+
+
+def _npy_member(zf: zipfile.ZipFile, key: str, path: Path):
+    try:
+        return zf.open(f"{key}.npy")
+    except KeyError:
+        raise InputError(f"{path}: no array '{key}'") from None
+
+
+def _npy_header(fh, path: Path, key: str) -> tuple[tuple[int, ...], np.dtype]:
+    version = np.lib.format.read_magic(fh)
+    reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = reader(fh)
+    if fortran or dtype.hasobject:
+        raise InputError(f"{path}: array '{key}' must be a C-ordered numeric array")
+    return shape, dtype
+
+
+def read_tracks(path: str | os.PathLike) -> Tracks:
+    """Read and check a ``tracks.npz``, leaving ``positions`` on disk.
+
+    Raises:
+        InputError: missing file or array, or shapes that disagree.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            with _npy_member(zf, "positions", path) as fh:
+                shape, dtype = _npy_header(fh, path, "positions")
+        with np.load(path, allow_pickle=False) as data:
+            small = {key: np.asarray(data[key]) for key in ("visible", "frames", "faces") if key in data}
+            confidence = np.asarray(data["confidence"], dtype=np.float32) if "confidence" in data else None
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise InputError(f"{path}: not a readable tracks file ({exc})") from None
+    if len(shape) != 3 or shape[2] != 3 or dtype.kind != "f":
+        raise InputError(f"{path}: 'positions' must be (frames, vertices, 3) floats, got {shape} {dtype}")
+    n_frames, n_vertices = shape[0], shape[1]
+    for key in ("visible", "frames", "faces"):
+        if key not in small:
+            raise InputError(f"{path}: no array '{key}'")
+    visible, faces = small["visible"].astype(bool), small["faces"]
+    if visible.shape != (n_frames, n_vertices):
+        raise InputError(f"{path}: 'visible' has shape {visible.shape}, expected {(n_frames, n_vertices)}")
+    if confidence is not None and confidence.shape != (n_frames, n_vertices):
+        raise InputError(f"{path}: 'confidence' has shape {confidence.shape}, expected {(n_frames, n_vertices)}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in "iu" or \
+            (len(faces) and (faces.min() < 0 or faces.max() >= n_vertices)):
+        raise InputError(f"{path}: 'faces' must be (T, 3) 0-based indices below {n_vertices}")
+    frames = [str(f) for f in small["frames"].reshape(-1)]
+    if len(frames) != n_frames:
+        raise InputError(f"{path}: {len(frames)} frame names for {n_frames} frames")
+    if n_frames == 0:
+        raise InputError(f"{path}: no frames")
+    return Tracks(path, n_frames, n_vertices, visible, confidence, frames, faces.astype(np.int64))
+
+
+def iter_track_positions(tracks: Tracks) -> Iterator[np.ndarray]:
+    """Yield each frame's (V, 3) float64 tracked positions, reading one frame at a time (bounded memory)."""
+    with zipfile.ZipFile(tracks.path) as zf, _npy_member(zf, "positions", tracks.path) as fh:
+        shape, dtype = _npy_header(fh, tracks.path, "positions")
+        row_bytes = int(np.prod(shape[1:])) * dtype.itemsize
+        for _ in range(shape[0]):
+            buf = fh.read(row_bytes)
+            if len(buf) != row_bytes:
+                raise InputError(f"{tracks.path}: 'positions' is truncated")
+            yield np.frombuffer(buf, dtype=dtype).reshape(shape[1:]).astype(np.float64)
+
+
+def frame_folder(root: Path, name: str) -> Path | None:
+    """The per-frame run folder of frame ``name`` under a sequence folder, or None."""
+    for candidate in (root / name, root / Path(name).with_suffix("").as_posix()):
+        if (candidate / "mesh.ply").is_file():
+            return candidate
+    return None
+
+
+def sequence_template_colors(root: Path, tracks: Tracks, first_positions: np.ndarray) -> np.ndarray:
+    """(V, 3) colours of the template's vertices: from the template itself when it can be found.
+
+    The template is looked up in ``root`` then in the first frame's folder
+    (as for a single scan), so that the colours are those of the frames'
+    coloured PLYs; without it they come from the first frame's tracked
+    positions (consistent within the pictures, but not with the PLYs).
+    """
+    candidates = [root]
+    first = frame_folder(root, tracks.frames[0])
+    if first is not None:
+        candidates.append(first)
+    for folder in candidates:
+        template = find_template(folder)
+        if template is not None and template.n_vertices == tracks.n_vertices:
+            return correspondence_colors(template.vertices)
+    finite = np.isfinite(first_positions).all(axis=1)
+    colors = np.full((tracks.n_vertices, 3), 0.5)
+    if finite.any():
+        colors[finite] = correspondence_colors(first_positions[finite])
+    return colors
+
+
+def _frame_scan(root: Path, name: str, template_colors: np.ndarray) -> tuple | None:
+    """(vertices, faces, colours) of a frame's scan mesh coloured through its map, or None without one."""
+    folder = frame_folder(root, name)
+    if folder is None or not (folder / "mesh_to_template.map").is_file():
+        return None
+    mesh = io.read_mesh(folder / "mesh.ply")
+    mesh_map = io.read_map(folder / "mesh_to_template.map", n_expected=mesh.n_vertices,
+                           n_target=len(template_colors))
+    return mesh.vertices, mesh.faces, template_colors[mesh_map]
+
+
+def sequence_camera(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """One camera for the whole sequence: (rotation (3, 3), centre (3,), half height, first frame (V, 3)).
+
+    The box is that of every tracked position over all frames (one streamed
+    pass), so nothing leaves the picture.
+    """
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    first = None
+    for positions in iter_track_positions(tracks):
+        if first is None:
+            first = positions
+        finite = positions[np.isfinite(positions).all(axis=1)]
+        if len(finite):
+            lo, hi = np.minimum(lo, finite.min(axis=0)), np.maximum(hi, finite.max(axis=0))
+    if not np.isfinite(lo).all():
+        raise InputError(f"{tracks.path}: no finite tracked position in any frame")
+    finite_first = first[np.isfinite(first).all(axis=1)]
+    camera = render.body_frame(finite_first if len(finite_first) > 2 else np.stack([lo, hi]))
+    return camera, (lo + hi) / 2, 0.55 * float((hi - lo).max()), first
+
+
+def _even(image: np.ndarray) -> np.ndarray:
+    """Pad an image with white to even width and height (the video's chroma subsampling needs them)."""
+    h, w = image.shape[:2]
+    return np.pad(image, ((0, h % 2), (0, w % 2), (0, 0)), constant_values=255)
+
+
+def write_tracking_video(root: str | os.PathLike, out: str | os.PathLike | None = None, *,
+                         fps: int = VIDEO_FPS) -> Path:
+    """Write the MP4 of a sequence folder: the tracked template next to each frame's scan.
+
+    Frames are read, rendered and encoded one at a time (memory does not grow
+    with the sequence). The file appears only when complete.
+
+    Args:
+        root: the sequence folder (holds ``tracks.npz``).
+        out: the video's path (default ``root/tracks.mp4``).
+        fps: frames per second.
+
+    Returns:
+        The video's path.
+    """
+    import imageio_ffmpeg
+
+    root = Path(root)
+    tracks = read_tracks(root / "tracks.npz")
+    out = Path(out) if out is not None else root / "tracks.mp4"
+    if not out.parent.is_dir():
+        raise InputError(f"cannot write {out}: directory {out.parent} does not exist")
+    camera, center, half, first = sequence_camera(tracks)
+    colors = sequence_template_colors(root, tracks, first)
+    tmp = out.with_name(f".{out.name}.tmp.mp4")
+    writer = None
+    try:
+        for index, positions in enumerate(iter_track_positions(tracks)):
+            name = tracks.frames[index]
+            image = _even(render.tracking_frame(positions, tracks.faces, colors, tracks.visible[index], camera,
+                                                center, half, scan=_frame_scan(root, name, colors),
+                                                title=f"{name}  ({index + 1}/{tracks.n_frames})"))
+            if writer is None:
+                writer = imageio_ffmpeg.write_frames(str(tmp), (image.shape[1], image.shape[0]), fps=fps,
+                                                     codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2,
+                                                     quality=7)
+                writer.send(None)
+            writer.send(np.ascontiguousarray(image))
+        writer.close()
+        writer = None
+        os.replace(tmp, out)
+    finally:
+        if writer is not None:
+            writer.close()
+        tmp.unlink(missing_ok=True)
+    return out
