@@ -232,6 +232,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from . import pictures
+
+    _check_output_path(args.out, "--out")
+    print(pictures.write_viewer(Path(args.dir), args.out))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -290,6 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("dir", help="a run folder written by `scanmatch run`")
     d.add_argument("--out", help="the picture's path (default DIR/contact_sheet.png or DIR/tracks.mp4)")
     d.set_defaults(func=_cmd_render)
+
+    v = sub.add_parser("view", help="write a self-contained HTML page to look at a run folder in a browser "
+                                    "(orbit, pick a point to see its match, step through frames)")
+    v.add_argument("dir", help="a run folder written by `scanmatch run` (one scan, or a sequence with tracks.npz)")
+    v.add_argument("--out", help="the page's path (default DIR/view.html)")
+    v.set_defaults(func=_cmd_view)
 
 
     return parser

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io, render
+from . import io, render, view
 from .errors import InputError
 from .export import correspondence_colors
 from .mesh import Mesh
@@ -354,3 +354,95 @@ def write_tracking_video(root: str | os.PathLike, out: str | os.PathLike | None 
             writer.close()
         tmp.unlink(missing_ok=True)
     return out
+
+
+# ---------------------------------------------------------------- the viewer page
+
+#: A template vertex the map does not hit is shown at the match of a hit one at most this far away, as a
+#: fraction of the template's largest extent (a few vertex spacings of a remeshed body); farther, it is
+#: "not seen on the scan".
+MATCH_SEARCH_FRACTION = 0.02
+
+
+def _scan_viewer_data(folder: Path) -> dict:
+    run = read_scan_run(folder)
+    template, mesh = run.template, run.mesh
+    camera = render.body_frame(template.vertices)
+    on_scan = folder / "template_on_scan.npz"
+    if on_scan.is_file() and run.template_visible is not None:
+        with np.load(on_scan, allow_pickle=False) as npz:
+            positions = np.asarray(npz["positions"], dtype=float)
+        if positions.shape != (template.n_vertices, 3):
+            raise InputError(f"{on_scan}: 'positions' has shape {positions.shape}, expected "
+                             f"{(template.n_vertices, 3)}")
+        found = run.template_visible & np.isfinite(positions).all(axis=1)
+    else:
+        radius = MATCH_SEARCH_FRACTION * float(np.ptp(template.vertices, axis=0).max())
+        positions, found = view.template_on_scan_from_map(template.vertices, mesh.vertices, run.mesh_map, radius)
+    quant = view.quant_box(template.vertices)
+    faces, kind = view.packed_faces(template.faces)
+    visible = run.template_visible if run.template_visible is not None else np.ones(template.n_vertices, bool)
+    return {
+        "title": folder.resolve().name, "fps": view.PLAY_FPS, "radius": render.view_half_height(template.vertices,
+                                                                                        mesh.vertices),
+        "camera": {"up": camera[1].tolist(), "toward": camera[2].tolist()},
+        "centers": {"template": render.box_center(template.vertices).tolist(),
+                    "scan": render.box_center(mesh.vertices).tolist()},
+        "template": {"n_vertices": template.n_vertices, "faces": faces, "faces_type": kind,
+                     "colors": view.pack(np.rint(255 * correspondence_colors(template.vertices)), "u1"),
+                     "quant": quant, "positions": [view.pack(view.quantise(template.vertices, quant), "<u2")]},
+        "frames": [{"name": folder.resolve().name, "visible": view.pack(visible, "u1"),
+                    "scan": view.scan_block(mesh.vertices, mesh.faces, run.mesh_map),
+                    "match": view.match_block(positions, found)}],
+    }
+
+
+def _sequence_viewer_data(root: Path) -> dict:
+    tracks = read_tracks(root / "tracks.npz")
+    camera, center, half, first = sequence_camera(tracks)
+    colors = sequence_template_colors(root, tracks, first)
+    quant = {"lo": (center - half * 1.5).tolist(), "step": [3 * half / 65535.0] * 3}
+    faces, kind = view.packed_faces(tracks.faces)
+    previous = np.full((tracks.n_vertices, 3), 32768, np.uint16)  # the box's middle, for never-seen points
+    blobs, frames = [], []
+    zero = np.zeros_like(previous)
+    for index, positions in enumerate(iter_track_positions(tracks)):
+        finite = np.isfinite(positions).all(axis=1)
+        # A point without a position keeps its last one, so that its triangles do not fly off.
+        current = np.where(finite[:, None], view.quantise(positions, quant), previous)
+        blobs.append(view.pack(current - (previous if index else zero), "<u2"))
+        previous = current
+        name = tracks.frames[index]
+        folder = frame_folder(root, name)
+        scan = None
+        if folder is not None and (folder / "mesh_to_template.map").is_file():
+            mesh = io.read_mesh(folder / "mesh.ply")
+            mesh_map = io.read_map(folder / "mesh_to_template.map", n_expected=mesh.n_vertices,
+                                   n_target=tracks.n_vertices)
+            scan = view.scan_block(mesh.vertices, mesh.faces, mesh_map)
+        frames.append({"name": name, "visible": view.pack(tracks.visible[index] & finite, "u1"), "scan": scan})
+    return {
+        "title": root.resolve().name, "fps": view.PLAY_FPS, "radius": half,
+        "camera": {"up": camera[1].tolist(), "toward": camera[2].tolist()},
+        "centers": {"template": center.tolist(), "scan": center.tolist()},
+        "template": {"n_vertices": tracks.n_vertices, "faces": faces, "faces_type": kind,
+                     "colors": view.pack(np.rint(255 * colors), "u1"), "quant": quant, "positions": blobs},
+        "frames": frames,
+    }
+
+
+def write_viewer(folder: str | os.PathLike, out: str | os.PathLike | None = None) -> Path:
+    """Write the HTML viewer of a run folder (one scan, or a sequence with ``tracks.npz``); returns its path.
+
+    Args:
+        folder: the run folder.
+        out: the page's path (default ``folder/view.html``).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such folder")
+    data = _sequence_viewer_data(folder) if (folder / "tracks.npz").is_file() else _scan_viewer_data(folder)
+    path = Path(out) if out is not None else folder / "view.html"
+    with io.atomic_write(path, "w") as fh:
+        fh.write(view.page_html(data))
+    return path

@@ -114,7 +114,7 @@ def axis_name(direction: np.ndarray) -> str:
     return f"{'+' if direction[axis] >= 0 else '-'}{'xyz'[axis]}"
 
 
-def _view_box(*vertex_sets: np.ndarray) -> float:
+def view_half_height(*vertex_sets: np.ndarray) -> float:
     """Half the picture height that shows every set whole, each centred on its box (10 % margin)."""
     half = 0.0
     for v in vertex_sets:
@@ -158,7 +158,7 @@ def contact_sheet(scan_vertices: np.ndarray, scan_faces: np.ndarray, template_ve
     if template_visible is not None:
         shown_template = np.where(np.asarray(template_visible, bool)[:, None], template_colors, UNMATCHED_GREY)
     front = body_frame(template_vertices)
-    half = _view_box(scan_vertices, template_vertices)
+    half = view_half_height(scan_vertices, template_vertices)
     rows = []
     for name, camera in (("front", front), ("back", back_frame(front))):
         # The axis is named: "front" is a guess (see body_frame), the axis is a fact.

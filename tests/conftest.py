@@ -60,3 +60,13 @@ def small_run_sets(scan_inputs) -> list[str]:
             f"inputs.template_symmetry={scan_inputs['symmetry']}",
             f"inputs.scan_ground_truth={scan_inputs['gt']}", *SMALL_RUN]
     return [arg for s in sets for arg in ("--set", s)]
+
+
+@pytest.fixture(scope="session")
+def finished_scan_run(small_run_sets, tmp_path_factory) -> Path:
+    """The folder of a finished small pipeline run on :func:`scan_inputs` (for tests that read run folders)."""
+    from scanmatch.cli import main
+
+    out = tmp_path_factory.mktemp("finished_scan_run")
+    assert main(["run", str(REPO / "pipelines" / "scan_to_template.yaml"), "--out", str(out), *small_run_sets]) == 0
+    return out

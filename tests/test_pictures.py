@@ -100,26 +100,19 @@ def test_unmatched_scan_vertices_are_grey(body):
 
 # ---------------------------------------------------------------- the pipeline writes the sheet
 
-@pytest.fixture(scope="module")
-def scan_run(small_run_sets, tmp_path_factory):
-    """A finished small pipeline run (the shared generated scan)."""
-    out = tmp_path_factory.mktemp("picture_run")
-    assert main(["run", str(REPO / "pipelines" / "scan_to_template.yaml"), "--out", str(out),
-                 *small_run_sets]) == 0
-    return out
-
-
-def test_every_run_writes_its_contact_sheet_and_the_template_path(scan_run, scan_inputs, tmp_path, monkeypatch):
+def test_every_run_writes_its_contact_sheet_and_the_template_path(finished_scan_run, scan_inputs, tmp_path,
+                                                                   monkeypatch):
     from PIL import Image
 
-    sheet = np.asarray(Image.open(scan_run / "contact_sheet.png"))
+    run = finished_scan_run
+    sheet = np.asarray(Image.open(run / "contact_sheet.png"))
     assert sheet.ndim == 3 and sheet.shape[0] > 600 and sheet.shape[1] >= 720
-    report = json.loads((scan_run / "report.json").read_text())
+    report = json.loads((run / "report.json").read_text())
     assert Path(report["template_file"]).is_absolute()
     assert Path(report["template_file"]).samefile(scan_inputs["template"])
     # Re-rendered from the folder alone, from another directory, it is the same picture.
     monkeypatch.chdir(tmp_path)
-    assert main(["render", str(scan_run), "--out", str(tmp_path / "again.png")]) == 0
+    assert main(["render", str(run), "--out", str(tmp_path / "again.png")]) == 0
     again = np.asarray(Image.open(tmp_path / "again.png"))
     assert again.shape == sheet.shape and np.abs(again.astype(int) - sheet).mean() < 1.0
 
