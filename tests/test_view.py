@@ -17,6 +17,7 @@ from test_pictures import write_sequence
 from data_tools.humanoid import named_pose, pose_body, rest_body
 from scanmatch import io, pictures, view
 from scanmatch.cli import main
+from scanmatch.errors import InputError
 from scanmatch.mesh import Mesh
 
 
@@ -124,10 +125,8 @@ def red_pixels(image: np.ndarray) -> int:
 def test_a_single_scan_page_draws_both_meshes_and_a_pick_marks_the_match(browser, tmp_path):
     template, skeleton = rest_body(target_vertices=2000)
     posed = pose_body(template, skeleton, named_pose("walk"))
-    io.write_mesh(tmp_path / "template.ply", template)
-    io.write_json(tmp_path / "report.json", {"template_file": str(tmp_path / "template.ply")})
-    io.write_mesh(tmp_path / "mesh.ply", posed)  # the scan: the posed body, matched exactly
-    io.write_map(tmp_path / "mesh_to_template.map", np.arange(template.n_vertices))
+    # The scan: the posed body, matched exactly.
+    single_scan_folder(tmp_path, template, posed, np.arange(template.n_vertices))
     assert main(["view", str(tmp_path)]) == 0
     page = open_page(browser, tmp_path / "view.html")
     before = screenshot(page)
@@ -203,3 +202,44 @@ def test_a_pick_where_the_scan_has_nothing_says_so(browser, tmp_path):
     assert "not seen on this scan" in page.text_content("#info")
     assert page.evaluate("window.scanmatchViewer.markerState()")["scan"]["match"] is None
     page.close()
+
+
+def single_scan_folder(root: Path, template: Mesh, scan: Mesh, mesh_map: np.ndarray) -> Path:
+    io.write_mesh(root / "template.ply", template)
+    io.write_json(root / "report.json", {"template_file": str(root / "template.ply")})
+    io.write_mesh(root / "mesh.ply", scan)
+    io.write_map(root / "mesh_to_template.map", mesh_map)
+    return root
+
+
+def test_a_template_on_scan_file_gives_the_template_side_its_points_and_coverage(tmp_path):
+    template, _ = rest_body(target_vertices=1000)
+    single_scan_folder(tmp_path, template, template, np.arange(template.n_vertices))
+    # Points deliberately off the map's answer (shifted), so that the page can only have them from the file.
+    on_scan = template.vertices + [0.0, 0.0, 0.01]
+    visible = template.vertices[:, 1] > 0.9
+    on_scan[~visible] = np.nan
+    np.savez(tmp_path / "template_on_scan.npz", positions=on_scan.astype(np.float32), visible=visible,
+             face=np.zeros(template.n_vertices, np.int64), barycentric=np.full((template.n_vertices, 3), 1 / 3),
+             confidence=np.ones(template.n_vertices))
+    data = pictures._scan_viewer_data(tmp_path)
+    frame = data["frames"][0]
+    found = unpack(frame["match"]["found"], "u1").astype(bool)
+    assert (found == visible).all()
+    q = unpack(frame["match"]["positions"], "<u2").reshape(-1, 3)
+    back = np.asarray(frame["match"]["quant"]["lo"]) + q * np.asarray(frame["match"]["quant"]["step"])
+    np.testing.assert_allclose(back[visible], on_scan[visible], atol=1e-4)
+    assert (unpack(frame["visible"], "u1").astype(bool) == visible).all()
+    # The contact sheet greys what the scan does not cover; a file for another template is refused.
+    pictures.write_contact_sheet(tmp_path, template, np.arange(template.n_vertices), template)
+    np.savez(tmp_path / "template_on_scan.npz", visible=np.ones(5, bool))
+    with pytest.raises(InputError, match="'visible' has shape"):
+        pictures.write_contact_sheet(tmp_path, template, np.arange(template.n_vertices), template)
+
+
+def test_view_of_a_folder_that_is_no_run_fails_in_one_line(tmp_path, capsys):
+    assert main(["view", str(tmp_path / "missing")]) == 2
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert "no such folder" in err[0] and "not a scanmatch run folder" in err[1]
+    assert not list(tmp_path.iterdir())
