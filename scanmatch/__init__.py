@@ -24,6 +24,8 @@ Modules, one concept each:
 - ``parallel``: side jobs in a forked child (the commands' second core)
 - ``config`` / ``pipeline`` / ``export``: the YAML pipeline, its stages, its files
 - ``bench``: the benchmarks; ``cli``: the ``scanmatch`` command
+- ``render`` / ``view`` / ``pictures``: contact sheets and tracking videos as image arrays, the HTML viewer
+  page, and the readers and writers of both
 
 Names are imported on first use, so ``import scanmatch`` (and
 ``scanmatch --version``) does not load numpy, scipy or Open3D.

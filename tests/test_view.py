@@ -243,3 +243,18 @@ def test_view_of_a_folder_that_is_no_run_fails_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.splitlines()
     assert "no such folder" in err[0] and "not a scanmatch run folder" in err[1]
     assert not list(tmp_path.iterdir())
+
+
+def test_the_viewer_reads_a_real_pipeline_run(finished_scan_run, tmp_path):
+    page_path = pictures.write_viewer(finished_scan_run, tmp_path / "run.html")
+    data = pictures._scan_viewer_data(finished_scan_run)
+    frame = data["frames"][0]
+    mesh = io.read_mesh(finished_scan_run / "mesh.ply")
+    mesh_map = io.read_map(finished_scan_run / "mesh_to_template.map")
+    assert (unpack(frame["scan"]["map"], "<i4") == mesh_map).all()
+    # The scan covers the front of the body, whose template vertices find a point on it.
+    found = unpack(frame["match"]["found"], "u1").astype(bool)
+    assert 0.3 < found.mean() <= 1.0
+    face_dtype = {"u16": "<u2", "u32": "<u4"}[frame["scan"]["faces_type"]]
+    assert len(unpack(frame["scan"]["faces"], face_dtype)) == 3 * len(mesh.faces)
+    assert page_path.stat().st_size < 5 * 2**20
