@@ -48,11 +48,13 @@ def build_sequence(data: Path, out: Path, n_frames: int) -> None:
         io.write_json(folder / "report.json", {"template_file": str((out / "template.ply").resolve())})
 
 
-#: Runs one scanmatch command and prints its own peak resident memory (KiB) as the last line of stderr.
-_MEASURED = ("import resource, sys\n"
+#: Runs one scanmatch command and prints its peak resident memory (KiB) as the last line of stderr. VmHWM
+#: is that of the process' own address space; getrusage's ru_maxrss would keep the parent's peak across exec.
+_MEASURED = ("import re, sys\n"
              "from scanmatch.cli import main\n"
              "code = main(sys.argv[1:])\n"
-             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+             "status = open('/proc/self/status').read()\n"
+             "print(re.search(r'VmHWM:\\s*(\\d+)', status).group(1), file=sys.stderr)\n"
              "sys.exit(code)\n")
 
 
