@@ -293,6 +293,33 @@ def _cmd_cache(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from . import pictures
+
+    _check_output_path(args.out, "--out")
+    folder = Path(args.dir)
+    if (folder / "tracks.npz").is_file():
+        path = pictures.write_tracking_video(folder, args.out)
+    else:
+        run = pictures.read_scan_run(folder)
+        path = Path(args.out) if args.out else folder / "contact_sheet.png"
+        pictures.write_png(path, pictures.sheet_of_run(run, title=folder.resolve().name))
+    print(path)
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from . import pictures
+
+    _check_output_path(args.out, "--out")
+    print(pictures.write_viewer(Path(args.dir), args.out))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -364,6 +391,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--older-than", metavar="DATE", help="prune: only files written before DATE (2026-12-01)")
     c.add_argument("--dry-run", action="store_true", help="prune: say what would be deleted, delete nothing")
     c.set_defaults(func=_cmd_cache)
+    d = sub.add_parser("render", help="pictures of a run folder: contact_sheet.png (one scan) or tracks.mp4 "
+                                      "(a sequence: the folder holds tracks.npz)")
+    d.add_argument("dir", help="a run folder written by `scanmatch run`")
+    d.add_argument("--out", help="the picture's path (default DIR/contact_sheet.png or DIR/tracks.mp4)")
+    d.set_defaults(func=_cmd_render)
+
+    v = sub.add_parser("view", help="write a self-contained HTML page to look at a run folder in a browser "
+                                    "(orbit, pick a point to see its match, step through frames)")
+    v.add_argument("dir", help="a run folder written by `scanmatch run` (one scan, or a sequence with tracks.npz)")
+    v.add_argument("--out", help="the page's path (default DIR/view.html)")
+    v.set_defaults(func=_cmd_view)
+
 
     return parser
 

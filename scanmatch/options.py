@@ -192,6 +192,9 @@ class ExportOptions:
                                ge=64, le=8192)
     scan_colors: bool = option(True, "when the scan has per-point RGB: bake it into the template's texture space "
                                      "(template_scan_colors.png, unseen texels transparent, and a mask)")
+    # On by default: a picture is what a person checks first, and it costs about a second.
+    contact_sheet: bool = option(True, "write contact_sheet.png: scan and template side by side, front and back, "
+                                       "corresponding points in the same colour")
 
 
 #: The commands (``scanmatch match``, ``run``, ``bench``) own their process, so

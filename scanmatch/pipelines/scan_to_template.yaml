@@ -31,6 +31,7 @@ export:
   corr: false
   textured: true          # mesh_textured.obj + .mtl + .png (opens textured in MeshLab and Blender)
   scan_colors: true       # a scan with RGB: its colours in the template's texture (template_scan_colors.png)
+  contact_sheet: true     # contact_sheet.png: scan and template, front and back, same colours
 
 run:
   jobs: 0                 # batch workers (0 = one per core)
