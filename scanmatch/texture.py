@@ -497,7 +497,8 @@ def template_points(scan_faces: np.ndarray, mesh_map: np.ndarray, template_verti
     tv = np.asarray(mesh_map, dtype=np.int64)[np.asarray(scan_faces, dtype=np.int64)[face]]
     blend = np.einsum("pi,pij->pj", np.asarray(bary, dtype=np.float64),
                       np.asarray(template_vertices, dtype=np.float64)[tv])
-    t_face, t_bary, _ = closest_points_on_mesh(template_vertices, template_faces, blend)
+    # The blends lie within a fraction of an edge of the surface: a few candidate faces suffice.
+    t_face, t_bary, _ = closest_points_on_mesh(template_vertices, template_faces, blend, candidates=4)
     return t_face, t_bary
 
 
@@ -619,15 +620,17 @@ def bake_seam_faces(rows: np.ndarray, scan_faces: np.ndarray, mesh_map: np.ndarr
     over = wb + wc > 1
     wb[over], wc[over] = wb[over] / (wb + wc)[over], wc[over] / (wb + wc)[over]
     local_bary = np.stack([1 - wb - wc, wb, wc], axis=1)                         # (cell^2, 3)
-    face = np.repeat(rows, cell * cell)
-    bary = np.tile(local_bary, (len(rows), 1))
+    # Texels clamped onto the same triangle point share its colour: look each point up once.
+    unique_bary, texel_point = np.unique(np.round(local_bary, 9), axis=0, return_inverse=True)
+    face = np.repeat(rows, len(unique_bary))
+    bary = np.tile(unique_bary, (len(rows), 1))
     t_face, t_bary = template_points(scan_faces, mesh_map, atlas.vertices, atlas.faces, face, bary)
     uv = np.einsum("pi,pij->pj", t_bary, atlas.texture.face_uv[t_face])
-    colours = sample_image(image, uv)
+    colours = sample_image(image, uv).reshape(len(rows), len(unique_bary), -1)[:, texel_point.ravel()]
     out = np.zeros((height, width, image.shape[2]), dtype=np.uint8)
     ys = (np.repeat(y0, cell * cell) + np.tile(ty.ravel(), len(rows)))
     xs = (np.repeat(x0, cell * cell) + np.tile(tx.ravel(), len(rows)))
-    out[ys, xs] = np.clip(np.rint(colours), 0, 255).astype(np.uint8)
+    out[ys, xs] = np.clip(np.rint(colours.reshape(len(ys), -1)), 0, 255).astype(np.uint8)
     return face_uv, out
 
 
@@ -637,7 +640,7 @@ def _seam_cell_size(rows: np.ndarray, scan_faces: np.ndarray, mesh_map: np.ndarr
     area = 0.5 * np.linalg.norm(np.cross(xyz[:, 1] - xyz[:, 0], xyz[:, 2] - xyz[:, 0]), axis=1)
     texels_per_length = float(np.median(atlas.layout.uv_per_length)) * max(atlas.texture.image.shape[:2])
     leg = np.sqrt(2 * max(float(np.median(area)), 1e-30)) * texels_per_length  # right triangle of that area
-    return int(np.clip(np.ceil(leg) + 3, 6, 16))
+    return int(np.clip(np.ceil(leg) + 3, 6, 12))
 
 
 # --------------------------------------------------------------------------- #
