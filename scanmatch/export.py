@@ -165,8 +165,9 @@ def export_textured(out: Path, mesh: Mesh, mesh_map: np.ndarray, atlas, *, point
                     colors: np.ndarray | None = None, textured: bool = True) -> dict:
     """Write the scan textured through its map (and the scanner's colours in the template's texture).
 
-    Files, each written atomically; the OBJ last, so that an OBJ on disk
-    always finds its MTL and images:
+    Files, each written atomically; a previous OBJ is removed first and the
+    new one written last, so that an OBJ on disk always finds its own MTL
+    and images:
 
     - ``mesh_textured.png`` (the template's image), ``mesh_textured_seams.png``
       (the seam-straddling faces, baked; only when there are any),
@@ -189,6 +190,9 @@ def export_textured(out: Path, mesh: Mesh, mesh_map: np.ndarray, atlas, *, point
     scan_texture = tx.texture_scan(mesh.faces, mesh_map, atlas)
     figures = {"straddling_faces": scan_texture.straddling, "generated_template_texture": atlas.generated}
     if textured:
+        # A previous run's OBJ goes first: interrupted from here on, the folder holds no OBJ rather
+        # than an old one whose seam cells no longer match a new seam image.
+        (out / TEXTURED_OBJ).unlink(missing_ok=True)
         image = atlas.texture.image
         source = Path(atlas.texture.image_path) if atlas.texture.image_path else None
         if source is not None and source.suffix.lower() == ".png":

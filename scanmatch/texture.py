@@ -652,7 +652,7 @@ GUTTER_TEXELS = 4
 #: Grid lines of the default texture: spacing as a fraction of the template's largest extent ...
 GRID_SPACING = 0.05
 #: ... and line width as a fraction of the spacing.
-GRID_LINE_WIDTH = 0.08
+GRID_LINE_WIDTH = 0.04
 
 
 def generated_atlas(vertices: np.ndarray, faces: np.ndarray, size: int) -> np.ndarray:
@@ -714,7 +714,7 @@ def cached_default_texture(vertices: np.ndarray, faces: np.ndarray, face_uv: np.
     from .laplacian import default_cache_dir, mesh_hash
 
     uv_key = "generated" if face_uv is None else mesh_hash(np.asarray(face_uv).reshape(-1, 3), np.zeros((0, 3)))
-    key = mesh_hash(vertices, faces, "texture-v1", int(size), uv_key)
+    key = mesh_hash(vertices, faces, "texture-v2", int(size), uv_key)
     path = Path(cache_dir or default_cache_dir()) / f"texture-{key}.npz"
     try:
         with np.load(path, allow_pickle=False) as data:

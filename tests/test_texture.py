@@ -209,3 +209,21 @@ def test_faust_same_person_poses_textured_through_ground_truth(shared_data, tmp_
                                   atlas, scan.vertices[rows_s], gt_face, gt_bary, mesh_map[rows_s], samples=500)
     assert figures["straddling_faces"] == 0
     assert figures["texture_error_x100"] <= 1.1 * figures["map_error_x100"] + 0.5
+
+
+def test_interrupted_export_leaves_no_stale_obj(tmp_path, cylinder_atlas, monkeypatch):
+    atlas = cylinder_atlas
+    vertices, faces = rotated_coarse_cylinder()
+    mesh_map = cKDTree(atlas.vertices).query(vertices)[1]
+    export.export_textured(tmp_path, Mesh(vertices, faces), mesh_map, atlas)
+    assert (tmp_path / "mesh_textured.obj").is_file()
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(io, "write_textured_obj", killed)
+    with pytest.raises(KeyboardInterrupt):
+        export.export_textured(tmp_path, Mesh(atlas.vertices, atlas.faces), np.arange(len(atlas.vertices)), atlas)
+    # No OBJ whose seam cells could point into a newer seam image, and no temporary files.
+    assert not (tmp_path / "mesh_textured.obj").exists()
+    assert not list(tmp_path.glob(".*.tmp"))
