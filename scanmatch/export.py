@@ -210,7 +210,8 @@ def export_textured(out: Path, mesh: Mesh, mesh_map: np.ndarray, atlas, *, point
     if points is not None and colors is not None:
         h, w = atlas.texture.image.shape[:2]
         rgba, seen = tx.bake_scan_colors(mesh.vertices, mesh.faces, scan_texture.face_uv,
-                                         scan_texture.face_material == 0, points, colors, h, w)
+                                         scan_texture.face_material == 0, points, colors, h, w,
+                                         mesh_map=mesh_map, atlas=atlas)
         io.write_png(out / SCAN_COLORS_IMAGE, rgba)
         io.write_png(out / SCAN_COLORS_MASK, seen)
         atlas_texels, _ = tx.rasterize_uv(atlas.texture.face_uv, h, w)

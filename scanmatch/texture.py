@@ -746,15 +746,20 @@ SCAN_COLOUR_REACH = 3.0
 
 def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv: np.ndarray, use: np.ndarray,
                      points: np.ndarray, colors: np.ndarray, height: int, width: int,
-                     max_distance: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     max_distance: float | None = None, *, mesh_map: np.ndarray | None = None,
+                     atlas: TemplateAtlas | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The scan's per-point colours baked into the template's texture space (one image per scan or frame).
 
     Every texel covered by a scan face (drawn at its template UVs, as
     :func:`texture_scan` gives them) shows the scan surface point under it;
     its colour is the inverse-distance blend of the nearest scanner points.
-    Texels no scan face covers (parts of the template the scan does not
-    see, and the thin bands of seam-straddling faces) and texels whose
-    nearest scanner point is farther than ``max_distance`` are unseen.
+    With ``mesh_map`` and ``atlas``, the texels under seam-straddling faces
+    (which have no template UVs) are filled too: a texel's template point
+    is located on the straddling faces' template triangles (their corners'
+    matched template vertices) and shows the scan point with the same
+    weights. Texels no scan face covers (parts of the template the scan
+    does not see) and texels whose nearest scanner point is farther than
+    ``max_distance`` are unseen.
 
     Args:
         scan_vertices: (vs, 3) float; scan_faces: (ms, 3) int: the scan mesh.
@@ -765,6 +770,8 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
         height, width: the template texture's size in texels.
         max_distance: farthest scanner point used, in the scan's units
             (None: :data:`SCAN_COLOUR_REACH` point spacings).
+        mesh_map: (vs,) int template vertex per scan vertex; atlas: the
+            template's (both optional: the seam bands are filled with them).
 
     Returns:
         ``rgba`` (height, width, 4) uint8, alpha 0 on unseen texels, and
@@ -772,21 +779,27 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
     """
     from scipy.spatial import cKDTree
 
+    scan_vertices = np.asarray(scan_vertices, dtype=np.float64)
+    scan_faces = np.asarray(scan_faces, dtype=np.int64)
     points = np.asarray(points, dtype=np.float64)
     colors = np.asarray(colors, dtype=np.float64)
-    rows = np.flatnonzero(np.asarray(use, dtype=bool))
+    use = np.asarray(use, dtype=bool)
+    rows = np.flatnonzero(use)
     face, bary = rasterize_uv(np.asarray(face_uv, dtype=np.float64)[rows], height, width)
     covered = face >= 0
-    surface = np.einsum("pi,pij->pj", bary[covered],
-                        np.asarray(scan_vertices, dtype=np.float64)[np.asarray(scan_faces)[rows[face[covered]]]])
+    surface = np.full((height, width, 3), np.nan)
+    surface[covered] = np.einsum("pi,pij->pj", bary[covered], scan_vertices[scan_faces[rows[face[covered]]]])
+    if mesh_map is not None and atlas is not None and (~use).any():
+        _fill_seam_bands(surface, covered, scan_vertices, scan_faces[~use], np.asarray(mesh_map), atlas)
+        covered = np.isfinite(surface[..., 0])
     tree = cKDTree(points)
     if max_distance is None:
         # The 4th neighbour's distance: a spacing that tolerates the uneven sampling of real scanners.
         spacing = float(np.median(tree.query(points[:: max(1, len(points) // 20000)], k=5)[0][:, -1]))
         max_distance = SCAN_COLOUR_REACH * spacing
     k = int(min(4, len(points)))
-    dist, near = tree.query(surface, k=k)
-    dist, near = dist.reshape(len(surface), k), near.reshape(len(surface), k)
+    dist, near = tree.query(surface[covered], k=k)
+    dist, near = dist.reshape(-1, k), near.reshape(-1, k)
     weight = 1.0 / np.maximum(dist, 1e-12)
     weight[dist > max_distance] = 0
     total = weight.sum(axis=1)
@@ -800,6 +813,29 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
     rgba[covered] = np.clip(np.rint(texels * 255), 0, 255).astype(np.uint8)
     rgba[~seen] = 0
     return rgba, seen
+
+
+#: A template texel belongs to a straddling face when its template point lies within this fraction of the
+#: face's longest template edge of the face's template triangle (the surface bends away from the chord).
+SEAM_FILL_REACH = 0.25
+
+
+def _fill_seam_bands(surface: np.ndarray, covered: np.ndarray, scan_vertices: np.ndarray, seam_faces: np.ndarray,
+                     mesh_map: np.ndarray, atlas: TemplateAtlas) -> None:
+    """Give the template texels under seam-straddling scan faces their scan point (``surface`` in place)."""
+    h, w = covered.shape
+    t_face, t_bary = rasterize_uv(atlas.texture.face_uv, h, w)
+    todo = (t_face >= 0) & ~covered
+    if not todo.any():
+        return
+    texel_point = np.einsum("pi,pij->pj", t_bary[todo], atlas.vertices[atlas.faces[t_face[todo]]])
+    triangles = atlas.vertices[mesh_map[seam_faces]]                               # (q, 3, 3)
+    soup = np.arange(3 * len(seam_faces)).reshape(-1, 3)
+    which, weights, dist = closest_points_on_mesh(triangles.reshape(-1, 3), soup, texel_point, candidates=4)
+    longest = np.linalg.norm(triangles - np.roll(triangles, -1, axis=1), axis=2).max(axis=1)
+    near = dist <= SEAM_FILL_REACH * longest[which] + 1e-12
+    rows, cols = np.nonzero(todo)
+    surface[rows[near], cols[near]] = np.einsum("pi,pij->pj", weights[near], scan_vertices[seam_faces[which[near]]])
 
 
 def exported_template_points(scan_faces: np.ndarray, mesh_map: np.ndarray, scan_texture: ScanTexture,

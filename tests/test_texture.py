@@ -19,9 +19,9 @@ def cylinder_atlas():
     return tx.prepare_template_atlas(vertices, faces, tx.MeshTexture(face_uv, checker(128)))
 
 
-def rotated_coarse_cylinder(degrees: float = 10.0):
+def rotated_coarse_cylinder(degrees: float = 10.0, n_around: int = 6):
     """A coarser cylinder turned so that some of its faces span the template's seam (at angle 0)."""
-    vertices, faces, _ = seamed_cylinder(6, 3)
+    vertices, faces, _ = seamed_cylinder(n_around, 3)
     a = np.radians(degrees)
     turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     return vertices @ turn.T, faces
@@ -164,9 +164,10 @@ def test_export_textured_files_round_trip(tmp_path, cylinder_atlas):
     vertices, faces = rotated_coarse_cylinder()
     mesh = Mesh(vertices, faces)
     mesh_map = cKDTree(atlas.vertices).query(vertices)[1]
-    points = vertices + 0.001
-    figures = export.export_textured(tmp_path, mesh, mesh_map, atlas, points=points, colors=np.full((len(points), 3),
-                                                                                                   0.5))
+    angle, height = np.random.default_rng(0).uniform(0, 2 * np.pi, (2, 20000))
+    points = np.stack([np.cos(angle), np.sin(angle), height / 2], axis=1)  # the scanner saw the lower half
+    figures = export.export_textured(tmp_path, mesh, mesh_map, atlas, points=points,
+                                     colors=np.full((len(points), 3), 0.5))
     assert figures["straddling_faces"] == 6 and 0 < figures["scan_colors_seen_fraction"] < 1
     names = {p.name for p in tmp_path.iterdir()}
     assert {"mesh_textured.obj", "mesh_textured.mtl", "mesh_textured.png", "mesh_textured_seams.png",
@@ -227,3 +228,26 @@ def test_interrupted_export_leaves_no_stale_obj(tmp_path, cylinder_atlas, monkey
     # No OBJ whose seam cells could point into a newer seam image, and no temporary files.
     assert not (tmp_path / "mesh_textured.obj").exists()
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_scanner_colours_fill_the_seam_bands(cylinder_atlas):
+    """Under seam-straddling faces (no template UVs) the scanner's colours still reach the template."""
+    atlas = cylinder_atlas
+    vertices, faces = rotated_coarse_cylinder(n_around=12)
+    mesh_map = cKDTree(atlas.vertices).query(vertices)[1]
+    result = tx.texture_scan(faces, mesh_map, atlas)
+    assert result.straddling > 0
+    rng = np.random.default_rng(0)
+    angle, height = rng.uniform(0, 2 * np.pi, 40000), rng.uniform(0, 1, 40000)
+    points = np.stack([np.cos(angle), np.sin(angle), height], axis=1)
+    colours = np.stack([height, angle / (2 * np.pi), 0 * height], axis=1)
+    use = result.face_material == 0
+    _, seen_without = tx.bake_scan_colors(vertices, faces, result.face_uv, use, points, colours, 64, 64)
+    rgba, seen = tx.bake_scan_colors(vertices, faces, result.face_uv, use, points, colours, 64, 64,
+                                     mesh_map=mesh_map, atlas=atlas)
+    near_seam = np.zeros((64, 64), dtype=bool)
+    near_seam[:, :5] = near_seam[:, -5:] = True  # u within 0.08 of the seam
+    assert seen_without[near_seam].mean() < 0.6 and seen.all()
+    u = np.broadcast_to((np.arange(64) + 0.5) / 64, (64, 64))
+    error = np.abs(rgba[..., 1] / 255 - u)
+    assert np.percentile(np.minimum(error, 1 - error)[near_seam], 95) < 0.03  # green = angle = u
