@@ -757,8 +757,9 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
     (which have no template UVs) are filled too: a texel's template point
     is located on the straddling faces' template triangles (their corners'
     matched template vertices) and shows the scan point with the same
-    weights. Texels no scan face covers (parts of the template the scan
-    does not see) and texels whose nearest scanner point is farther than
+    weights. Texels still without a scan point (parts of the template the
+    scan does not see, and gaps a many-to-one map leaves between its UV
+    triangles) and texels whose nearest scanner point is farther than
     ``max_distance`` are unseen.
 
     Args:
@@ -822,7 +823,12 @@ SEAM_FILL_REACH = 0.25
 
 def _fill_seam_bands(surface: np.ndarray, covered: np.ndarray, scan_vertices: np.ndarray, seam_faces: np.ndarray,
                      mesh_map: np.ndarray, atlas: TemplateAtlas) -> None:
-    """Give the template texels under seam-straddling scan faces their scan point (``surface`` in place)."""
+    """Give the template texels under seam-straddling scan faces their scan point (``surface`` in place).
+
+    Those faces have no template UVs: a texel no other face drew is located
+    on their template triangles (their corners' matched template vertices,
+    in 3D) and shows the scan point with the same weights.
+    """
     h, w = covered.shape
     t_face, t_bary = rasterize_uv(atlas.texture.face_uv, h, w)
     todo = (t_face >= 0) & ~covered
