@@ -672,6 +672,30 @@ def exported_scan_texture(run: Path):
     return mesh, tx.ScanTexture(face_uv, seam.astype(np.int64), seam_image, int(seam.sum()))
 
 
+def scan_colour_check(atlas, mesh: Mesh, mesh_map: np.ndarray, scan_texture, points: np.ndarray,
+                      gt_face: np.ndarray, gt_bary: np.ndarray) -> dict:
+    """Scanner colours with a known answer: each point coloured by the template texture at its ground truth.
+
+    Baked back into the template's texture space
+    (:func:`scanmatch.texture.bake_scan_colors`), a perfect map gives the
+    template's own texture on every seen texel. Returns the fraction of the
+    atlas' texels seen and the median difference (0-255, largest channel)
+    from the template's texture on them.
+    """
+    from . import texture as tx
+
+    known = gt_face >= 0
+    image = atlas.texture.image
+    colours = tx.sample_image(image, np.einsum("pi,pij->pj", gt_bary[known], atlas.texture.face_uv[gt_face[known]]))
+    h, w = image.shape[:2]
+    rgba, seen = tx.bake_scan_colors(mesh.vertices, mesh.faces, scan_texture.face_uv, scan_texture.face_material == 0,
+                                     points[known], colours[:, :3] / 255, h, w, mesh_map=mesh_map, atlas=atlas)
+    on_atlas = tx.rasterize_uv(atlas.texture.face_uv, h, w)[0] >= 0
+    difference = np.abs(rgba[..., :3].astype(np.float64) - image[..., :3]).max(axis=2)[seen & on_atlas]
+    return {"scan_colors_seen_fraction": round(float(seen[on_atlas].mean()), 4),
+            "scan_colors_median_difference": float(np.median(difference)) if difference.size else None}
+
+
 def run_texture(data: str | None, out: str, overrides: list[str] | None = None, samples: int = 5000) -> int:
     """Texture fidelity on scan pairs: does the exported textured scan show what the map says?
 
@@ -699,6 +723,7 @@ def run_texture(data: str | None, out: str, overrides: list[str] | None = None, 
         point_map = io.read_map(run / "scan_to_template.map", n_expected=len(points))
         fig = texture_fidelity(atlas.vertices, atlas.faces, mesh.vertices, mesh.faces, mesh_map, scan_texture,
                                atlas, points, gt_face, gt_bary, point_map, samples=samples)
+        fig.update(scan_colour_check(atlas, mesh, mesh_map, scan_texture, points, gt_face, gt_bary))
         row = {"pair": name, **fig, "baked_fraction": round(fig["baked_faces"] / max(fig["faces"], 1), 4),
                "pipeline_error_direct_x100": report["evaluation"]["error_direct_x100"],
                "export_seconds": report["stages"]["export"]["seconds"]}
@@ -715,6 +740,9 @@ def run_texture(data: str | None, out: str, overrides: list[str] | None = None, 
                "pairs_within_10_percent": int(sum(r["ratio"] <= 1.1 for r in rows)),
                "straddling_faces": int(sum(r["straddling_faces"] for r in rows)),
                "median_baked_fraction": round(statistics.median(r["baked_fraction"] for r in rows), 4),
+               "median_scan_colors_seen_fraction": round(statistics.median(r["scan_colors_seen_fraction"]
+                                                                           for r in rows), 4),
+               "median_scan_colors_difference": statistics.median(r["scan_colors_median_difference"] for r in rows),
                "median_export_seconds": round(statistics.median(r["export_seconds"] for r in rows), 2)}
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
