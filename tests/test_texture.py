@@ -251,3 +251,32 @@ def test_scanner_colours_fill_the_seam_bands(cylinder_atlas):
     u = np.broadcast_to((np.arange(64) + 0.5) / 64, (64, 64))
     error = np.abs(rgba[..., 1] / 255 - u)
     assert np.percentile(np.minimum(error, 1 - error)[near_seam], 95) < 0.03  # green = angle = u
+
+
+BLENDER_CHECK = """
+import bpy, sys
+path = sys.argv[sys.argv.index("--") + 1]
+bpy.ops.wm.obj_import(filepath=path)
+obj = [o for o in bpy.data.objects if o.type == "MESH"][-1]
+images = sorted(n.image.name for slot in obj.material_slots for n in slot.material.node_tree.nodes
+                if n.type == "TEX_IMAGE" and n.image and n.image.size[0] > 0)
+print("CHECK", len(obj.data.vertices), len(obj.data.polygons), len(obj.data.uv_layers), ",".join(images))
+"""
+
+
+def test_textured_obj_opens_in_blender(tmp_path, cylinder_atlas):
+    """Blender's own OBJ importer (headless) finds the UVs and loads both images; skipped without Blender."""
+    import shutil
+    import subprocess
+
+    blender = shutil.which("blender")
+    if blender is None:
+        pytest.skip("blender is not installed")
+    vertices, faces = rotated_coarse_cylinder()
+    export.export_textured(tmp_path, Mesh(vertices, faces), cKDTree(cylinder_atlas.vertices).query(vertices)[1],
+                           cylinder_atlas)
+    (tmp_path / "check.py").write_text(BLENDER_CHECK)
+    done = subprocess.run([blender, "-b", "--factory-startup", "--python", str(tmp_path / "check.py"), "--",
+                           str(tmp_path / "mesh_textured.obj")], capture_output=True, text=True, timeout=300)
+    line = next(ln for ln in done.stdout.splitlines() if ln.startswith("CHECK"))
+    assert line == f"CHECK {len(vertices)} {len(faces)} 1 mesh_textured.png,mesh_textured_seams.png"
