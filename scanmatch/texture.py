@@ -497,7 +497,8 @@ def template_points(scan_faces: np.ndarray, mesh_map: np.ndarray, template_verti
     tv = np.asarray(mesh_map, dtype=np.int64)[np.asarray(scan_faces, dtype=np.int64)[face]]
     blend = np.einsum("pi,pij->pj", np.asarray(bary, dtype=np.float64),
                       np.asarray(template_vertices, dtype=np.float64)[tv])
-    t_face, t_bary, _ = closest_points_on_mesh(template_vertices, template_faces, blend)
+    # The blends lie within a fraction of an edge of the surface: a few candidate faces suffice.
+    t_face, t_bary, _ = closest_points_on_mesh(template_vertices, template_faces, blend, candidates=4)
     return t_face, t_bary
 
 
@@ -619,15 +620,17 @@ def bake_seam_faces(rows: np.ndarray, scan_faces: np.ndarray, mesh_map: np.ndarr
     over = wb + wc > 1
     wb[over], wc[over] = wb[over] / (wb + wc)[over], wc[over] / (wb + wc)[over]
     local_bary = np.stack([1 - wb - wc, wb, wc], axis=1)                         # (cell^2, 3)
-    face = np.repeat(rows, cell * cell)
-    bary = np.tile(local_bary, (len(rows), 1))
+    # Texels clamped onto the same triangle point share its colour: look each point up once.
+    unique_bary, texel_point = np.unique(np.round(local_bary, 9), axis=0, return_inverse=True)
+    face = np.repeat(rows, len(unique_bary))
+    bary = np.tile(unique_bary, (len(rows), 1))
     t_face, t_bary = template_points(scan_faces, mesh_map, atlas.vertices, atlas.faces, face, bary)
     uv = np.einsum("pi,pij->pj", t_bary, atlas.texture.face_uv[t_face])
-    colours = sample_image(image, uv)
+    colours = sample_image(image, uv).reshape(len(rows), len(unique_bary), -1)[:, texel_point.ravel()]
     out = np.zeros((height, width, image.shape[2]), dtype=np.uint8)
     ys = (np.repeat(y0, cell * cell) + np.tile(ty.ravel(), len(rows)))
     xs = (np.repeat(x0, cell * cell) + np.tile(tx.ravel(), len(rows)))
-    out[ys, xs] = np.clip(np.rint(colours), 0, 255).astype(np.uint8)
+    out[ys, xs] = np.clip(np.rint(colours.reshape(len(ys), -1)), 0, 255).astype(np.uint8)
     return face_uv, out
 
 
@@ -637,7 +640,7 @@ def _seam_cell_size(rows: np.ndarray, scan_faces: np.ndarray, mesh_map: np.ndarr
     area = 0.5 * np.linalg.norm(np.cross(xyz[:, 1] - xyz[:, 0], xyz[:, 2] - xyz[:, 0]), axis=1)
     texels_per_length = float(np.median(atlas.layout.uv_per_length)) * max(atlas.texture.image.shape[:2])
     leg = np.sqrt(2 * max(float(np.median(area)), 1e-30)) * texels_per_length  # right triangle of that area
-    return int(np.clip(np.ceil(leg) + 3, 6, 16))
+    return int(np.clip(np.ceil(leg) + 3, 6, 12))
 
 
 # --------------------------------------------------------------------------- #
@@ -649,7 +652,7 @@ GUTTER_TEXELS = 4
 #: Grid lines of the default texture: spacing as a fraction of the template's largest extent ...
 GRID_SPACING = 0.05
 #: ... and line width as a fraction of the spacing.
-GRID_LINE_WIDTH = 0.08
+GRID_LINE_WIDTH = 0.04
 
 
 def generated_atlas(vertices: np.ndarray, faces: np.ndarray, size: int) -> np.ndarray:
@@ -711,7 +714,7 @@ def cached_default_texture(vertices: np.ndarray, faces: np.ndarray, face_uv: np.
     from .laplacian import default_cache_dir, mesh_hash
 
     uv_key = "generated" if face_uv is None else mesh_hash(np.asarray(face_uv).reshape(-1, 3), np.zeros((0, 3)))
-    key = mesh_hash(vertices, faces, "texture-v1", int(size), uv_key)
+    key = mesh_hash(vertices, faces, "texture-v2", int(size), uv_key)
     path = Path(cache_dir or default_cache_dir()) / f"texture-{key}.npz"
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -743,15 +746,21 @@ SCAN_COLOUR_REACH = 3.0
 
 def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv: np.ndarray, use: np.ndarray,
                      points: np.ndarray, colors: np.ndarray, height: int, width: int,
-                     max_distance: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     max_distance: float | None = None, *, mesh_map: np.ndarray | None = None,
+                     atlas: TemplateAtlas | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The scan's per-point colours baked into the template's texture space (one image per scan or frame).
 
     Every texel covered by a scan face (drawn at its template UVs, as
     :func:`texture_scan` gives them) shows the scan surface point under it;
     its colour is the inverse-distance blend of the nearest scanner points.
-    Texels no scan face covers (parts of the template the scan does not
-    see, and the thin bands of seam-straddling faces) and texels whose
-    nearest scanner point is farther than ``max_distance`` are unseen.
+    With ``mesh_map`` and ``atlas``, the texels under seam-straddling faces
+    (which have no template UVs) are filled too: a texel's template point
+    is located on the straddling faces' template triangles (their corners'
+    matched template vertices) and shows the scan point with the same
+    weights. Texels still without a scan point (parts of the template the
+    scan does not see, and gaps a many-to-one map leaves between its UV
+    triangles) and texels whose nearest scanner point is farther than
+    ``max_distance`` are unseen.
 
     Args:
         scan_vertices: (vs, 3) float; scan_faces: (ms, 3) int: the scan mesh.
@@ -762,6 +771,8 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
         height, width: the template texture's size in texels.
         max_distance: farthest scanner point used, in the scan's units
             (None: :data:`SCAN_COLOUR_REACH` point spacings).
+        mesh_map: (vs,) int template vertex per scan vertex; atlas: the
+            template's (both optional: the seam bands are filled with them).
 
     Returns:
         ``rgba`` (height, width, 4) uint8, alpha 0 on unseen texels, and
@@ -769,21 +780,27 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
     """
     from scipy.spatial import cKDTree
 
+    scan_vertices = np.asarray(scan_vertices, dtype=np.float64)
+    scan_faces = np.asarray(scan_faces, dtype=np.int64)
     points = np.asarray(points, dtype=np.float64)
     colors = np.asarray(colors, dtype=np.float64)
-    rows = np.flatnonzero(np.asarray(use, dtype=bool))
+    use = np.asarray(use, dtype=bool)
+    rows = np.flatnonzero(use)
     face, bary = rasterize_uv(np.asarray(face_uv, dtype=np.float64)[rows], height, width)
     covered = face >= 0
-    surface = np.einsum("pi,pij->pj", bary[covered],
-                        np.asarray(scan_vertices, dtype=np.float64)[np.asarray(scan_faces)[rows[face[covered]]]])
+    surface = np.full((height, width, 3), np.nan)
+    surface[covered] = np.einsum("pi,pij->pj", bary[covered], scan_vertices[scan_faces[rows[face[covered]]]])
+    if mesh_map is not None and atlas is not None and (~use).any():
+        _fill_seam_bands(surface, covered, scan_vertices, scan_faces[~use], np.asarray(mesh_map), atlas)
+        covered = np.isfinite(surface[..., 0])
     tree = cKDTree(points)
     if max_distance is None:
         # The 4th neighbour's distance: a spacing that tolerates the uneven sampling of real scanners.
         spacing = float(np.median(tree.query(points[:: max(1, len(points) // 20000)], k=5)[0][:, -1]))
         max_distance = SCAN_COLOUR_REACH * spacing
     k = int(min(4, len(points)))
-    dist, near = tree.query(surface, k=k)
-    dist, near = dist.reshape(len(surface), k), near.reshape(len(surface), k)
+    dist, near = tree.query(surface[covered], k=k)
+    dist, near = dist.reshape(-1, k), near.reshape(-1, k)
     weight = 1.0 / np.maximum(dist, 1e-12)
     weight[dist > max_distance] = 0
     total = weight.sum(axis=1)
@@ -797,6 +814,34 @@ def bake_scan_colors(scan_vertices: np.ndarray, scan_faces: np.ndarray, face_uv:
     rgba[covered] = np.clip(np.rint(texels * 255), 0, 255).astype(np.uint8)
     rgba[~seen] = 0
     return rgba, seen
+
+
+#: A template texel belongs to a straddling face when its template point lies within this fraction of the
+#: face's longest template edge of the face's template triangle (the surface bends away from the chord).
+SEAM_FILL_REACH = 0.25
+
+
+def _fill_seam_bands(surface: np.ndarray, covered: np.ndarray, scan_vertices: np.ndarray, seam_faces: np.ndarray,
+                     mesh_map: np.ndarray, atlas: TemplateAtlas) -> None:
+    """Give the template texels under seam-straddling scan faces their scan point (``surface`` in place).
+
+    Those faces have no template UVs: a texel no other face drew is located
+    on their template triangles (their corners' matched template vertices,
+    in 3D) and shows the scan point with the same weights.
+    """
+    h, w = covered.shape
+    t_face, t_bary = rasterize_uv(atlas.texture.face_uv, h, w)
+    todo = (t_face >= 0) & ~covered
+    if not todo.any():
+        return
+    texel_point = np.einsum("pi,pij->pj", t_bary[todo], atlas.vertices[atlas.faces[t_face[todo]]])
+    triangles = atlas.vertices[mesh_map[seam_faces]]                               # (q, 3, 3)
+    soup = np.arange(3 * len(seam_faces)).reshape(-1, 3)
+    which, weights, dist = closest_points_on_mesh(triangles.reshape(-1, 3), soup, texel_point, candidates=4)
+    longest = np.linalg.norm(triangles - np.roll(triangles, -1, axis=1), axis=2).max(axis=1)
+    near = dist <= SEAM_FILL_REACH * longest[which] + 1e-12
+    rows, cols = np.nonzero(todo)
+    surface[rows[near], cols[near]] = np.einsum("pi,pij->pj", weights[near], scan_vertices[seam_faces[which[near]]])
 
 
 def exported_template_points(scan_faces: np.ndarray, mesh_map: np.ndarray, scan_texture: ScanTexture,
