@@ -56,7 +56,7 @@ def find_template(folder: Path) -> Mesh | None:
 
     Tried in order: ``report.json``'s ``template_file`` (absolute, written by
     every run), its ``template`` (as given on the command line: relative to
-    the folder, then to the current directory), and ``template_colored.ply``
+    the current directory, then to the folder), and ``template_colored.ply``
     (the template's vertices and faces, in its own vertex order).
     """
     report = _read_report(folder)
@@ -112,6 +112,8 @@ def read_scan_run(folder: str | os.PathLike, template: Mesh | None = None) -> Sc
         InputError: a file of the contract is missing or inconsistent.
     """
     folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such folder")
     for name in ("mesh.ply", "mesh_to_template.map"):
         if not (folder / name).is_file():
             raise InputError(f"{folder}: no {name}: not a scanmatch run folder")

@@ -146,6 +146,8 @@
         left.match.visible = true;
         text = `scan vertex ${pick.scanVertex} matches template vertex ${m}`;
       } else text = `scan vertex ${pick.scanVertex} has no match`;
+    } else if (pick.templateVertex < 0) {
+      text = `scan vertex ${pick.scanVertex} of frame ${frames[pick.frame].name} has no match`;
     } else {
       const v = pick.templateVertex;
       left.picked.position.copy(vertexAt(tpos, v));
@@ -184,7 +186,7 @@
     if (onScan) {
       const s = nearestCorner(hits[0], frame.scan.positions);
       const m = frame.scan.map[s];
-      api.pick = { side: "scan", frame: api.frame, scanVertex: s, templateVertex: m >= 0 ? m : 0 };
+      api.pick = { side: "scan", frame: api.frame, scanVertex: s, templateVertex: m };
     } else {
       api.pick = { side: "template", templateVertex: nearestCorner(hits[0], templatePositionsOf(api.frame)) };
     }
