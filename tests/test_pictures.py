@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -27,10 +28,15 @@ def _box(size=(1.0, 2.0, 0.5)) -> Mesh:
     return Mesh(v, faces)
 
 
+@functools.cache
+def small_body() -> tuple[Mesh, object]:
+    """The generated body at rest (1500 vertices) and its skeleton, made once per test process."""
+    return rest_body(target_vertices=1500)
+
+
 @pytest.fixture(scope="module")
 def body():
-    template, skeleton = rest_body(target_vertices=1500)
-    return template, skeleton
+    return small_body()
 
 
 def test_body_frame_looks_along_the_thinnest_axis_with_the_longest_up():

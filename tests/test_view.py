@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_pictures import write_sequence
+from test_pictures import small_body, write_sequence
 
-from data_tools.humanoid import named_pose, pose_body, rest_body
+from data_tools.humanoid import named_pose, pose_body
 from scanmatch import io, pictures, view
 from scanmatch.cli import main
 from scanmatch.errors import InputError
@@ -53,7 +53,7 @@ def test_template_points_on_the_scan_from_a_many_to_one_map():
 
 
 def test_the_page_holds_everything_it_needs(tmp_path):
-    template, skeleton = rest_body(target_vertices=1000)
+    template, skeleton = small_body()
     write_sequence(tmp_path, template, skeleton, n_frames=3, scans_for=(0,))
     page = pictures.write_viewer(tmp_path).read_text(encoding="utf-8")
     # Offline: nothing is loaded from elsewhere.
@@ -123,7 +123,7 @@ def red_pixels(image: np.ndarray) -> int:
 
 
 def test_a_single_scan_page_draws_both_meshes_and_a_pick_marks_the_match(browser, tmp_path):
-    template, skeleton = rest_body(target_vertices=2000)
+    template, skeleton = small_body()
     posed = pose_body(template, skeleton, named_pose("walk"))
     # The scan: the posed body, matched exactly.
     single_scan_folder(tmp_path, template, posed, np.arange(template.n_vertices))
@@ -158,7 +158,7 @@ def test_a_single_scan_page_draws_both_meshes_and_a_pick_marks_the_match(browser
 
 
 def test_a_sequence_page_steps_through_frames_and_follows_the_pick(browser, tmp_path):
-    template, skeleton = rest_body(target_vertices=1500)
+    template, skeleton = small_body()
     positions = write_sequence(tmp_path, template, skeleton, n_frames=4, scans_for=(0, 1, 3))
     assert main(["view", str(tmp_path), "--out", str(tmp_path / "page.html")]) == 0
     page = open_page(browser, tmp_path / "page.html")
@@ -184,7 +184,7 @@ def test_a_sequence_page_steps_through_frames_and_follows_the_pick(browser, tmp_
 
 
 def test_a_pick_where_the_scan_has_nothing_says_so(browser, tmp_path):
-    template, _ = rest_body(target_vertices=1000)
+    template, _ = small_body()
     upper = np.flatnonzero(template.vertices[:, 1] > 1.0)  # the scan: the upper body only
     keep = np.zeros(template.n_vertices, bool)
     keep[upper] = True
@@ -213,7 +213,7 @@ def single_scan_folder(root: Path, template: Mesh, scan: Mesh, mesh_map: np.ndar
 
 
 def test_a_template_on_scan_file_gives_the_template_side_its_points_and_coverage(tmp_path):
-    template, _ = rest_body(target_vertices=1000)
+    template, _ = small_body()
     single_scan_folder(tmp_path, template, template, np.arange(template.n_vertices))
     # Points deliberately off the map's answer (shifted), so that the page can only have them from the file.
     on_scan = template.vertices + [0.0, 0.0, 0.01]
