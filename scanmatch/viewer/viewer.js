@@ -22,7 +22,9 @@
   }
   const T = data.template;
   const templateFaces = await unpack(T.faces, T.faces_type === "u16" ? Uint16Array : Uint32Array);
-  const templateColors = new Float32Array(await unpack(T.colors, Uint8Array)).map((c) => c / 255);
+  // The colours are sRGB (as in the coloured PLYs and the PNG); three.js lights in linear RGB.
+  const toLinear = (c) => (c <= 0.04045 ? c / 12.92 : Math.pow((c + 0.055) / 1.055, 2.4));
+  const templateColors = new Float32Array(await unpack(T.colors, Uint8Array)).map((c) => toLinear(c / 255));
   const nT = T.n_vertices;
   // Template positions per frame: uint16 deltas from the previous frame (the first from zero); the
   // running sum wraps modulo 2^16 exactly as the encoder's subtraction did.
@@ -70,12 +72,14 @@
   const controls = new THREE.OrbitControls(camera, canvas);
   controls.target.set(0, 0, 0);
   controls.update();
-  const grey = [0.72, 0.72, 0.72];
+  const grey = [0.72, 0.72, 0.72].map(toLinear);
 
   function side(center) {
     const scene = new THREE.Scene();
-    scene.add(new THREE.AmbientLight(0xffffff, 0.45));
-    const light = new THREE.DirectionalLight(0xffffff, 2.2);
+    // The contact sheets' light: 0.35 ambient plus 0.65 from a head light, so a surface facing the viewer shows
+    // its colour. three.js' Lambert divides by pi, hence the factors.
+    scene.add(new THREE.AmbientLight(0xffffff, 0.35 * Math.PI));
+    const light = new THREE.DirectionalLight(0xffffff, 0.65 * Math.PI);
     scene.add(light);
     const group = new THREE.Group();
     group.position.set(-center[0], -center[1], -center[2]);
