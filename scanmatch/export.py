@@ -88,7 +88,7 @@ def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged
         face, bary = io.vertex_map_to_corr(template.faces, mesh_map)
         io.write_corr(out / "mesh_to_template.corr", face, bary)
     if params.get("contact_sheet"):
-        # Last, so that it can show the template coverage of a template_on_scan.npz written above.
+        # Kept last: a template_on_scan.npz written before it gives the sheet the template's coverage (grey elsewhere).
         from .pictures import write_contact_sheet
 
         write_contact_sheet(out, mesh, mesh_map, template)

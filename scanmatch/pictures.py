@@ -29,9 +29,6 @@ from .errors import InputError
 from .export import correspondence_colors
 from .mesh import Mesh
 
-#: Frames per second of the tracking video.
-VIDEO_FPS = 10
-
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     """Write an (h, w, 3) uint8 RGB image as PNG, atomically."""
@@ -272,14 +269,21 @@ def sequence_template_colors(root: Path, tracks: Tracks, first_positions: np.nda
     return colors
 
 
-def _frame_scan(root: Path, name: str, template_colors: np.ndarray) -> tuple | None:
-    """(vertices, faces, colours) of a frame's scan mesh coloured through its map, or None without one."""
+def _frame_run(root: Path, name: str, n_template: int) -> tuple[Mesh, np.ndarray] | None:
+    """A frame's scan mesh and its (v,) map to the template, or None when the frame has no run folder."""
     folder = frame_folder(root, name)
     if folder is None or not (folder / "mesh_to_template.map").is_file():
         return None
     mesh = io.read_mesh(folder / "mesh.ply")
-    mesh_map = io.read_map(folder / "mesh_to_template.map", n_expected=mesh.n_vertices,
-                           n_target=len(template_colors))
+    return mesh, io.read_map(folder / "mesh_to_template.map", n_expected=mesh.n_vertices, n_target=n_template)
+
+
+def _frame_scan(root: Path, name: str, template_colors: np.ndarray) -> tuple | None:
+    """(vertices, faces, colours) of a frame's scan mesh coloured through its map, or None without one."""
+    found = _frame_run(root, name, len(template_colors))
+    if found is None:
+        return None
+    mesh, mesh_map = found
     return mesh.vertices, mesh.faces, template_colors[mesh_map]
 
 
@@ -311,7 +315,7 @@ def _even(image: np.ndarray) -> np.ndarray:
 
 
 def write_tracking_video(root: str | os.PathLike, out: str | os.PathLike | None = None, *,
-                         fps: int = VIDEO_FPS) -> Path:
+                         fps: int = render.SEQUENCE_FPS) -> Path:
     """Write the MP4 of a sequence folder: the tracked template next to each frame's scan.
 
     Frames are read, rendered and encoded one at a time (memory does not grow
@@ -382,20 +386,27 @@ def _scan_viewer_data(folder: Path) -> dict:
         radius = MATCH_SEARCH_FRACTION * float(np.ptp(template.vertices, axis=0).max())
         positions, found = view.template_on_scan_from_map(template.vertices, mesh.vertices, run.mesh_map, radius)
     quant = view.quant_box(template.vertices)
-    faces, kind = view.packed_faces(template.faces)
     visible = run.template_visible if run.template_visible is not None else np.ones(template.n_vertices, bool)
+    frame = {"name": folder.resolve().name, "visible": view.pack(visible, "u1"),
+             "scan": view.scan_block(mesh.vertices, mesh.faces, run.mesh_map),
+             "match": view.match_block(positions, found)}
+    return _page_data(folder, render.view_half_height(template.vertices, mesh.vertices), camera,
+                      (render.box_center(template.vertices), render.box_center(mesh.vertices)), template.faces,
+                      correspondence_colors(template.vertices), quant,
+                      [view.pack(view.quantise(template.vertices, quant), "<u2")], [frame])
+
+
+def _page_data(folder: Path, radius: float, camera: np.ndarray, centers: tuple[np.ndarray, np.ndarray],
+               faces: np.ndarray, colors: np.ndarray, quant: dict, positions: list[str], frames: list[dict]) -> dict:
+    """The viewer's data block (layout in :mod:`scanmatch.view`) from its parts."""
+    blob, kind = view.packed_faces(faces)
     return {
-        "title": folder.resolve().name, "fps": view.PLAY_FPS, "radius": render.view_half_height(template.vertices,
-                                                                                        mesh.vertices),
+        "title": folder.resolve().name, "fps": render.SEQUENCE_FPS, "radius": radius,
         "camera": {"up": camera[1].tolist(), "toward": camera[2].tolist()},
-        "centers": {"template": render.box_center(template.vertices).tolist(),
-                    "scan": render.box_center(mesh.vertices).tolist()},
-        "template": {"n_vertices": template.n_vertices, "faces": faces, "faces_type": kind,
-                     "colors": view.pack(np.rint(255 * correspondence_colors(template.vertices)), "u1"),
-                     "quant": quant, "positions": [view.pack(view.quantise(template.vertices, quant), "<u2")]},
-        "frames": [{"name": folder.resolve().name, "visible": view.pack(visible, "u1"),
-                    "scan": view.scan_block(mesh.vertices, mesh.faces, run.mesh_map),
-                    "match": view.match_block(positions, found)}],
+        "centers": {"template": centers[0].tolist(), "scan": centers[1].tolist()},
+        "template": {"n_vertices": len(colors), "faces": blob, "faces_type": kind,
+                     "colors": view.pack(np.rint(255 * colors), "u1"), "quant": quant, "positions": positions},
+        "frames": frames,
     }
 
 
@@ -404,7 +415,6 @@ def _sequence_viewer_data(root: Path) -> dict:
     camera, center, half, first = sequence_camera(tracks)
     colors = sequence_template_colors(root, tracks, first)
     quant = {"lo": (center - half * 1.5).tolist(), "step": [3 * half / 65535.0] * 3}
-    faces, kind = view.packed_faces(tracks.faces)
     previous = np.full((tracks.n_vertices, 3), 32768, np.uint16)  # the box's middle, for never-seen points
     blobs, frames = [], []
     zero = np.zeros_like(previous)
@@ -415,22 +425,10 @@ def _sequence_viewer_data(root: Path) -> dict:
         blobs.append(view.pack(current - (previous if index else zero), "<u2"))
         previous = current
         name = tracks.frames[index]
-        folder = frame_folder(root, name)
-        scan = None
-        if folder is not None and (folder / "mesh_to_template.map").is_file():
-            mesh = io.read_mesh(folder / "mesh.ply")
-            mesh_map = io.read_map(folder / "mesh_to_template.map", n_expected=mesh.n_vertices,
-                                   n_target=tracks.n_vertices)
-            scan = view.scan_block(mesh.vertices, mesh.faces, mesh_map)
+        found = _frame_run(root, name, tracks.n_vertices)
+        scan = None if found is None else view.scan_block(found[0].vertices, found[0].faces, found[1])
         frames.append({"name": name, "visible": view.pack(tracks.visible[index] & finite, "u1"), "scan": scan})
-    return {
-        "title": root.resolve().name, "fps": view.PLAY_FPS, "radius": half,
-        "camera": {"up": camera[1].tolist(), "toward": camera[2].tolist()},
-        "centers": {"template": center.tolist(), "scan": center.tolist()},
-        "template": {"n_vertices": tracks.n_vertices, "faces": faces, "faces_type": kind,
-                     "colors": view.pack(np.rint(255 * colors), "u1"), "quant": quant, "positions": blobs},
-        "frames": frames,
-    }
+    return _page_data(root, half, camera, (center, center), tracks.faces, colors, quant, blobs, frames)
 
 
 def write_viewer(folder: str | os.PathLike, out: str | os.PathLike | None = None) -> Path:

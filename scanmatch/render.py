@@ -25,6 +25,8 @@ import numpy as np
 UNMATCHED_GREY = np.array([0.72, 0.72, 0.72])
 #: Background of every picture, RGB in [0, 1].
 BACKGROUND = (1.0, 1.0, 1.0)
+#: Frames per second at which a sequence is played (the tracking video and the viewer's "play").
+SEQUENCE_FPS = 10
 
 
 def body_frame(vertices: np.ndarray) -> np.ndarray:

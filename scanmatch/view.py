@@ -37,9 +37,6 @@ import zlib
 
 import numpy as np
 
-#: Frames per second of the page's "play" button.
-PLAY_FPS = 10
-
 
 def pack(array: np.ndarray, dtype: str) -> str:
     """An array as base64 of its deflated little-endian bytes, in ``dtype`` (e.g. ``"<u2"``)."""
