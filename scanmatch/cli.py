@@ -219,10 +219,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from . import pictures
+    from .errors import InputError
 
     _check_output_path(args.out, "--out")
     folder = Path(args.dir)
-    if (folder / "tracks.npz").is_file():
+    sequence = (folder / "tracks.npz").is_file()
+    suffix = ".mp4" if sequence else ".png"
+    if args.out and Path(args.out).suffix.lower() != suffix:
+        kind = "a sequence is drawn as a video" if sequence else "a scan is drawn as a picture"
+        raise InputError(f"--out {args.out}: {kind}; give a {suffix} file name")
+    if sequence:
         path = pictures.write_tracking_video(folder, args.out)
     else:
         run = pictures.read_scan_run(folder)

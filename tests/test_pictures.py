@@ -211,3 +211,11 @@ def test_the_pipeline_option_turns_the_sheet_off():
     assert load_pipeline(REPO / "pipelines" / "scan_to_template.yaml", []).export.contact_sheet is True
 
 
+
+
+def test_render_refuses_an_output_name_of_the_wrong_kind(body, tmp_path, capsys):
+    template, skeleton = body
+    write_sequence(tmp_path, template, skeleton, n_frames=2, scans_for=())
+    assert main(["render", str(tmp_path), "--out", str(tmp_path / "video.png")]) == 2
+    assert "give a .mp4 file name" in capsys.readouterr().err
+    assert not list(tmp_path.glob("video*"))
