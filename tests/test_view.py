@@ -88,6 +88,7 @@ def browser():
 
 
 def open_page(browser, path: Path):
+    """The page at ``path``, loaded and drawn; ``page.errors`` collects the script errors raised in it later."""
     page = browser.new_page(viewport={"width": 1000, "height": 600})
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
@@ -96,6 +97,7 @@ def open_page(browser, path: Path):
                            timeout=60_000)
     assert page.evaluate("window.scanmatchViewer.error || null") is None, errors
     assert not errors
+    page.errors = errors
     return page
 
 
@@ -154,6 +156,7 @@ def test_a_single_scan_page_draws_both_meshes_and_a_pick_marks_the_match(browser
     np.testing.assert_allclose(page.evaluate("window.scanmatchViewer.markerState()")["template"]["match"],
                                template.vertices[picked["scanVertex"]], atol=2e-3)
     assert red_pixels(halves(screenshot(page))[0]) > 20
+    assert not page.errors
     page.close()
 
 
@@ -172,6 +175,9 @@ def test_a_sequence_page_steps_through_frames_and_follows_the_pick(browser, tmp_
     page.click("#next")
     assert page.evaluate("window.scanmatchViewer.frame") == 2
     assert "no scan mesh" in page.text_content("#frame-label")  # frame 2 has no scan folder
+    x, y = page.evaluate("p => window.scanmatchViewer.project('scan', p)", shoulder.tolist())
+    page.mouse.click(x, y)  # where the last frame's scan was: nothing to pick, the pick stays
+    assert page.evaluate("window.scanmatchViewer.pick")["templateVertex"] == vertex and not page.errors
     page.keyboard.press("ArrowRight")
     assert page.text_content("#frame-label").startswith("frame_003 (4/4)")
     # The pick follows its template vertex: the marker sits at the vertex' track in this frame.
@@ -180,6 +186,7 @@ def test_a_sequence_page_steps_through_frames_and_follows_the_pick(browser, tmp_
     np.testing.assert_allclose(state["template"]["picked"], positions[3, vertex], atol=2e-3)
     last = screenshot(page)
     assert np.abs(halves(last)[0] - halves(first)[0]).mean() > 0.5  # the template moved
+    assert not page.errors
     page.close()
 
 
@@ -201,6 +208,7 @@ def test_a_pick_where_the_scan_has_nothing_says_so(browser, tmp_path):
     page.mouse.click(x, y)
     assert "not seen on this scan" in page.text_content("#info")
     assert page.evaluate("window.scanmatchViewer.markerState()")["scan"]["match"] is None
+    assert not page.errors
     page.close()
 
 

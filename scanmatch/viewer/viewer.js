@@ -182,6 +182,7 @@
     const x0 = rect.left + (onScan ? half : 0);
     const ndc = new THREE.Vector2(((clientX - x0) / half) * 2 - 1, -((clientY - rect.top) / rect.height) * 2 + 1);
     const target = onScan ? right : left;
+    if (onScan && !frames[api.frame].scan) return null;  // the hidden mesh of another frame is not this one's
     target.scene.updateMatrixWorld();
     raycaster.setFromCamera(ndc, camera);
     const hits = raycaster.intersectObject(target.mesh, false);
