@@ -96,7 +96,7 @@ def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged
                                              points=None if rows is None else points[rows],
                                              colors=None if rows is None else point_colors[rows])
     if params.get("contact_sheet"):
-        # Last, so that it can show the template coverage of a template_on_scan.npz written above.
+        # Kept last: a template_on_scan.npz written before it gives the sheet the template's coverage (grey elsewhere).
         from .pictures import write_contact_sheet
 
         write_contact_sheet(out, mesh, mesh_map, template)

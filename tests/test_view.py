@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_pictures import write_sequence
+from test_pictures import small_body, write_sequence
 
-from data_tools.humanoid import named_pose, pose_body, rest_body
+from data_tools.humanoid import named_pose, pose_body
 from scanmatch import io, pictures, view
 from scanmatch.cli import main
 from scanmatch.errors import InputError
@@ -53,7 +53,7 @@ def test_template_points_on_the_scan_from_a_many_to_one_map():
 
 
 def test_the_page_holds_everything_it_needs(tmp_path):
-    template, skeleton = rest_body(target_vertices=1000)
+    template, skeleton = small_body()
     write_sequence(tmp_path, template, skeleton, n_frames=3, scans_for=(0,))
     page = pictures.write_viewer(tmp_path).read_text(encoding="utf-8")
     # Offline: nothing is loaded from elsewhere.
@@ -88,6 +88,7 @@ def browser():
 
 
 def open_page(browser, path: Path):
+    """The page at ``path``, loaded and drawn; ``page.errors`` collects the script errors raised in it later."""
     page = browser.new_page(viewport={"width": 1000, "height": 600})
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
@@ -96,6 +97,7 @@ def open_page(browser, path: Path):
                            timeout=60_000)
     assert page.evaluate("window.scanmatchViewer.error || null") is None, errors
     assert not errors
+    page.errors = errors
     return page
 
 
@@ -123,7 +125,7 @@ def red_pixels(image: np.ndarray) -> int:
 
 
 def test_a_single_scan_page_draws_both_meshes_and_a_pick_marks_the_match(browser, tmp_path):
-    template, skeleton = rest_body(target_vertices=2000)
+    template, skeleton = small_body()
     posed = pose_body(template, skeleton, named_pose("walk"))
     # The scan: the posed body, matched exactly.
     single_scan_folder(tmp_path, template, posed, np.arange(template.n_vertices))
@@ -154,11 +156,12 @@ def test_a_single_scan_page_draws_both_meshes_and_a_pick_marks_the_match(browser
     np.testing.assert_allclose(page.evaluate("window.scanmatchViewer.markerState()")["template"]["match"],
                                template.vertices[picked["scanVertex"]], atol=2e-3)
     assert red_pixels(halves(screenshot(page))[0]) > 20
+    assert not page.errors
     page.close()
 
 
 def test_a_sequence_page_steps_through_frames_and_follows_the_pick(browser, tmp_path):
-    template, skeleton = rest_body(target_vertices=1500)
+    template, skeleton = small_body()
     positions = write_sequence(tmp_path, template, skeleton, n_frames=4, scans_for=(0, 1, 3))
     assert main(["view", str(tmp_path), "--out", str(tmp_path / "page.html")]) == 0
     page = open_page(browser, tmp_path / "page.html")
@@ -172,6 +175,9 @@ def test_a_sequence_page_steps_through_frames_and_follows_the_pick(browser, tmp_
     page.click("#next")
     assert page.evaluate("window.scanmatchViewer.frame") == 2
     assert "no scan mesh" in page.text_content("#frame-label")  # frame 2 has no scan folder
+    x, y = page.evaluate("p => window.scanmatchViewer.project('scan', p)", shoulder.tolist())
+    page.mouse.click(x, y)  # where the last frame's scan was: nothing to pick, the pick stays
+    assert page.evaluate("window.scanmatchViewer.pick")["templateVertex"] == vertex and not page.errors
     page.keyboard.press("ArrowRight")
     assert page.text_content("#frame-label").startswith("frame_003 (4/4)")
     # The pick follows its template vertex: the marker sits at the vertex' track in this frame.
@@ -180,11 +186,12 @@ def test_a_sequence_page_steps_through_frames_and_follows_the_pick(browser, tmp_
     np.testing.assert_allclose(state["template"]["picked"], positions[3, vertex], atol=2e-3)
     last = screenshot(page)
     assert np.abs(halves(last)[0] - halves(first)[0]).mean() > 0.5  # the template moved
+    assert not page.errors
     page.close()
 
 
 def test_a_pick_where_the_scan_has_nothing_says_so(browser, tmp_path):
-    template, _ = rest_body(target_vertices=1000)
+    template, _ = small_body()
     upper = np.flatnonzero(template.vertices[:, 1] > 1.0)  # the scan: the upper body only
     keep = np.zeros(template.n_vertices, bool)
     keep[upper] = True
@@ -201,6 +208,7 @@ def test_a_pick_where_the_scan_has_nothing_says_so(browser, tmp_path):
     page.mouse.click(x, y)
     assert "not seen on this scan" in page.text_content("#info")
     assert page.evaluate("window.scanmatchViewer.markerState()")["scan"]["match"] is None
+    assert not page.errors
     page.close()
 
 
@@ -213,7 +221,7 @@ def single_scan_folder(root: Path, template: Mesh, scan: Mesh, mesh_map: np.ndar
 
 
 def test_a_template_on_scan_file_gives_the_template_side_its_points_and_coverage(tmp_path):
-    template, _ = rest_body(target_vertices=1000)
+    template, _ = small_body()
     single_scan_folder(tmp_path, template, template, np.arange(template.n_vertices))
     # Points deliberately off the map's answer (shifted), so that the page can only have them from the file.
     on_scan = template.vertices + [0.0, 0.0, 0.01]
