@@ -374,3 +374,115 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
                 current, best, mirrored = trial, value, mirrored + 1
     return current, {"distortion_before": round(before, 6), "distortion_after": round(best, 6),
                      "regions_mirrored": mirrored, "mirrors_refused": refused}
+
+
+#: The most parts :func:`relabel_mirrored_parts` labels jointly: it tries every labelling,
+#: 2^(parts - 1) of them, which stays well under a second at this count.
+MAX_LABELLED_PARTS = 18
+
+
+def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
+                           full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray, parts: int = 18,
+                           samples_per_part: int = 6,
+                           orientation: Callable[[np.ndarray], float] | None = None,
+                           orientation_slack: float = ORIENTATION_SLACK) -> tuple[np.ndarray, dict]:
+    """Choose, for all parts of the map at once, whether each lies on its own side or its mirror side.
+
+    :func:`repair_symmetric_swaps` mirrors one region at a time, judged by
+    distances from sources whose own images may be on the wrong side, so it
+    cannot undo swaps that only make sense together (both arms, or a thigh
+    and the shin below it). Here the part is cut into ``parts`` regions
+    (geodesic Voronoi cells around farthest-point seeds) and every region
+    gets a label, 0 (keep its map) or 1 (mirror it through ``symmetry``).
+    The labels are chosen jointly: a pair of regions is consistent when the
+    edge-path distances between their samples on the part equal the
+    distances between the samples' (possibly mirrored) images on the full
+    shape; a limb on the wrong side is off by about a hip or shoulder width
+    against every region on the right side. All labellings are tried (the
+    first region's label fixed: mirroring every region is a whole-body
+    mirror, which distances cannot tell apart, so the orientation score
+    chooses between the labelling and its complement).
+
+    Args:
+        part_vertices: (p, 3) float, part_faces: (f, 3) int - the part mesh.
+        full_vertices: (n, 3) float, full_faces: (g, 3) int - the full shape.
+        match: (p,) int full vertex per part vertex.
+        symmetry: (n,) int the full shape's left/right self-map.
+        parts: regions labelled (at most :data:`MAX_LABELLED_PARTS`).
+        samples_per_part: samples per region the distances are measured between.
+        orientation: optional ``match -> score`` (:func:`orientation_scorer`);
+            a relabelling that lowers it by more than ``orientation_slack``
+            below the starting map's is refused.
+        orientation_slack: see ``orientation``.
+
+    Returns:
+        The relabelled (p,) map and figures: the mean inconsistency before
+        and after (in units of sqrt(full area)), the fraction of part
+        vertices mirrored, whether a relabelling was refused.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    from .mesh import edge_length_graph, surface_area
+
+    parts = int(min(parts, MAX_LABELLED_PARTS, len(part_vertices)))
+    part_graph = edge_length_graph(part_vertices, part_faces)
+    seeds = farthest_point_sampling(part_vertices, parts)
+    _, _, nearest_seed = dijkstra(part_graph, directed=False, indices=seeds, min_only=True,
+                                  return_predecessors=True)
+    seed_region = np.full(len(part_vertices), -1, dtype=np.int64)
+    seed_region[seeds] = np.arange(parts)
+    region = np.where(nearest_seed >= 0, seed_region[np.maximum(nearest_seed, 0)], -1)  # -1: unreached piece
+
+    samples, owner = [], []
+    for r in range(parts):
+        members = np.flatnonzero(region == r)
+        picked = members[farthest_point_sampling(part_vertices[members], samples_per_part)]
+        samples.append(picked)
+        owner.append(np.full(len(picked), r))
+    samples, owner = np.concatenate(samples), np.concatenate(owner)
+    n = len(samples)
+    part_d = dijkstra(part_graph, directed=False, indices=samples)[:, samples]
+    images = np.concatenate([match[samples], symmetry[match[samples]]])
+    full_d = dijkstra(edge_length_graph(full_vertices, full_faces), directed=False, indices=images)[:, images]
+    unit = float(np.sqrt(surface_area(full_vertices, full_faces)))
+
+    # pair_cost[i, j, a, b]: mean |d_part - d_full| between samples of regions i and j with labels a and b.
+    one_hot = (owner[:, None] == np.arange(parts)[None, :]).astype(float)  # (n, parts)
+    pair_cost = np.zeros((parts, parts, 2, 2))
+    for a in (0, 1):
+        for b in (0, 1):
+            diff = np.abs(part_d - full_d[a * n:(a + 1) * n, b * n:(b + 1) * n]) / unit
+            finite = np.isfinite(diff)
+            sums = one_hot.T @ np.where(finite, diff, 0.0) @ one_hot
+            counts = one_hot.T @ finite.astype(float) @ one_hot
+            pair_cost[:, :, a, b] = np.where(counts > 0, sums / np.maximum(counts, 1), 0.0)
+
+    labellings = ((np.arange(2 ** (parts - 1))[:, None] >> np.arange(parts - 1)[None, :]) & 1).astype(np.int8)
+    labellings = np.concatenate([np.zeros((len(labellings), 1), np.int8), labellings], axis=1)
+    cost = np.zeros(len(labellings))
+    for i in range(parts):
+        for j in range(i + 1, parts):
+            cost += pair_cost[i, j][labellings[:, i], labellings[:, j]]
+    pairs = parts * (parts - 1) / 2
+    best = int(np.argmin(cost))
+    figures = {"inconsistency_before": round(float(cost[0]) / pairs, 6),
+               "inconsistency_after": round(float(cost[0]) / pairs, 6), "mirrored_fraction": 0.0,
+               "relabelling_refused": False}
+    if best == 0 or cost[best] >= cost[0] * 0.995:
+        return match, figures
+    flipped = np.isin(region, np.flatnonzero(labellings[best] == 1))
+    relabelled = match.copy()
+    relabelled[flipped] = symmetry[match[flipped]]
+    if orientation is not None:
+        complement = match.copy()
+        kept = (~flipped) & (region >= 0)
+        complement[kept] = symmetry[match[kept]]
+        start, score, complement_score = orientation(match), orientation(relabelled), orientation(complement)
+        if complement_score > score:
+            relabelled, flipped, score = complement, kept, complement_score
+        if score < start - orientation_slack:
+            figures["relabelling_refused"] = True
+            return match, figures
+    figures["inconsistency_after"] = round(float(cost[best]) / pairs, 6)
+    figures["mirrored_fraction"] = round(float(flipped.mean()), 4)
+    return relabelled, figures

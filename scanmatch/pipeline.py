@@ -383,7 +383,12 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
 
 
 def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
-    from .correspondence import orientation_scorer, repair_symmetric_swaps, resolve_orientation
+    from .correspondence import (
+        orientation_scorer,
+        relabel_mirrored_parts,
+        repair_symmetric_swaps,
+        resolve_orientation,
+    )
     from .matching import (
         MatchOptions,
         assess_match,
@@ -413,7 +418,11 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         match, swaps = repair_symmetric_swaps(
             mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
             match, symmetry, orientation=score)
-        if swaps["regions_mirrored"] or info["flipped"]:
+        # Then all parts labelled jointly: undoes swaps the one-region-at-a-time repair cannot.
+        match, relabel = relabel_mirrored_parts(mesh.vertices, mesh.faces, template.vertices, template.faces,
+                                                match, symmetry, orientation=score)
+        swaps["joint_relabelling"] = relabel
+        if swaps["regions_mirrored"] or info["flipped"] or relabel["mirrored_fraction"]:
             # Mirrored regions leave seams and half-turned limbs: refining from the edited map makes it
             # one smooth map again (the refinement's orientation term settles the turned limbs).
             match = refine_from_map(result, match, options)

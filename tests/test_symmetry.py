@@ -73,3 +73,26 @@ def test_swap_repair_keeps_the_orientation(body, swapped_limbs):
     untouched, info = repair(orientation=lambda m: -float(np.mean(m != swapped)), orientation_slack=0.0)
     assert info["regions_mirrored"] == 0 and info["mirrors_refused"] > 0
     assert np.array_equal(untouched, swapped)
+
+
+def test_joint_relabelling_undoes_swaps_that_only_make_sense_together(body):
+    from scanmatch.correspondence import relabel_mirrored_parts
+
+    mesh, skeleton, sym = body
+    truth = np.arange(mesh.n_vertices)
+    # Both arms on each other's side at once, and one thigh: mirroring any one of them alone
+    # leaves the others wrong, which the region-by-region repair judges against.
+    arms = skeleton.part_mask("left_shoulder", "left_elbow", "left_wrist", "left_hand_tip",
+                              "right_shoulder", "right_elbow", "right_wrist", "right_hand_tip")
+    thigh = skeleton.part_mask("right_hip", "right_knee")
+    swapped = truth.copy()
+    swapped[arms | thigh] = sym[truth[arms | thigh]]
+    v, f = mesh.vertices, mesh.faces
+    score = orientation_scorer(v, f, v, f)
+    relabelled, info = relabel_mirrored_parts(v, f, v, f, swapped, sym, orientation=score)
+    assert np.mean(swapped == truth) < 0.75
+    assert np.mean(relabelled == truth) > 0.85
+    assert info["inconsistency_after"] < info["inconsistency_before"]
+    # A right map is left alone.
+    kept, info = relabel_mirrored_parts(v, f, v, f, truth, sym, orientation=score)
+    assert np.array_equal(kept, truth) and info["mirrored_fraction"] == 0.0
