@@ -73,6 +73,9 @@ def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged
     :func:`template_atlas`, for the textured files (:func:`export_textured`);
     ``point_colors``: optional (p, 3) RGB in [0, 1] of the input points.
     """
+    from .options import ExportOptions
+
+    options = ExportOptions(**params)  # missing keys take the one definition of their defaults
     io.write_mesh(out / "mesh.ply", mesh)
     io.write_map(out / "mesh_to_template.map", mesh_map)
     if confidence is not None:
@@ -82,20 +85,20 @@ def export_results(out: Path, points: np.ndarray, kept_index: np.ndarray, merged
     figures = {"mesh_vertices": mesh.n_vertices, "scan_points": len(points),
                "scan_points_unmatched": int((scan_map < 0).sum()),
                "template_vertices_hit": int(len(np.unique(mesh_map)))}
-    if params.get("colored_ply", True):
+    if options.colored_ply:
         colors = correspondence_colors(template.vertices)
         io.write_mesh(out / "template_colored.ply", Mesh(template.vertices, template.faces), colors=colors)
         io.write_mesh(out / "mesh_colored.ply", mesh, colors=colors[mesh_map])
-    if params.get("corr"):
+    if options.corr:
         face, bary = io.vertex_map_to_corr(template.faces, mesh_map)
         io.write_corr(out / "mesh_to_template.corr", face, bary)
-    bake_colors = point_colors is not None and params.get("scan_colors", True)
-    if atlas is not None and (params.get("textured", True) or bake_colors):
+    bake_colors = point_colors is not None and options.scan_colors
+    if atlas is not None and (options.textured or bake_colors):
         rows = kept_index if bake_colors else None
-        figures["texture"] = export_textured(out, mesh, mesh_map, atlas, textured=params.get("textured", True),
+        figures["texture"] = export_textured(out, mesh, mesh_map, atlas, textured=options.textured,
                                              points=None if rows is None else points[rows],
                                              colors=None if rows is None else point_colors[rows])
-    if params.get("contact_sheet"):
+    if options.contact_sheet:
         # Kept last: a template_on_scan.npz written before it gives the sheet the template's coverage (grey elsewhere).
         from .pictures import write_contact_sheet
 
