@@ -23,6 +23,9 @@ Modules, one concept each:
 - ``matching``: the end-to-end matcher gluing the above
 - ``parallel``: side jobs in a forked child (the commands' second core)
 - ``config`` / ``pipeline`` / ``export``: the YAML pipeline, its stages, its files
+- ``template_cache``: a template prepared once for every scan matched to it
+- ``batch`` / ``executors``: batches of scans on local processes or Dask, ``batch.csv``
+- ``stage_cache``: the compressed stage cache, its usage and pruning
 - ``bench``: the benchmarks; ``cli``: the ``scanmatch`` command
 
 Names are imported on first use, so ``import scanmatch`` (and
@@ -52,12 +55,14 @@ _EXPORTS = {
     "load_pipeline": "config",
     "PipelineConfig": "config",
     "ScanmatchError": "errors",
+    "prepare_template": "template_cache",
+    "PreparedTemplate": "template_cache",
     "InputError": "errors",
 }
 
 __all__ = ["InputError", "MatchOptions", "MatchResult", "Mesh", "PipelineConfig", "ScanMatch", "ScanmatchError",
            "__version__", "load_pipeline", "match_partial", "match_scan", "read_map", "read_mesh", "run_pipeline",
-           "write_map", "write_mesh"]
+           "write_map", "write_mesh", "prepare_template", "PreparedTemplate"]
 
 if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load lazily
     from .config import PipelineConfig, load_pipeline
@@ -67,6 +72,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs; at run time the names load lazi
     from .mesh import Mesh
     from .options import MatchOptions
     from .pipeline import ScanMatch, match_scan, run_pipeline
+    from .template_cache import PreparedTemplate, prepare_template
 
 
 def __getattr__(name: str) -> Any:

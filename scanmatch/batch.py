@@ -32,7 +32,7 @@ BATCH_TABLE = "batch.csv"
 REQUIRED_OUTPUTS = ("mesh.ply", "mesh_to_template.map", "scan_to_template.map", "report.json")
 
 #: One row per scan; the figures are those a user sorts a study by (see :func:`outcome_row`).
-BATCH_COLUMNS = ("scan", "out", "status", "error", "seconds", "attempts", "confidence", "flagged", "outlier",
+BATCH_COLUMNS = ("scan", "out", "status", "error", "seconds", "attempts", "confidence", "flagged",
                  "objective", "orientation_score", "distortion", "coverage", "genus", "mesh_vertices",
                  "direct_error_x100", "cache_bytes", "peak_rss_mb")
 
@@ -179,7 +179,7 @@ def _figure(report: dict | None, *path: str):
     return node
 
 
-def outcome_row(outcome: ScanOutcome, outlier: bool | None = None) -> dict:
+def outcome_row(outcome: ScanOutcome) -> dict:
     """The ``batch.csv`` row of one scan (empty cells for figures it does not have)."""
     report = outcome.report
     hit = _figure(report, "stages", "export", "template_vertices_hit")
@@ -190,7 +190,7 @@ def outcome_row(outcome: ScanOutcome, outlier: bool | None = None) -> dict:
         "error": (outcome.error or "").splitlines()[0] if outcome.error else "",
         "seconds": outcome.seconds if outcome.status != "finished before" else _figure(report, "seconds"),
         "attempts": outcome.attempts,
-        "confidence": confidence.get("score"), "flagged": confidence.get("flagged"), "outlier": outlier,
+        "confidence": confidence.get("score"), "flagged": confidence.get("flagged"),
         "objective": _figure(report, "stages", "match", "objective"),
         "orientation_score": confidence.get("orientation_score"),
         "distortion": confidence.get("distortion"),
@@ -215,7 +215,6 @@ class BatchTable:
     def __init__(self, path: Path, outcomes: Iterable[ScanOutcome]) -> None:
         self.path = path
         self.outcomes = {o.index: o for o in outcomes}
-        self.outliers: dict[int, bool] = {}
         self._last_write = 0.0
         self._write_seconds = 0.0
         self.write()
@@ -227,7 +226,7 @@ class BatchTable:
 
     def write(self) -> None:
         t0 = time.monotonic()
-        rows = [outcome_row(self.outcomes[i], self.outliers.get(i)) for i in sorted(self.outcomes)]
+        rows = [outcome_row(self.outcomes[i]) for i in sorted(self.outcomes)]
         with io.atomic_write(self.path, "w") as fh:
             writer = csv.DictWriter(fh, fieldnames=BATCH_COLUMNS)
             writer.writeheader()

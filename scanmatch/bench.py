@@ -647,3 +647,10 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0
+
+
+def run_batch(data: str | None, out: str, count: int | None = None, overrides: list[str] | None = None) -> int:
+    """The ``batch`` suite: throughput, memory, cache and recovery of a batch (:mod:`scanmatch.bench_batch`)."""
+    from .bench_batch import run_batch_bench
+
+    return run_batch_bench(data, out, count or 20, overrides)

@@ -168,6 +168,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return bench.run_faust_scans(args.data, args.out, overrides=args.set)
     if args.suite == "speed":
         return bench.run_speed(args.data, args.out, repeats=args.repeats)
+    if args.suite == "batch":
+        return bench.run_batch(args.data, args.out, count=args.limit, overrides=args.set)
     raise AssertionError(args.suite)
 
 
@@ -297,20 +299,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_match)
 
     b = sub.add_parser("bench", help="benchmarks on real data")
-    b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed"])
+    b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed",
+                                     "batch"])
     b.add_argument("--data", help="dataset folder (shrec16-partial, speed, scaling: the SHREC'16 folder with "
                                   "cuts/, holes/, null/; shrec16-topology: the TOPKIDS folder with kid00.off, "
                                   "kidXX.off, kidXX_ref.txt, kidXX_sym.txt; faust-scans: pair folders made by "
-                                  "data_tools.faust_scans)")
+                                  "data_tools.faust_scans; batch: a folder made by data_tools.batch_scans)")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None,
-                   help="at most this many shapes per set, or kids for shrec16-topology (quick runs)")
+                   help="at most this many shapes per set, or kids for shrec16-topology (quick runs); batch: "
+                        "the number of scans (default 20)")
     b.add_argument("--pose-seed", type=int, default=0,
                    help="seed of the rigid motion applied to partial shapes (shrec16-partial, shrec16-topology)")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
     b.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
-                   help="faust-scans: pipeline overrides (as in `scanmatch run`)")
+                   help="faust-scans, batch: pipeline overrides (as in `scanmatch run`)")
     _add_match_options(b)
     b.set_defaults(func=_cmd_bench)
 
