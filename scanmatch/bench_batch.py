@@ -206,7 +206,9 @@ def run_batch_bench(data: str | None, out: str, count: int = 20, overrides: list
     dask_run = _Run(root / "dask_worker_killed", settings, "--set", "run.jobs=2", "--executor", "dask")
     process = dask_run.start()
     victim = _folders(dask_run.out, scans)[len(scans) // 4]
-    _wait_until(lambda: bool(attempt_pids(victim)) or process.poll() is not None)
+    # Killed mid-scan: once the scan has finished its cleaning stage.
+    _wait_until(lambda: (bool(attempt_pids(victim)) and any(victim.glob(".stages/clean-*")))
+                or process.poll() is not None)
     killed_pid = None
     if attempt_pids(victim):
         killed_pid = attempt_pids(victim)[0]

@@ -688,10 +688,10 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         nonlocal forced
         forced = forced or name in job.force
         key, is_forced = _stage_key(name, params, upstream), forced
-        if progress:
-            progress(name)
 
         def materialize() -> dict:
+            if progress:
+                progress(name)
             t0 = time.perf_counter()
             hit = None if is_forced else store.load(name, key)
             if hit is None:
@@ -730,6 +730,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         symmetry, symmetry_figures = _detected_symmetry(cfg, template)
         sym_key = hashlib.sha1(symmetry.tobytes()).hexdigest() if symmetry is not None else ""
     clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
+    mesh_map = matched["map"]  # the match's work (or its loading) is done here, not inside the export's time
 
     if progress:
         progress("export")
@@ -737,7 +738,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     from .export import export_results
 
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
-                                    matched["map"], template, cfg.export.model_dump(), matched.get("confidence"))
+                                    mesh_map, template, cfg.export.model_dump(), matched.get("confidence"))
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     for name, (key, arrays) in lazy.items():
         if not arrays.materialized:  # a stage whose output no later stage needed this time
