@@ -152,6 +152,8 @@ def run_scan_task(job, index: int) -> ScanOutcome:
     from .pipeline import _run_log, run_scan
 
     mark_batch_worker()  # this process is one of many: a match must not fork a helper
+    if read_attempts(job.out):  # a retry: what the dead attempt was writing is garbage
+        remove_stale_temporaries(job.out)
     count_attempt(job.out)
     t0 = time.perf_counter()
     outcome = ScanOutcome(index, str(job.scan), str(job.out), "failed")

@@ -233,16 +233,14 @@ def _run_flag_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def _add_run_section_flags(parser: argparse.ArgumentParser) -> None:
-    """``--executor`` and ``--scheduler``: the pipeline's ``run`` keys, with their help and choices."""
-    import typing
+    """``--executor`` and ``--scheduler``: the pipeline's ``run`` keys, with their help and choices
+    (defaults: the pipeline file's, else the schema's)."""
+    from .options import EXECUTORS, RUN_KEY_HELP
 
-    from .config import RunConfig
-
-    for key in ("executor", "scheduler"):
-        field = RunConfig.model_fields[key]
-        choices = typing.get_args(field.annotation) if typing.get_origin(field.annotation) is typing.Literal else None
-        parser.add_argument(f"--{key}", choices=choices, default=None,
-                            help=f"run.{key}: {field.description} (default: {field.default})")
+    parser.add_argument("--executor", choices=EXECUTORS, default=None,
+                        help=f"run.executor: {RUN_KEY_HELP['executor']} (default: the pipeline's)")
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help=f"run.scheduler: {RUN_KEY_HELP['scheduler']}")
 
 
 def _megabytes(n: int) -> str:

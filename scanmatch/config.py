@@ -27,7 +27,9 @@ from pydantic import (
 
 from .errors import InputError
 from .options import (
+    EXECUTORS,
     PIPELINE_MATCH_DEFAULTS,
+    RUN_KEY_HELP,
     CleanOptions,
     MatchOptions,
     NormalsOptions,
@@ -133,11 +135,8 @@ class ExportConfig(_Section):
 class RunConfig(_Section):
     jobs: int = Field(0, ge=0, description="parallel scans in a batch (0 = number of cores)")
     out: str | None = None
-    executor: Literal["local", "dask"] = Field(
-        "local", description="where a batch's scans run: local worker processes, or a Dask cluster")
-    scheduler: str | None = Field(
-        None, description="dask: the address of a running scheduler (tcp://host:8786) or its scheduler file "
-                          "(.json); unset: a LocalCluster of `jobs` worker processes, or run.cluster")
+    executor: Literal[EXECUTORS] = Field("local", description=RUN_KEY_HELP["executor"])  # type: ignore[valid-type]
+    scheduler: str | None = Field(None, description=RUN_KEY_HELP["scheduler"])
     cluster: str | None = Field(
         None, description="dask: a cluster class started for the batch and scaled to `jobs` workers, e.g. "
                           "dask_jobqueue.SLURMCluster")

@@ -190,6 +190,17 @@ PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
 }
 
 
+#: Where a batch's scans run (the pipeline's ``run.executor``).
+EXECUTORS = ("local", "dask")
+#: The help of the pipeline's ``run`` keys that ``scanmatch run`` also takes as flags (``--executor``,
+#: ``--scheduler``): here, with no pydantic, so that parsing the command line stays fast.
+RUN_KEY_HELP = {
+    "executor": "where a batch's scans run: local worker processes, or a Dask cluster",
+    "scheduler": "dask: the address of a running scheduler (tcp://host:8786) or its scheduler file (.json); "
+                 "unset: a LocalCluster of `jobs` worker processes, or run.cluster",
+}
+
+
 def option_fields(cls: type) -> list[tuple[dataclasses.Field, Any]]:
     """The fields of an options class with their resolved type hints."""
     hints = typing.get_type_hints(cls)
