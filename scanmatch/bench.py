@@ -747,3 +747,8 @@ def run_texture(data: str | None, out: str, overrides: list[str] | None = None, 
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0
+def run_batch(data: str | None, out: str, count: int | None = None, overrides: list[str] | None = None) -> int:
+    """The ``batch`` suite: throughput, memory, cache and recovery of a batch (:mod:`scanmatch.bench_batch`)."""
+    from .bench_batch import run_batch_bench
+
+    return run_batch_bench(data, out, count or 20, overrides)

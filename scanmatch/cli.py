@@ -186,6 +186,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return bench.run_speed(args.data, args.out, repeats=args.repeats)
     if args.suite == "texture":
         return bench.run_texture(args.data, args.out, overrides=args.set)
+    if args.suite == "batch":
+        return bench.run_batch(args.data, args.out, count=args.limit, overrides=args.set)
     raise AssertionError(args.suite)
 
 
@@ -249,16 +251,14 @@ def _run_flag_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def _add_run_section_flags(parser: argparse.ArgumentParser) -> None:
-    """``--executor`` and ``--scheduler``: the pipeline's ``run`` keys, with their help and choices."""
-    import typing
+    """``--executor`` and ``--scheduler``: the pipeline's ``run`` keys, with their help and choices
+    (defaults: the pipeline file's, else the schema's)."""
+    from .options import EXECUTORS, RUN_KEY_HELP
 
-    from .config import RunConfig
-
-    for key in ("executor", "scheduler"):
-        field = RunConfig.model_fields[key]
-        choices = typing.get_args(field.annotation) if typing.get_origin(field.annotation) is typing.Literal else None
-        parser.add_argument(f"--{key}", choices=choices, default=None,
-                            help=f"run.{key}: {field.description} (default: {field.default})")
+    parser.add_argument("--executor", choices=EXECUTORS, default=None,
+                        help=f"run.executor: {RUN_KEY_HELP['executor']} (default: the pipeline's)")
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help=f"run.scheduler: {RUN_KEY_HELP['scheduler']}")
 
 
 def _megabytes(n: int) -> str:
@@ -349,16 +349,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks on real data")
     b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed",
-                                     "part-to-part", "texture"])
+                                     "part-to-part", "texture", "batch"])
     b.add_argument("--data", help="dataset folder (shrec16-partial, speed, scaling: the SHREC'16 folder with "
                                   "cuts/, holes/, null/; shrec16-topology: the TOPKIDS folder with kid00.off, "
                                   "kidXX.off, kidXX_ref.txt, kidXX_sym.txt; faust-scans, texture: pair folders made "
                                   "by data_tools.faust_scans; part-to-part: pair folders made by "
-                                  "data_tools.faust_cuts)")
+                                  "data_tools.faust_cuts; batch: a folder made by data_tools.batch_scans)")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None,
-                   help="at most this many shapes per set, or kids for shrec16-topology (quick runs)")
+                   help="at most this many shapes per set, or kids for shrec16-topology (quick runs); batch: "
+                        "the number of scans (default 20)")
     b.add_argument("--methods", help="shrec16-partial, part-to-part: compare these methods (comma-separated, "
                                      "e.g. fspm,pfm,jad,fmap) on the same pairs, scored alike")
     b.add_argument("--stride", type=int, default=1,
@@ -367,7 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of the rigid motion applied to partial shapes (shrec16-partial, shrec16-topology)")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
     b.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
-                   help="faust-scans, texture: pipeline overrides (as in `scanmatch run`)")
+                   help="faust-scans, texture, batch: pipeline overrides (as in `scanmatch run`)")
     _add_match_options(b)
     b.set_defaults(func=_cmd_bench)
 

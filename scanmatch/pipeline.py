@@ -716,10 +716,10 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         nonlocal forced
         forced = forced or name in job.force
         key, is_forced = _stage_key(name, params, upstream), forced
-        if progress:
-            progress(name)
 
         def materialize() -> dict:
+            if progress:
+                progress(name)
             t0 = time.perf_counter()
             hit = None if is_forced else store.load(name, key)
             if hit is None:
@@ -758,6 +758,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         symmetry, symmetry_figures = _detected_symmetry(cfg, template)
         sym_key = hashlib.sha1(symmetry.tobytes()).hexdigest() if symmetry is not None else ""
     clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
+    mesh_map = matched["map"]  # the match's work (or its loading) is done here, not inside the export's time
 
     if progress:
         progress("export")
@@ -766,7 +767,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
 
     atlas = _template_atlas(cfg) if cfg.export.textured or (cfg.export.scan_colors and "colors" in load) else None
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
-                                    matched["map"], template, cfg.export.model_dump(), matched.get("confidence"),
+                                    mesh_map, template, cfg.export.model_dump(), matched.get("confidence"),
                                     atlas=atlas, point_colors=load.get("colors"))
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     for name, (key, arrays) in lazy.items():
