@@ -168,6 +168,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return bench.run_faust_scans(args.data, args.out, overrides=args.set)
     if args.suite == "speed":
         return bench.run_speed(args.data, args.out, repeats=args.repeats)
+    if args.suite == "tracking":
+        from .tracking_bench import run_tracking
+
+        return run_tracking(args.data, args.out, limit=args.limit, independent=args.independent, overrides=args.set)
     raise AssertionError(args.suite)
 
 
@@ -184,6 +188,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), end="")
         return 0
     out = Path(args.out or config.run.out or "out/run")
+    if config.inputs.frames is not None:
+        return _run_sequence(config, out, args)
     if args.dry_run:
         for row in plan(config, out):
             state = "finished before (stages cached)" if row["finished_before"] else "to run"
@@ -215,6 +221,33 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return EXIT_FLAGGED if flagged and args.strict else 0
 
 
+def _run_sequence(config, out, args: argparse.Namespace) -> int:
+    """``scanmatch run`` of a sequence pipeline (``inputs.frames`` set)."""
+    from .sequence import resolve_frames, run_sequence
+
+    if args.dry_run:
+        frames = resolve_frames(config.inputs.frames)
+        print(f"{len(frames)} frames, in this order: {', '.join(f.name for f in frames[:5])}"
+              f"{', ...' if len(frames) > 5 else ''} -> {out}")
+        print(f"pipeline {args.pipeline} is valid")
+        return 0
+    report = run_sequence(config, out, force=set(args.force or []), show_progress=args.progress or sys.stderr.isatty())
+    for row in report["per_frame"]:
+        if "error" in row:
+            print(f"scanmatch: error: {row['scan']}: {row['error']}", file=sys.stderr)
+        elif row["flagged"]:
+            print(f"scanmatch: warning: {row['scan']}: its map is probably wrong (confidence score "
+                  f"{row['confidence_score']})", file=sys.stderr)
+    consistency = report["temporal_consistency"]
+    print(f"{report['frames']} frames in {report['seconds']:.1f} s (median {report['median_seconds_per_frame']} s "
+          f"per frame; {report['frames_re_solved']} re-solved, {report['frames_flagged']} flagged) -> "
+          f"{out}/tracks.npz, tracks.pc2, report.json; jitter x100 {consistency['mean_jitter_x100']}")
+    if report["frames_failed"]:
+        print(f"scanmatch: {report['frames_failed']} of {report['frames']} frames failed", file=sys.stderr)
+        return 2
+    return EXIT_FLAGGED if report["frames_flagged"] and args.strict else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -237,11 +270,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_match)
 
     b = sub.add_parser("bench", help="benchmarks on real data")
-    b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed"])
+    b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed",
+                                      "tracking"])
     b.add_argument("--data", help="dataset folder (shrec16-partial, speed, scaling: the SHREC'16 folder with "
                                   "cuts/, holes/, null/; shrec16-topology: the TOPKIDS folder with kid00.off, "
                                   "kidXX.off, kidXX_ref.txt, kidXX_sym.txt; faust-scans: pair folders made by "
-                                  "data_tools.faust_scans)")
+                                  "data_tools.faust_scans; tracking: a sequence folder made by data_tools.sequence)")
+    b.add_argument("--independent", type=int, default=3,
+                   help="tracking: frames also run as independent scans, for the throughput comparison")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None,

@@ -31,8 +31,10 @@ from .options import (
     CleanOptions,
     MatchOptions,
     NormalsOptions,
+    OnScanOptions,
     ReconstructOptions,
     RemeshOptions,
+    SequenceOptions,
     check_value,
     defaults,
     option_fields,
@@ -50,6 +52,9 @@ UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.304
 class InputsConfig(_Section):
     scan: str | list[str] | None = Field(
         None, description="raw scan file, a glob, a list of files, or @file listing one path per line")
+    frames: str | list[str] | None = Field(
+        None, description="a sequence's frames (sequence_to_template): a glob (natural sort order: frame2 before "
+                          "frame10), a list of files, or @file listing one path per line, in order")
     template: str | None = Field(None, description="template mesh (full shape)")
     scan_ground_truth: str | None = Field(
         None, description="optional per-point ground truth of the scan (`.gt.txt`: template face + barycentric)")
@@ -110,6 +115,8 @@ CleanConfig = _section(CleanOptions)
 NormalsConfig = _section(NormalsOptions)
 ReconstructConfig = _section(ReconstructOptions)
 RemeshConfig = _section(RemeshOptions)
+OnScanConfig = _section(OnScanOptions)
+SequenceConfig = _section(SequenceOptions)
 
 
 class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
@@ -144,6 +151,8 @@ class PipelineConfig(_Section):
     remesh: RemeshConfig = RemeshConfig()
     match: MatchConfig = MatchConfig()
     export: ExportConfig = ExportConfig()
+    on_scan: OnScanConfig = OnScanConfig()
+    sequence: SequenceConfig = SequenceConfig()
     run: RunConfig = RunConfig()
 
 

@@ -1391,3 +1391,12 @@ def write_json(path: PathLike, obj: Any) -> None:
     text = json.dumps(_jsonable(obj), indent=2, allow_nan=False)
     with atomic_write(path, "w") as f:
         f.write(text + "\n")
+
+
+def write_npz(path: PathLike, arrays: dict[str, np.ndarray]) -> None:
+    """Write named arrays as an uncompressed ``.npz``, atomically (readable with ``np.load``).
+
+    Arrays may be memory maps: they are written in chunks, not loaded whole.
+    """
+    with atomic_write(path, "wb") as fh:
+        np.savez(fh, **arrays)

@@ -271,13 +271,26 @@ def descriptor_radius(full: Mesh, options: MatchOptions, unit: float | None = No
 PART_AREA_BOUNDS = (1e-3, 10.0)
 
 
-def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None) -> MatchResult:
+def prepare_template(full: Mesh, options: MatchOptions) -> PreparedShape:
+    """The full shape (template) prepared once, for many matches against it
+    (``match_partial(..., prepared_full=)``, :func:`match_from_map`): its eigenbasis and SHOT
+    field in the common unit. Valid for matches with the same ``k``, ``laplacian`` and
+    ``shot_radius`` options."""
+    validate_mesh(full, allow_disconnected=options.allow_disconnected)
+    unit = common_unit(full)
+    return prepare_shape(full, options, unit, descriptor_radius(full, options, unit))
+
+
+def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None,
+                  prepared_full: PreparedShape | None = None) -> MatchResult:
     """Dense map from a partial shape to a full shape (FSPM, part-to-full).
 
     Args:
         partial: the part (scan), a connected triangle mesh.
         full: the full shape (template), a connected triangle mesh.
         options: see :class:`MatchOptions`.
+        prepared_full: ``full`` already prepared by :func:`prepare_template` with the same
+            options (a sequence of scans against one template): only the part is prepared.
 
     Returns:
         MatchResult with ``map`` of shape (partial.n_vertices,).
@@ -301,7 +314,10 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     unit = common_unit(full)
     radius = descriptor_radius(full, opts, unit)
     with timed(timings, "prepare"):  # wall time; the stages inside are summed over both shapes
-        prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
+        if prepared_full is None:
+            prepared_partial, prepared_full = _prepare_validated_pair(partial, full, opts, unit, radius, timings)
+        else:
+            prepared_partial = prepare_shape(partial, opts, unit, radius, timings)
     result = match_prepared(prepared_partial, prepared_full, opts)
     result.partial, result.full = prepared_partial, prepared_full
     if opts.assess:
@@ -367,14 +383,59 @@ def refine_from_map(result: MatchResult, match: np.ndarray, opts: MatchOptions) 
     Returns:
         (p,) int64 the refined map.
     """
-    problem = result.problem
-    phi, psi, samples = result.partial.basis, result.full.basis, problem.samples
+    return _refined_from_map(result.partial, result.full, result.problem, match, opts)[0]
+
+
+def _refined_from_map(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, match: np.ndarray,
+                      opts: MatchOptions) -> tuple[np.ndarray, np.ndarray, int]:
+    """The refinement rounds from the basis transform that fits the (p,) point map ``match`` best on
+    the refinement samples (Procrustes): the refined map (p,), its Q (k, r) and the MADMM iterations."""
+    phi, psi, samples = partial.basis, full.basis, problem.samples
     start = corr.procrustes_stiefel(psi.evecs[match[samples]], phi.evecs[samples, :problem.rank],
                                     np.ones(len(samples)))
     with threadpool_limits(limits=1, user_api="blas"):
-        refined, _ = _refine(phi, psi, problem.evals, start[None], problem.rank, samples, opts, opts.refine_rounds,
-                             problem.orientation)
-        return corr.spectral_map(phi.evecs, psi.evecs, refined[0])[0]
+        refined, iterations = _refine(phi, psi, problem.evals, start[None], problem.rank, samples, opts,
+                                      opts.refine_rounds, problem.orientation)
+        return corr.spectral_map(phi.evecs, psi.evecs, refined[0])[0], refined[0], int(iterations[0])
+
+
+def match_from_map(partial: Mesh, full: PreparedShape, start_map: np.ndarray,
+                   options: MatchOptions) -> MatchResult:
+    """A match warm-started from a point map instead of solver starts (tracking: the previous
+    frame's map carried onto this frame's scan).
+
+    The part is prepared, the spectral problem built, and the refinement rounds run from the
+    basis transform that fits ``start_map`` best (as :func:`refine_from_map`): no descriptor
+    solves, one candidate. A start that is right up to the small motion between frames is pulled
+    onto this scan's own spectral solution.
+
+    Args:
+        partial: the part (scan mesh); full: the template from :func:`prepare_template` (same options).
+        start_map: (p,) int a template vertex per part vertex.
+
+    Returns:
+        MatchResult with the prepared shapes and the spectral problem (not assessed).
+    """
+    opts = options
+    opts.validate()
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    start_map = np.asarray(start_map, dtype=np.int64)
+    if start_map.shape != (partial.n_vertices,) or start_map.min() < 0 or start_map.max() >= full.mesh.n_vertices:
+        raise InputError(f"start_map must hold one full-shape vertex per part vertex ({partial.n_vertices})")
+    validate_mesh(partial, allow_disconnected=opts.allow_disconnected)
+    unit = common_unit(full.mesh)
+    with timed(timings, "prepare"):
+        prepared_partial = prepare_shape(partial, opts, unit, descriptor_radius(full.mesh, opts, unit), timings)
+    with threadpool_limits(limits=1, user_api="blas"):
+        problem = spectral_problem(prepared_partial, full, opts, timings=timings)
+    with timed(timings, "refine"):
+        match, Q, iterations = _refined_from_map(prepared_partial, full, problem, start_map, opts)
+    timings["total"] = time.perf_counter() - t_start
+    return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=0, refine_iterations=iterations,
+                       objective=float(objective(Q[None], problem.evals, problem.A[:problem.rank], problem.B,
+                                                 opts.mu)[0]),
+                       timings=timings, partial=prepared_partial, full=full, problem=problem)
 
 
 def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray,

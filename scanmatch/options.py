@@ -166,6 +166,36 @@ class MatchOptions:
         check_options(self)
 
 
+@dataclass
+class OnScanOptions:
+    """The template placed on the scan (:func:`scanmatch.tracking.template_on_scan`)."""
+
+    smoothness: float = option(10.0, "smoothness weight of the template's displacement field onto the scan "
+                                     "(dimensionless; 1 smooths over about one ring of template vertices)", gt=0)
+    coverage_radius: float = option(3.0, "a template vertex is visible when inlier matches land within this many "
+                                         "scan edge lengths of it on the template", gt=0)
+    surface_tolerance: float = option(1.5, "... and its displaced position lies within this many scan edge "
+                                           "lengths of the scan's surface", gt=0)
+    rounds: int = option(3, "reweighting rounds of the robust fit (matches no smooth motion explains count less)",
+                         ge=0)
+
+
+@dataclass
+class SequenceOptions:
+    """Tracking over a sequence of scans (:mod:`scanmatch.sequence`)."""
+
+    start: str = option("warm", "warm: frame t starts from frame t-1's map carried over by the small motion "
+                                "between frames (cold for the first frame); cold: every frame solved alone",
+                        choices=("warm", "cold"))
+    resolve_gap: float = option(0.05, "a warm frame whose map moves farther than this from the carried map (mean, "
+                                      "units of sqrt(template area)), or is flagged, is also solved cold; when "
+                                      "the two maps differ by more than this, the more confident one is kept",
+                                gt=0)
+    audit_every: int = option(10, "also solve frame 1 and every n-th frame cold, to catch a wrong map the warm "
+                                  "start would carry on (0 = never)", ge=0)
+    pc2: bool = option(True, "write tracks.pc2 (Blender's Mesh Cache modifier) and template_tracked.ply")
+
+
 #: The commands (``scanmatch match``, ``run``, ``bench``) own their process, so
 #: they may fork a helper onto the second core; a library call must not unless
 #: asked (forking once BLAS, OpenMP or Open3D threads run is unsafe).

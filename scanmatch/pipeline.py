@@ -29,8 +29,9 @@ import numpy as np
 from . import __version__, io
 from .config import PipelineConfig, apply_overrides, load_pipeline, validate_config
 from .errors import InputError, ScanmatchError
-from .matching import PART_AREA_BOUNDS
+from .matching import PART_AREA_BOUNDS, PreparedShape
 from .mesh import Mesh, check_coordinate_range
+from .tracking import TemplateOnScan
 
 STAGES = ("load", "clean", "normals", "reconstruct", "remesh", "match", "export")
 log = logging.getLogger("scanmatch.pipeline")
@@ -382,13 +383,18 @@ def _stage_remesh(up: dict, params: dict) -> tuple[dict, dict]:
     return {"vertices": mesh.vertices, "faces": mesh.faces}, figures
 
 
-def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict) -> tuple[dict, dict]:
+def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: dict,
+                 prepared_template: PreparedShape | None = None,
+                 start_map: np.ndarray | None = None) -> tuple[dict, dict]:
+    """The match stage; ``prepared_template``: the template prepared once for a sequence,
+    ``start_map``: a (v,) map to warm-start from (tracking) instead of the solver's starts."""
     from .correspondence import orientation_scorer, repair_symmetric_swaps, resolve_orientation
     from .matching import (
         MatchOptions,
         assess_match,
         common_unit,
         geodesic_solver,
+        match_from_map,
         match_partial,
         part_geodesics,
         refine_from_map,
@@ -399,8 +405,13 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     options = MatchOptions(**params)
     mesh = Mesh(up["vertices"], up["faces"], name="mesh.ply")
     # The map is judged once it is final, after the mirror handling below.
-    result = match_partial(mesh, template, dataclasses.replace(options, assess=False))
+    unassessed = dataclasses.replace(options, assess=False)
+    if start_map is None:
+        result = match_partial(mesh, template, unassessed, prepared_full=prepared_template)
+    else:
+        result = match_from_map(mesh, prepared_template, start_map, unassessed)
     figures = result.report()
+    figures["start"] = "cold" if start_map is None else "warm"
     match = result.map
     score = None
     if orientation == "auto" and symmetry is not None:
@@ -553,9 +564,17 @@ class ScanMatch:
 StageRunner = Callable[[str, dict, str, Callable[[], tuple[dict, dict]]], tuple[dict, str]]
 
 
+#: A match stage in place of the default one: (remeshed arrays, match parameters) -> (arrays, figures).
+MatchStage = Callable[[dict, dict], tuple[dict, dict]]
+
+
 def _scan_stages(cfg: PipelineConfig, load: dict, load_key: str, template: Mesh, symmetry: np.ndarray | None,
-                 template_key: str, stage: StageRunner) -> tuple[dict, Mesh, dict]:
+                 template_key: str, stage: StageRunner, matcher: MatchStage | None = None,
+                 matcher_key: str = "") -> tuple[dict, Mesh, dict]:
     """clean -> normals -> reconstruct -> remesh -> match, each through ``stage``.
+
+    ``matcher`` replaces the match stage's computation (a sequence's warm start); ``matcher_key``
+    names what it depends on beyond the parameters (the previous frame's map), for the stage cache.
 
     Returns the cleaning arrays (kept_index, merged_into), the scan mesh and
     the match arrays (``map``: its (v,) map to the template; ``confidence``:
@@ -583,8 +602,9 @@ def _scan_stages(cfg: PipelineConfig, load: dict, load_key: str, template: Mesh,
     remesh_params = cfg.remesh.model_dump()
     remeshed, k_remesh = stage("remesh", remesh_params, k_recon, lambda: _stage_remesh(recon, remesh_params))
     match_params = cfg.match.model_dump()
-    matched, _ = stage("match", {**match_params, "template": template_key}, k_remesh,
-                       lambda: _stage_match(remeshed, template, symmetry, match_params))
+    match = matcher or (lambda up, params: _stage_match(up, template, symmetry, params))
+    matched, _ = stage("match", {**match_params, "template": template_key, "matcher": matcher_key}, k_remesh,
+                       lambda: match(remeshed, match_params))
     return clean, Mesh(remeshed["vertices"], remeshed["faces"], name="mesh"), matched
 
 
@@ -657,15 +677,64 @@ def match_scan(points: np.ndarray, template: Mesh, *, faces: np.ndarray | None =
     return ScanMatch(mesh, matched["map"], scan_map, figures, matched.get("confidence"))
 
 
+@dataclass
+class TemplateContext:
+    """A run's template, read once: the mesh, its left/right map (given, detected or None),
+    what the report says about that map, and the key of both for the stage cache."""
+
+    mesh: Mesh
+    symmetry: np.ndarray | None
+    symmetry_figures: dict
+    key: str
+
+
+def template_context(cfg: PipelineConfig) -> TemplateContext:
+    """The :class:`TemplateContext` of a configuration (reads the template, detects its symmetry)."""
+    template, symmetry = _template(cfg)
+    template_key = file_digest(Path(cfg.inputs.template))
+    if cfg.inputs.template_symmetry:
+        sym_key, symmetry_figures = file_digest(Path(cfg.inputs.template_symmetry)), {"source": "file"}
+    else:
+        symmetry, symmetry_figures = _detected_symmetry(cfg, template)
+        sym_key = hashlib.sha1(symmetry.tobytes()).hexdigest() if symmetry is not None else ""
+    return TemplateContext(template, symmetry, symmetry_figures, f"{template_key}:{sym_key}")
+
+
+@dataclass
+class ScanOutputs:
+    """What one finished scan hands to a caller beyond its report (a sequence's next frame).
+
+    Attributes:
+        mesh: the scan mesh (v vertices); map: (v,) int64 its template vertices;
+        confidence: (v,) float or None; on_scan: the template on the scan.
+    """
+
+    mesh: Mesh
+    map: np.ndarray
+    confidence: np.ndarray | None
+    on_scan: TemplateOnScan
+
+
 def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dict:
     """Run every stage for one scan; returns the report (also written to OUT/report.json)."""
+    return run_scan_outputs(job, progress)[0]
+
+
+def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None,
+                     context: TemplateContext | None = None, matcher: MatchStage | None = None,
+                     matcher_key: str = "") -> tuple[dict, ScanOutputs]:
+    """:func:`run_scan`, also returning the scan's arrays; ``context``: the template read once
+    (a sequence), ``matcher``/``matcher_key``: the match stage's replacement (see :func:`_scan_stages`)."""
+    from .tracking import template_on_scan
+
     cfg, out = job.config, job.out
     out.mkdir(parents=True, exist_ok=True)
     store = StageStore(out)
     records: list[StageRecord] = []
     forced = False
     t_run = time.perf_counter()
-    template, symmetry = _template(cfg)
+    context = context or template_context(cfg)
+    template, symmetry = context.mesh, context.symmetry
 
     def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
         nonlocal forced
@@ -700,13 +769,9 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         if gt_rows != len(load["points"]):
             raise InputError(f"inputs.scan_ground_truth: {cfg.inputs.scan_ground_truth} has {gt_rows} rows for "
                              f"the {len(load['points'])} points of {job.scan}")
-    template_key = file_digest(Path(cfg.inputs.template))
-    if cfg.inputs.template_symmetry:
-        sym_key, symmetry_figures = file_digest(Path(cfg.inputs.template_symmetry)), {"source": "file"}
-    else:
-        symmetry, symmetry_figures = _detected_symmetry(cfg, template)
-        sym_key = hashlib.sha1(symmetry.tobytes()).hexdigest() if symmetry is not None else ""
-    clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, f"{template_key}:{sym_key}", stage)
+    symmetry_figures = context.symmetry_figures
+    clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, context.key, stage, matcher,
+                                        matcher_key)
 
     if progress:
         progress("export")
@@ -716,6 +781,11 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
                                     matched["map"], template, cfg.export.model_dump(), matched.get("confidence"))
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
+    t0 = time.perf_counter()
+    on_scan = template_on_scan(mesh.vertices, mesh.faces, matched["map"], template.vertices, template.faces,
+                               matched.get("confidence"), **cfg.on_scan.model_dump())
+    io.write_npz(out / "template_on_scan.npz", on_scan.arrays())
+    records.append(StageRecord("template_on_scan", "", False, time.perf_counter() - t0, on_scan.report()))
     report = {
         "scan": str(job.scan), "template": str(cfg.inputs.template), "version": code_version(),
         "outputs": str(out), "template_symmetry": symmetry_figures,
@@ -733,7 +803,7 @@ def run_scan(job: ScanJob, progress: Callable[[str], None] | None = None) -> dic
         report["evaluation"] = score_scan_map(out / "scan_to_template.map", cfg.inputs.scan_ground_truth,
                                               template, given)
     io.write_json(out / "report.json", report)
-    return report
+    return report, ScanOutputs(mesh, matched["map"], matched.get("confidence"), on_scan)
 
 
 def plan(config: PipelineConfig, out: Path) -> list[dict]:

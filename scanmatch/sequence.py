@@ -1,0 +1,386 @@
+"""Tracking a sequence of scans of one person: every template vertex followed through time.
+
+``scanmatch run sequence_to_template --set inputs.frames='frames/*.ply'
+--set inputs.template=T --out DIR`` runs the scan pipeline on each frame in
+order, with three differences from a batch of unrelated scans:
+
+- the template is read, its symmetry found and its spectral preparation
+  (eigenbasis, descriptors) done once (:func:`prepare_sequence_template`);
+- frame t starts from frame t-1 (``sequence.start: warm``): the previous
+  map is carried onto the new scan mesh by nearest vertices (the body moves
+  a few centimetres between frames) and only the matcher's refinement runs
+  from it (:func:`scanmatch.matching.match_from_map`), so left/right and
+  limb choices stay those of the frames before; a warm map that moves far
+  from the carried one, or that is flagged, is solved cold too and the map
+  more consistent with the previous frame kept;
+- frames are streamed: only the previous frame's mesh and map are held,
+  tracks go to memory-mapped files and the point cache is appended frame by
+  frame, so memory does not grow with the sequence's length.
+
+Outputs in ``DIR``: ``frames/<name>/`` (each frame's scan outputs, as
+``scanmatch run`` writes them, ``template_on_scan.npz`` among them),
+``tracks.npz``, ``tracks.pc2`` + ``template_tracked.ply`` (Blender: Mesh
+Cache modifier) and ``report.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+import resource
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import io
+from .config import PipelineConfig
+from .errors import InputError, ScanmatchError
+from .matching import MatchOptions, PreparedShape, common_unit, prepare_template
+from .mesh import Mesh
+from .pipeline import (
+    MatchStage,
+    OutputLock,
+    ScanJob,
+    ScanOutputs,
+    TemplateContext,
+    _run_log,
+    _safe_part,
+    _stage_match,
+    code_version,
+    resolve_scans,
+    run_scan_outputs,
+    template_context,
+)
+from .pointcache import PointCacheWriter
+from .tracking import TemporalConsistency, carry_map, map_gap
+
+log = logging.getLogger("scanmatch.sequence")
+
+_DIGITS = re.compile(r"(\d+)")
+
+
+def natural_key(path: Path) -> list:
+    """Sort key putting ``frame2`` before ``frame10`` (digit runs compare as numbers)."""
+    return [int(part) if part.isdigit() else part.casefold() for part in _DIGITS.split(str(path))]
+
+
+def resolve_frames(spec: str | list[str] | None) -> list[Path]:
+    """A sequence's frame files, in order: a glob's matches in natural order; a list or an
+    ``@listfile`` in the order given.
+
+    Raises:
+        InputError: unset, a glob matching nothing, a missing file, a frame listed twice.
+    """
+    if spec is None:
+        raise InputError("inputs.frames is not set (use --set inputs.frames='frames/*.ply')")
+    frames: list[Path] = []
+    for item in spec if isinstance(spec, list) else [spec]:
+        found = resolve_scans(str(item))
+        is_glob = any(ch in str(item) for ch in "*?[") and not Path(str(item)).is_file()
+        frames.extend(sorted(found, key=natural_key) if is_glob else found)
+    return resolve_scans([str(p) for p in frames])  # every file checked again, duplicates refused
+
+
+def frame_output_dirs(frames: list[Path], out: Path) -> list[Path]:
+    """``out/frames/<file name without extension>`` per frame (``-2``, ``-3`` for names that collide)."""
+    dirs, taken = [], set()
+    for frame in frames:
+        name = _safe_part(frame.name[: -len(frame.suffix)] if frame.suffix else frame.name)
+        unique, n = name, 1
+        while unique.casefold() in taken:
+            n += 1
+            unique = f"{name}-{n}"
+        taken.add(unique.casefold())
+        dirs.append(out / "frames" / unique)
+    return dirs
+
+
+@dataclass
+class SequenceTemplate:
+    """The template of a sequence, prepared once: read, its symmetry found (``context``) and its
+    spectral preparation done (``prepared``: eigenbasis and SHOT field in the common unit)."""
+
+    context: TemplateContext
+    prepared: PreparedShape
+
+
+def match_options(config: PipelineConfig) -> MatchOptions:
+    """The matcher options of a pipeline configuration (its ``match`` section without the
+    pipeline's own keys)."""
+    params = config.match.model_dump()
+    params.pop("orientation")
+    return MatchOptions(**params)
+
+
+def prepare_sequence_template(config: PipelineConfig) -> SequenceTemplate:
+    """The one place a sequence prepares its template (kept in memory for the whole loop)."""
+    context = template_context(config)
+    return SequenceTemplate(context, prepare_template(context.mesh, match_options(config)))
+
+
+def frame_matcher(template: SequenceTemplate, previous: ScanOutputs | None, resolve_gap: float,
+                  audit: bool = False) -> tuple[MatchStage, str]:
+    """The match stage of one frame and the key of what it depends on (for the stage cache).
+
+    Without a previous frame: the cold match against the prepared template. With one: the warm
+    start from the previous map carried onto this frame's mesh. The frame is also solved cold when
+    its warm map moves farther than ``resolve_gap`` from the carried map, is flagged as probably
+    wrong, or ``audit`` asks for an independent check. When the cold and warm maps then differ by
+    more than ``resolve_gap``, the one with the higher confidence score is kept; a kept cold map
+    that departs from the carried one marks the frame ``re_anchored`` (the frames before it
+    probably carry a wrong map: :func:`run_sequence` repairs them backwards).
+    """
+    context = template.context
+    template_vertices = context.mesh.vertices
+    unit = common_unit(context.mesh)
+
+    def cold(up: dict, params: dict) -> tuple[dict, dict]:
+        return _stage_match(up, context.mesh, context.symmetry, params, template.prepared)
+
+    if previous is None:
+        return cold, "cold"
+
+    def warm(up: dict, params: dict) -> tuple[dict, dict]:
+        carried = carry_map(previous.mesh.vertices, previous.map, up["vertices"])
+        arrays, figures = _stage_match(up, context.mesh, context.symmetry, params, template.prepared, carried)
+        gap = map_gap(arrays["map"], carried, template_vertices, unit)
+        flagged = _flagged(figures)
+        figures["carried_gap"] = round(gap, 5)
+        if not (gap > resolve_gap or flagged or audit):
+            return arrays, figures
+        cold_arrays, cold_figures = cold(up, params)
+        apart = map_gap(arrays["map"], cold_arrays["map"], template_vertices, unit)
+        keep_cold = apart > resolve_gap and _score(cold_figures) > _score(figures)
+        cold_gap = map_gap(cold_arrays["map"], carried, template_vertices, unit)
+        resolved = {"why": "audit" if audit and not (gap > resolve_gap or flagged) else
+                    "flagged" if flagged else "moved from the carried map",
+                    "warm_cold_gap": round(apart, 5), "warm_score": _score(figures), "cold_score": _score(cold_figures),
+                    "kept": "cold" if keep_cold else "warm"}
+        log.info("frame solved cold too: %s", resolved)
+        if not keep_cold:
+            return arrays, {**figures, "re_solved": resolved}
+        return cold_arrays, {**cold_figures, "carried_gap": round(cold_gap, 5), "re_solved": resolved,
+                             "re_anchored": cold_gap > resolve_gap}
+
+    digest = hashlib.sha1(previous.mesh.vertices.tobytes() + previous.map.tobytes()).hexdigest()
+    return warm, f"warm:{resolve_gap}:{audit}:{digest}"
+
+
+def _score(match_figures: dict) -> float:
+    """A match's confidence score (0 when it was not assessed)."""
+    return float(match_figures.get("confidence", {}).get("score", 0.0))
+
+
+def _flagged(match_figures: dict) -> bool:
+    return bool(match_figures.get("confidence", {}).get("flagged", False))
+
+
+def export_frame(frame_dir: Path, scan: ScanOutputs, template: Mesh, config: PipelineConfig) -> dict:
+    """The per-frame export hook: called once per finished frame, after the frame's scan outputs
+    (``mesh.ply``, the maps, ``template_on_scan.npz``, ``report.json``) are in ``frame_dir``.
+
+    Extra per-frame files (a textured mesh) are written here; the returned figures join the
+    frame's row of the sequence report. Nothing extra yet: the scan outputs are the frame's files.
+    """
+    return {}
+
+
+#: Runs after each finished frame: (frame folder, its outputs, the template, the configuration) -> figures.
+FrameExport = Callable[[Path, ScanOutputs, Mesh, PipelineConfig], dict]
+
+
+class TrackWriter:
+    """The sequence's tracks, written frame by frame (nothing grows in memory with the length).
+
+    Positions, visibility and confidence go to memory-mapped ``.npy`` files in ``out/.tracks``
+    and become ``tracks.npz`` when the writer closes; the point cache is appended as frames come.
+    """
+
+    def __init__(self, out: Path, names: list[str], template: Mesh, point_cache: bool) -> None:
+        from numpy.lib.format import open_memmap
+
+        self.out, self.names, self.template = out, names, template
+        self.scratch = out / ".tracks"
+        self.scratch.mkdir(parents=True, exist_ok=True)
+        shape = (len(names), template.n_vertices)
+        self.positions = open_memmap(self.scratch / "positions.npy", "w+", np.float32, (*shape, 3))
+        self.visible = open_memmap(self.scratch / "visible.npy", "w+", np.bool_, shape)
+        self.confidence = open_memmap(self.scratch / "confidence.npy", "w+", np.float32, shape)
+        self.cache = PointCacheWriter(out / "tracks.pc2", template.n_vertices) if point_cache else None
+        if point_cache:
+            io.write_mesh(out / "template_tracked.ply", template)
+
+    def put(self, t: int, positions: np.ndarray, visible: np.ndarray, confidence: np.ndarray) -> None:
+        """Frame t's (V, 3) positions, (V,) visible mask and (V,) confidence (again, for a repaired frame)."""
+        self.positions[t], self.visible[t], self.confidence[t] = positions, visible, confidence
+        if self.cache:
+            if t < self.cache.samples:
+                self.cache.rewrite(t, positions)
+            else:
+                self.cache.write(positions)
+
+    def consistency(self, unit: float) -> tuple[list[dict], dict]:
+        """The frame-to-frame figures of the finished tracks (:class:`TemporalConsistency`), read
+        frame by frame: per frame, and over the sequence."""
+        figures = TemporalConsistency(unit)
+        per_frame = [figures.add(self.positions[t], self.visible[t]) for t in range(len(self.names))]
+        return per_frame, figures.report()
+
+    def close(self) -> None:
+        """Write ``tracks.npz`` (and finish ``tracks.pc2``), then drop the scratch files."""
+        for array in (self.positions, self.visible, self.confidence):
+            array.flush()
+        io.write_npz(self.out / "tracks.npz", {
+            "positions": self.positions, "visible": self.visible, "confidence": self.confidence,
+            "frames": np.array(self.names), "faces": self.template.faces.astype(np.int64)})
+        if self.cache:
+            self.cache.close()
+        del self.positions, self.visible, self.confidence
+        shutil.rmtree(self.scratch, ignore_errors=True)
+
+    def abort(self) -> None:
+        if self.cache:
+            self.cache.abort()
+
+
+def peak_memory_mb() -> dict[str, float]:
+    """Peak resident memory of this process and of its largest finished child, MB (Linux: ru_maxrss in kB)."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return {"process": round(own / 1024, 1), "largest_child": round(children / 1024, 1)}
+
+
+def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | None = None,
+                 show_progress: bool = False, frame_export: FrameExport = export_frame) -> dict:
+    """Track a template through a sequence of scans (see the module docstring).
+
+    Args:
+        config: a sequence pipeline's configuration (``inputs.frames`` set).
+        out: output folder.
+        force: stages to recompute in every frame.
+        show_progress: a progress bar over the frames on stderr.
+        frame_export: the per-frame export hook (default :func:`export_frame`).
+
+    Returns:
+        The sequence report (also ``out/report.json``). A frame that fails is reported with its
+        error; its tracks hold the last good positions, not visible, confidence 0.
+    """
+    import sys
+
+    from threadpoolctl import threadpool_limits
+    from tqdm import tqdm
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    frames = resolve_frames(config.inputs.frames)
+    options = config.sequence
+    t_run = time.perf_counter()
+    with OutputLock(out), _run_log(out), threadpool_limits(limits=1, user_api="blas"):
+        t0 = time.perf_counter()
+        template = prepare_sequence_template(config)
+        prepare_seconds = time.perf_counter() - t0
+        mesh = template.context.mesh
+        dirs = frame_output_dirs(frames, out)
+        tracks = TrackWriter(out, [d.name for d in dirs], mesh, options.pc2)
+
+        def solve(t: int, start: ScanOutputs | None, audit: bool) -> tuple[dict, ScanOutputs]:
+            matcher, key = frame_matcher(template, start, options.resolve_gap, audit)
+            t_frame = time.perf_counter()
+            report, scan = run_scan_outputs(ScanJob(config, frames[t], dirs[t], force or set()), None,
+                                            template.context, matcher, key)
+            row = _frame_row(dirs[t].name, report, time.perf_counter() - t_frame)
+            row.update(frame_export(dirs[t], scan, mesh, config))
+            tracks.put(t, scan.on_scan.positions, scan.on_scan.visible, scan.on_scan.confidence)
+            return row, scan
+
+        rows: list[dict] = []
+        previous: ScanOutputs | None = None
+        held = mesh.vertices.astype(np.float32)  # a failed frame holds the last good positions
+        try:
+            for t in tqdm(range(len(frames)), desc="sequence", unit="frame", file=sys.stderr,
+                          disable=not show_progress):
+                start = previous if options.start == "warm" else None
+                audit = start is not None and options.audit_every > 0 and (t == 1 or t % options.audit_every == 0)
+                try:
+                    row, scan = solve(t, start, audit)
+                except ScanmatchError as exc:
+                    log.error("frame %s failed: %s", frames[t], exc)
+                    rows.append({"frame": dirs[t].name, "scan": str(frames[t]), "error": str(exc)})
+                    tracks.put(t, held, np.zeros(mesh.n_vertices, bool), np.zeros(mesh.n_vertices, np.float32))
+                    continue
+                rows.append(row)
+                if row.get("re_anchored"):
+                    _repair_backwards(t, scan, rows, dirs, solve, template.context.mesh, options.resolve_gap)
+                held, previous = scan.on_scan.positions, scan
+            per_frame, consistency = tracks.consistency(common_unit(mesh))
+        except BaseException:
+            tracks.abort()
+            raise
+        tracks.close()
+    for row, figures in zip(rows, per_frame):
+        row.update(figures)
+    report = _sequence_report(config, out, rows, consistency, prepare_seconds, time.perf_counter() - t_run)
+    io.write_json(out / "report.json", report)
+    return report
+
+
+def _repair_backwards(t: int, scan: ScanOutputs, rows: list[dict], dirs: list[Path],
+                      solve: Callable[[int, ScanOutputs | None, bool], tuple[dict, ScanOutputs]],
+                      template: Mesh, resolve_gap: float) -> None:
+    """Frame t was re-anchored (its cold map won over the one carried from before): solve the
+    frames before it again, warm from their successor, until one agrees with what it had."""
+    unit = common_unit(template)
+    successor = scan
+    for s in range(t - 1, -1, -1):
+        if "error" in rows[s]:
+            break
+        old_map = io.read_map(dirs[s] / "mesh_to_template.map")
+        row, successor = solve(s, successor, False)
+        moved = map_gap(successor.map, old_map, template.vertices, unit)
+        rows[s] = {**row, "repaired_from": dirs[s + 1].name, "repair_gap": round(moved, 5)}
+        log.info("frame %s solved again from %s: moved %.4f", dirs[s].name, dirs[s + 1].name, moved)
+        if moved <= resolve_gap:
+            break
+
+
+def _frame_row(name: str, report: dict, seconds: float) -> dict:
+    """A frame's row of the sequence report, from its scan report."""
+    match = report["stages"]["match"]
+    confidence = match.get("confidence", {})
+    row = {"frame": name, "scan": report["scan"], "seconds": round(seconds, 3),
+           "start": match.get("start"), "match_seconds": match.get("seconds"),
+           "match_cached": match.get("cached"),
+           "carried_gap": match.get("carried_gap"), "re_solved": match.get("re_solved"),
+           "re_anchored": bool(match.get("re_anchored", False)),
+           "flagged": bool(confidence.get("flagged", False)), "confidence_score": confidence.get("score"),
+           "warnings": report.get("warnings", [])}
+    row.update({key: value for key, value in report["stages"]["template_on_scan"].items()
+                if key not in ("seconds", "cached")})
+    if "evaluation" in report:
+        row["evaluation"] = report["evaluation"]
+    return row
+
+
+def _sequence_report(config: PipelineConfig, out: Path, rows: list[dict], consistency: dict,
+                     prepare_seconds: float, seconds: float) -> dict:
+    done = [r for r in rows if "error" not in r]
+    frame_seconds = [r["seconds"] for r in done]
+    return {
+        "template": str(config.inputs.template), "version": code_version(), "outputs": str(out),
+        "frames": len(rows), "frames_failed": len(rows) - len(done),
+        "frames_flagged": sum(r["flagged"] for r in done),
+        "frames_re_solved": sum(r.get("re_solved") is not None for r in done),
+        "start": config.sequence.start,
+        "seconds": round(seconds, 3), "template_prepare_seconds": round(prepare_seconds, 3),
+        "median_seconds_per_frame": round(float(np.median(frame_seconds)), 3) if frame_seconds else None,
+        "frames_repaired": sum("repaired_from" in r for r in rows),
+        "temporal_consistency": consistency,
+        "peak_memory_mb": peak_memory_mb(),
+        "per_frame": rows,
+    }

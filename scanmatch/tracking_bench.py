@@ -1,0 +1,229 @@
+"""``scanmatch bench tracking``: a scanned sequence with ground truth through the sequence pipeline.
+
+The data is a folder made by ``python -m data_tools.sequence`` (raw scans of
+each frame, the scans' ground truth, each frame's true mesh in the
+template's vertex order, ``sequence.json``). The suite runs the sequence
+warm-started and cold (every frame solved alone, the reconstructions
+shared so that only the match differs), a few frames as independent
+``scan_to_template`` runs for the throughput comparison, and scores every
+frame's template-on-scan against the truth:
+
+- error: for visible template vertices of a fixed well-spread sample, the
+  geodesic distance on the frame's true mesh between the true position of
+  the vertex and the true-mesh vertex nearest to its tracked position,
+  over sqrt(true area), x100 (direct: a point on the wrong side counts);
+- misplaced frames: frames where more than :data:`MISPLACED_FRACTION` of
+  the visible sample lands farther than :data:`MISPLACED_ERROR` (a limb on
+  the wrong limb, or a part on the wrong part); mirrored frames (when the
+  template's symmetry is known): more than that fraction closer to the
+  mirror image of the truth than to the truth;
+- visibility precision and recall against the scan's coverage: a template
+  vertex is covered when a scan point's true surface position lies within
+  one mean edge length of the true mesh of it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import io
+from .errors import InputError
+from .mesh import Mesh, mean_edge_length, surface_area
+
+#: Evaluation sample: this many well-spread template vertices (geodesics from each, per frame).
+SAMPLE_SIZE = 500
+#: A frame is misplaced when more than this fraction of its visible sample ...
+MISPLACED_FRACTION = 0.02
+#: ... lies farther than this from the truth (units of sqrt(area): about a limb's length away).
+MISPLACED_ERROR = 0.15
+
+
+def load_sequence_manifest(folder: Path) -> dict:
+    """``sequence.json`` of a folder made by ``python -m data_tools.sequence``, paths made absolute."""
+    path = folder / "sequence.json"
+    if not path.is_file():
+        raise InputError(f"{folder}: no sequence.json (make the folder with `python -m data_tools.sequence crane "
+                         f"--data ../shared/data/vlasic_crane --out {folder}`)")
+    manifest = json.loads(path.read_text())
+    manifest["template"] = str(folder / manifest["template"])
+    if manifest.get("template_symmetry"):
+        manifest["template_symmetry"] = str(folder / manifest["template_symmetry"])
+    for frame in manifest["frames"]:
+        for key in ("scan", "ground_truth", "truth_mesh"):
+            frame[key] = str(folder / frame[key])  # an absolute truth path stays as it is
+    return manifest
+
+
+def covered_vertices(truth: Mesh, gt_face: np.ndarray, gt_bary: np.ndarray) -> np.ndarray:
+    """(V,) bool: the true-mesh vertices within one mean edge length of a scan point's true position."""
+    from scipy.spatial import cKDTree
+
+    inlier = gt_face >= 0
+    hits = np.einsum("pj,pja->pa", gt_bary[inlier], truth.vertices[truth.faces[gt_face[inlier]]])
+    distance, _ = cKDTree(hits).query(truth.vertices, distance_upper_bound=mean_edge_length(truth.vertices,
+                                                                                            truth.faces))
+    return np.isfinite(distance)
+
+
+def frame_scores(tracks: dict[str, np.ndarray], truth: Mesh, covered: np.ndarray, sample: np.ndarray,
+                 symmetry: np.ndarray | None) -> dict[str, dict]:
+    """Scores of one frame for each named track: {name: (positions (V, 3), visible (V,))}.
+
+    Geodesics on the true mesh are computed once, from the sample (and its mirror images).
+    """
+    from scipy.spatial import cKDTree
+
+    from .evaluation import geodesic_from_sources
+
+    sources = sample if symmetry is None else np.concatenate([sample, symmetry[sample]])
+    geo = geodesic_from_sources(truth.vertices, truth.faces, sources)
+    unit = np.sqrt(surface_area(truth.vertices, truth.faces))
+    tree = cKDTree(truth.vertices)
+    rows = np.arange(len(sample))
+    scores = {}
+    for name, (positions, visible) in tracks.items():
+        _, nearest = tree.query(np.asarray(positions[sample], dtype=np.float64))
+        error = geo[rows, nearest] / unit
+        seen = visible[sample]
+        row = {"error_x100": round(100 * float(error[seen].mean()), 3) if seen.any() else None,
+               "misplaced_fraction": round(float((error[seen] > MISPLACED_ERROR).mean()), 4) if seen.any() else None,
+               "precision": round(float((visible & covered).sum() / max(1, visible.sum())), 4),
+               "recall": round(float((visible & covered).sum() / max(1, covered.sum())), 4),
+               "visible_fraction": round(float(visible.mean()), 4)}
+        if symmetry is not None and seen.any():
+            mirrored = geo[len(sample) + rows, nearest] / unit
+            row["mirrored_fraction"] = round(float(((mirrored < error) & (error > MISPLACED_ERROR))[seen].mean()), 4)
+        scores[name] = row
+    return scores
+
+
+def _sequence_config(manifest: dict, frames: list[dict], start: str, overrides: list[str]):
+    from .config import load_pipeline
+
+    sets = [f"inputs.template={manifest['template']}", f"sequence.start={start}", *overrides]
+    if manifest.get("template_symmetry"):
+        sets.append(f"inputs.template_symmetry={manifest['template_symmetry']}")
+    config = load_pipeline("sequence_to_template", sets)
+    config.inputs.frames = [f["scan"] for f in frames]
+    return config
+
+
+def _share_reconstructions(source: Path, target: Path) -> None:
+    """Copy the finished stages before the match of every frame folder of ``source`` to ``target``:
+    a second run then differs from the first in its match only."""
+    for stages in source.glob("frames/*/.stages"):
+        into = target / stages.relative_to(source)
+        into.mkdir(parents=True, exist_ok=True)
+        for path in stages.glob("*.npz"):
+            if not path.name.startswith("match-"):
+                shutil.copy2(path, into / path.name)
+
+
+def run_tracking(data: str | None, out: str, limit: int | None = None, independent: int = 3,
+                 overrides: list[str] | None = None) -> int:
+    """The tracking suite (see the module docstring); ``limit``: the first frames only,
+    ``independent``: frames also run as independent scans (throughput)."""
+    from .correspondence import farthest_point_sampling
+    from .pipeline import run_pipeline
+    from .sequence import run_sequence
+
+    if not data:
+        raise InputError("--data is required for tracking (a folder made by python -m data_tools.sequence)")
+    manifest = load_sequence_manifest(Path(data))
+    frames = manifest["frames"][:limit]
+    out_dir = Path(out)
+    runs = {}
+    for start in ("warm", "cold"):
+        target = out_dir / start
+        if start == "cold":
+            _share_reconstructions(out_dir / "warm", target)
+        t0 = time.perf_counter()
+        report = run_sequence(_sequence_config(manifest, frames, start, overrides or []), target)
+        runs[start] = {"report": report, "wall": time.perf_counter() - t0}
+        print(f"{start}: {len(frames)} frames in {runs[start]['wall']:.1f} s", flush=True)
+
+    independent_seconds = []
+    for frame in frames[1:1 + independent]:
+        target = out_dir / "independent" / Path(frame["scan"]).stem
+        shutil.rmtree(target, ignore_errors=True)
+        sets = [f"inputs.scan={frame['scan']}", f"inputs.template={manifest['template']}", *(overrides or [])]
+        if manifest.get("template_symmetry"):
+            sets.append(f"inputs.template_symmetry={manifest['template_symmetry']}")
+        t0 = time.perf_counter()
+        (_, _, error), = run_pipeline("scan_to_template", target, overrides=sets)
+        if error:
+            raise InputError(f"{frame['name']}: {error}")
+        independent_seconds.append(time.perf_counter() - t0)
+
+    template = io.read_mesh(manifest["template"])
+    symmetry = io.read_map(manifest["template_symmetry"], n_expected=template.n_vertices,
+                           n_target=template.n_vertices) if manifest.get("template_symmetry") else None
+    sample = farthest_point_sampling(template.vertices, min(SAMPLE_SIZE, template.n_vertices))
+    tracks = {start: np.load(out_dir / start / "tracks.npz") for start in runs}
+    rows = []
+    for t, frame in enumerate(frames):
+        truth = io.read_mesh(frame["truth_mesh"])
+        if truth.n_vertices != template.n_vertices:
+            raise InputError(f"{frame['truth_mesh']}: {truth.n_vertices} vertices, the template has "
+                             f"{template.n_vertices} (truth meshes are in the template's vertex order)")
+        face, bary = io.read_scan_gt(frame["ground_truth"])
+        covered = covered_vertices(truth, face, bary)
+        scores = frame_scores({s: (tr["positions"][t], tr["visible"][t]) for s, tr in tracks.items()}, truth,
+                              covered, sample, symmetry)
+        row = {"frame": frame["name"]}
+        for start, score in scores.items():
+            frame_row = runs[start]["report"]["per_frame"][t]
+            row.update({f"{start}_{key}": value for key, value in score.items()})
+            row[f"{start}_seconds"] = frame_row.get("seconds")
+            row[f"{start}_match_seconds"] = frame_row.get("match_seconds")
+            row[f"{start}_re_solved"] = frame_row.get("re_solved") is not None
+        rows.append(row)
+        print(f"{frame['name']}: " + "  ".join(f"{s} {scores[s]['error_x100']}" for s in scores), flush=True)
+    from .bench import write_rows_csv
+
+    write_rows_csv(out_dir / "per_frame.csv", rows)
+    summary = _summary(rows, runs, independent_seconds, symmetry is not None)
+    io.write_json(out_dir / "summary.json", summary)
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], has_symmetry: bool) -> dict:
+    def mean(key: str, digits: int = 3) -> float | None:
+        values = [r[key] for r in rows if r.get(key) is not None]
+        return round(float(np.mean(values)), digits) if values else None
+
+    summary: dict = {"frames": len(rows)}
+    for start, run in runs.items():
+        report = run["report"]
+        frames = report["per_frame"]
+        # Frame 0 is cold in both runs; the cold run reuses the warm run's reconstructions, so
+        # only its match times compare.
+        later = [r["seconds"] for r in frames[1:] if "seconds" in r] if start == "warm" else []
+        summary[start] = {
+            "mean_error_x100": mean(f"{start}_error_x100"),
+            "worst_frame_error_x100": max((r[f"{start}_error_x100"] or 0) for r in rows),
+            "misplaced_frames": sum((r[f"{start}_misplaced_fraction"] or 0) > MISPLACED_FRACTION for r in rows),
+            "visible_precision": mean(f"{start}_precision", 4), "visible_recall": mean(f"{start}_recall", 4),
+            "median_seconds_per_frame": round(statistics.median(later), 3) if later else None,
+            "median_match_seconds": round(statistics.median(r[f"{start}_match_seconds"] for r in rows[1:]), 3)
+            if len(rows) > 1 else None,
+            "frames_re_solved": report["frames_re_solved"], "frames_flagged": report["frames_flagged"],
+            "temporal_consistency": report["temporal_consistency"], "peak_memory_mb": report["peak_memory_mb"],
+            "wall_seconds": round(run["wall"], 1)}
+        if has_symmetry:
+            summary[start]["mirrored_frames"] = sum((r.get(f"{start}_mirrored_fraction") or 0) > MISPLACED_FRACTION
+                                                    for r in rows)
+    if independent_seconds and summary["warm"]["median_seconds_per_frame"]:
+        median_independent = statistics.median(independent_seconds)
+        summary["independent"] = {"frames": len(independent_seconds),
+                                  "median_seconds_per_frame": round(median_independent, 3),
+                                  "warm_throughput_ratio": round(median_independent
+                                                                 / summary["warm"]["median_seconds_per_frame"], 2)}
+    return summary
