@@ -167,8 +167,12 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
 
     weights = prior.copy()
     robust = np.ones(n_scan)
+    field = np.zeros_like(template_vertices)
     for _ in range(rounds + 1):
-        field = _fit_field(incidence, smooth, weights, displacement, scan_map)
+        # Each round fits the smooth field to what the last one left (iterated Tikhonov): a smooth
+        # field that is not constant (a turned limb moves its points differently) is not shrunk
+        # towards a constant by the smoothness term, while noise is still averaged out.
+        field = field + _fit_field(incidence, smooth, weights, displacement - field[scan_map], scan_map)
         residual = np.linalg.norm(field[scan_map] - displacement, axis=1)
         # The spread of a correct map's residuals is about the scan's edge length (many-to-one
         # clumps); a floor keeps an almost exact map from rejecting its own small steps.

@@ -13,7 +13,8 @@ from scanmatch.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
 SECTIONS = {"clean": opt.CleanOptions, "normals": opt.NormalsOptions, "reconstruct": opt.ReconstructOptions,
-            "remesh": opt.RemeshOptions, "match": opt.MatchOptions}
+            "remesh": opt.RemeshOptions, "match": opt.MatchOptions, "on_scan": opt.OnScanOptions,
+            "sequence": opt.SequenceOptions}
 
 
 def _pipeline_defaults(section: str) -> dict:
@@ -38,12 +39,13 @@ def test_cli_flags_and_defaults_are_the_options_defaults():
 
 def test_shipped_pipeline_keeps_the_declared_defaults():
     """The shipped file may show keys, but must not quietly override a declared default."""
-    cfg = load_pipeline("scan_to_template")
-    assert set(shipped_pipelines()) == {"scan_to_template"}
-    for section in SECTIONS:
-        values = getattr(cfg, section).model_dump()
-        values.pop("orientation", None)
-        assert values == _pipeline_defaults(section), section
+    assert set(shipped_pipelines()) == {"scan_to_template", "sequence_to_template"}
+    for name in shipped_pipelines():
+        cfg = load_pipeline(name)
+        for section in SECTIONS:
+            values = getattr(cfg, section).model_dump()
+            values.pop("orientation", None)
+            assert values == _pipeline_defaults(section), (name, section)
 
 
 def _invalid_values(f: dataclasses.Field, hint) -> list:

@@ -1,0 +1,131 @@
+"""The template on the scan, the PC2 point cache and the frame-to-frame figures, on generated
+shapes with known answers."""
+
+import numpy as np
+import pytest
+
+from data_tools.shapes import bumpy_sphere, subdivide
+from scanmatch.errors import InputError
+from scanmatch.mesh import Mesh, mean_edge_length, submesh
+from scanmatch.pointcache import PointCacheWriter, read_pc2
+from scanmatch.tracking import TemporalConsistency, carry_map, closest_points, nearest_inverse, template_on_scan
+
+
+def _rotation(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def half_scan():
+    """A template (bumpy sphere), and as 'scan' its finer upper part moved by a known rigid motion,
+    with the scan -> template map of nearest vertices (many-to-one) and 5 % of it corrupted."""
+    tv, tf = bumpy_sphere(subdivisions=3)
+    fv, ff = subdivide(tv, tf, 1)
+    upper = submesh(Mesh(fv, ff), fv[:, 2] > -0.2)
+    from scipy.spatial import cKDTree
+
+    _, true_map = cKDTree(tv).query(upper.vertices)
+    rng = np.random.default_rng(0)
+    corrupted = true_map.copy()
+    wrong = rng.choice(len(corrupted), len(corrupted) // 20, replace=False)
+    corrupted[wrong] = rng.integers(0, len(tv), len(wrong))
+    R, t = _rotation(30.0), np.array([0.5, -0.2, 0.1])
+    scan = Mesh(upper.vertices @ R.T + t, upper.faces)
+    truth = tv @ R.T + t
+    # Covered: within one template edge length of the scan's surface (as the tracking benchmark counts).
+    on_scan, _, _ = closest_points(scan.vertices, scan.faces, truth)
+    edge = mean_edge_length(tv, tf)
+    return {"template": Mesh(tv, tf), "scan": scan, "map": corrupted, "truth": truth, "edge": edge,
+            "covered": np.linalg.norm(on_scan - truth, axis=1) <= edge}
+
+
+def test_template_lands_on_the_scan_where_the_scan_covers_it(half_scan):
+    T, scan, truth = half_scan["template"], half_scan["scan"], half_scan["truth"]
+    result = template_on_scan(scan.vertices, scan.faces, half_scan["map"], T.vertices, T.faces)
+    assert result.positions.shape == (T.n_vertices, 3) and result.positions.dtype == np.float32
+    covered, visible = half_scan["covered"], result.visible
+    assert (visible & covered).sum() / visible.sum() > 0.97  # precision
+    assert (visible & covered).sum() / covered.sum() > 0.95  # recall
+    error = np.linalg.norm(result.positions - truth, axis=1)
+    assert np.median(error[visible]) < 0.2 * half_scan["edge"]
+    # The robust fit rejects the corrupted matches: it beats plain least squares and the plain inverse.
+    plain = template_on_scan(scan.vertices, scan.faces, half_scan["map"], T.vertices, T.faces, rounds=0)
+    naive = nearest_inverse(scan.vertices, half_scan["map"], T.vertices)
+    robust_error = error[visible].mean()
+    assert robust_error < np.linalg.norm(plain.positions - truth, axis=1)[visible].mean()
+    assert robust_error < 0.5 * np.linalg.norm(naive - truth, axis=1)[visible].mean()
+    assert 0.9 < result.inlier_fraction < 0.97  # the 5 % corrupted ones are out
+    # Face + barycentric name the reported point; invisible vertices have none and confidence 0.
+    corners = scan.vertices[scan.faces[result.face[visible]]]
+    rebuilt = np.einsum("vj,vja->va", result.barycentric[visible], corners)
+    np.testing.assert_allclose(rebuilt, result.positions[visible], atol=1e-5)
+    assert (result.face[~visible] == -1).all() and np.isnan(result.barycentric[~visible]).all()
+    assert (result.confidence[~visible] == 0).all() and (result.confidence[visible] > 0).all()
+
+
+def test_closest_points_on_a_triangle():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    points, face, bary = closest_points(v, np.array([[0, 1, 2]]), np.array([[0.2, 0.3, 1.0], [2.0, 2.0, 0.0]]))
+    np.testing.assert_allclose(points, [[0.2, 0.3, 0], [0.5, 0.5, 0]], atol=1e-6)
+    np.testing.assert_allclose(bary, [[0.5, 0.2, 0.3], [0, 0.5, 0.5]], atol=1e-6)
+    assert (face == 0).all()
+
+
+def test_carry_map_follows_a_small_motion():
+    v, f = bumpy_sphere(subdivisions=2)
+    previous_map = np.arange(len(v))
+    assert (carry_map(v, previous_map, v + 0.001) == previous_map).all()
+
+
+def test_temporal_consistency_of_steady_motion_is_speed_without_jitter():
+    v = np.zeros((5, 3))
+    figures = TemporalConsistency(unit=2.0)
+    rows = [figures.add(v + [0.1 * t, 0, 0], np.ones(5, bool)) for t in range(4)]
+    assert rows[0] == {"speed": None, "jitter": None}
+    assert rows[1]["speed"] == pytest.approx(0.05) and rows[1]["jitter"] is None
+    assert rows[3]["jitter"] == pytest.approx(0.0, abs=1e-12)
+    report = figures.report()
+    assert report["mean_speed_x100"] == pytest.approx(5.0) and report["mean_jitter_x100"] == pytest.approx(0.0)
+    # A point tracked with noise shows jitter; a point visible in no frame pair counts nowhere.
+    noisy = TemporalConsistency(unit=1.0)
+    for t in range(3):
+        noisy.add(v + [0.0, 0.01 * (-1) ** t, 0], np.ones(5, bool))
+    assert noisy.report()["mean_jitter_x100"] == pytest.approx(4.0)
+
+
+def test_pc2_round_trip_with_a_rewritten_frame(tmp_path):
+    frames = np.random.default_rng(0).normal(size=(3, 7, 3)).astype(np.float32)
+    path = tmp_path / "tracks.pc2"
+    with PointCacheWriter(path, 7, start_frame=1.0) as cache:
+        for frame in frames:
+            cache.write(frame)
+        cache.rewrite(1, frames[1] * 2)
+    positions, start, rate = read_pc2(path)
+    expected = frames.copy()
+    expected[1] *= 2
+    np.testing.assert_array_equal(positions, expected)
+    assert (start, rate) == (1.0, 1.0)
+    header = path.read_bytes()[:32]
+    assert header[:12] == b"POINTCACHE2\0"
+    assert np.frombuffer(header[12:20], "<i4").tolist() == [1, 7]
+    assert np.frombuffer(header[28:32], "<i4").tolist() == [3]
+    assert path.stat().st_size == 32 + 3 * 7 * 12
+
+
+def test_pc2_errors(tmp_path):
+    path = tmp_path / "bad.pc2"
+    with PointCacheWriter(path, 4) as cache:
+        cache.write(np.zeros((4, 3)))
+        with pytest.raises(InputError, match="expected"):
+            cache.write(np.zeros((5, 3)))
+    path.write_bytes(path.read_bytes()[:-4])
+    with pytest.raises(InputError, match="header"):
+        read_pc2(path)
+    (tmp_path / "other.pc2").write_bytes(b"not a cache at all, really not")
+    with pytest.raises(InputError, match="not a PC2"):
+        read_pc2(tmp_path / "other.pc2")
+    # An interrupted writer leaves no file behind.
+    with pytest.raises(RuntimeError), PointCacheWriter(tmp_path / "gone.pc2", 2) as cache:
+        raise RuntimeError
+    assert not list(tmp_path.glob("*gone*"))
