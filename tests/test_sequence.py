@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 from conftest import SMALL_RUN
-from data_tools.sequence import generated_poses, make_generated
 
+from data_tools.sequence import generated_poses, make_generated
 from scanmatch import io
 from scanmatch.cli import main
 from scanmatch.errors import InputError
