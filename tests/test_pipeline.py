@@ -38,6 +38,9 @@ def test_output_contract(finished_run, scan_inputs):
                            n_target=scan_inputs["n_template"])
     discarded = int((scan_map < 0).sum())
     assert 0 < discarded < 0.1 * len(scan_map)  # outliers are -1, the body is matched
+    on_scan = np.load(out / "template_on_scan.npz")
+    assert on_scan["positions"].shape == (scan_inputs["n_template"], 3) and on_scan["visible"].mean() > 0.5
+    assert (on_scan["face"][on_scan["visible"]] < mesh.n_faces).all()
     colored = io.read_mesh(out / "mesh_colored.ply")
     assert colored.n_vertices == mesh.n_vertices and "colors" in colored.extras
     report = json.loads((out / "report.json").read_text())
