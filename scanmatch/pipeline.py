@@ -934,6 +934,9 @@ def run_pipeline(pipeline: PipelineConfig | str | Path, out: str | Path, *, over
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")
+    if config.inputs.frames is not None and config.inputs.scan is None:
+        raise InputError("this pipeline tracks a sequence (inputs.frames): run it with scanmatch.sequence.run_sequence "
+                         "(scanmatch run does)")
     scans = resolve_scans(config.inputs.scan)
     _template(config)  # fail fast on a bad template
     force = force or set()

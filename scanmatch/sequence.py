@@ -43,6 +43,7 @@ from .errors import InputError, ScanmatchError
 from .matching import MatchOptions, PreparedShape, common_unit, prepare_template
 from .mesh import Mesh
 from .pipeline import (
+    STAGES,
     MatchStage,
     OutputLock,
     ScanJob,
@@ -279,6 +280,9 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")
     frames = resolve_frames(config.inputs.frames)
+    unknown = (force or set()) - set(STAGES)
+    if unknown:
+        raise InputError(f"--force {sorted(unknown)[0]!r}: unknown stage (stages: {', '.join(STAGES)})")
     options = config.sequence
     t_run = time.perf_counter()
     with OutputLock(out), _run_log(out), threadpool_limits(limits=1, user_api="blas"):
@@ -295,6 +299,7 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
             report, scan = run_scan_outputs(ScanJob(config, frames[t], dirs[t], force or set()), None,
                                             template.context, matcher, key)
             row = _frame_row(dirs[t].name, report, time.perf_counter() - t_frame)
+            row["peak_memory_mb"] = peak_memory_mb()["process"]  # so far: flat when nothing accumulates
             row.update(frame_export(dirs[t], scan, mesh, config))
             tracks.put(t, scan.on_scan.positions, scan.on_scan.visible, scan.on_scan.confidence)
             return row, scan
