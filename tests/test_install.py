@@ -46,7 +46,7 @@ def test_wheel_holds_the_package_and_its_pipelines_only(installed, tmp_path):
                 "print(sorted(c.shipped_pipelines()))"], cwd=tmp_path).splitlines()
     assert out[0].startswith(str(installed)), out  # the installed copy, not the repository's
     assert out[1] == "None"
-    assert out[2] == "['scan_to_template']"
+    assert out[2] == "['scan_to_template', 'sequence_to_template']"
 
 
 def test_installed_commands_run_outside_the_repository(installed, tmp_path):
