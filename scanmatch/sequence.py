@@ -169,7 +169,9 @@ def frame_matcher(template: SequenceTemplate, previous: ScanOutputs | None, reso
                              "re_anchored": cold_gap > resolve_gap}
 
     digest = hashlib.sha1(previous.mesh.vertices.tobytes() + previous.map.tobytes()).hexdigest()
-    return warm, f"warm:{resolve_gap}:{audit}:{digest}"
+    # The warm logic lives here, outside the match stage's hashed code: its own source joins the key.
+    code = hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:12]
+    return warm, f"warm:{resolve_gap}:{audit}:{digest}:{code}"
 
 
 def _score(match_figures: dict) -> float:
