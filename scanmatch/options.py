@@ -195,6 +195,9 @@ class ExportOptions:
     # On by default: a picture is what a person checks first, and it costs about a second.
     contact_sheet: bool = option(True, "write contact_sheet.png: scan and template side by side, front and back, "
                                        "corresponding points in the same colour")
+
+
+@dataclass
 class OnScanOptions:
     """The template placed on the scan (:func:`scanmatch.tracking.template_on_scan`)."""
 
