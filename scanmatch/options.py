@@ -225,6 +225,9 @@ class SequenceOptions:
     audit_every: int = option(10, "also solve frame 1 and every n-th frame cold, to catch a wrong map the warm "
                                   "start would carry on (0 = never)", ge=0)
     pc2: bool = option(True, "write tracks.pc2 (Blender's Mesh Cache modifier) and template_tracked.ply")
+    # On by default: what a person looks at first; the video costs about a second per frame.
+    video: bool = option(True, "write tracks.mp4: the tracked template next to each frame's scan")
+    viewer: bool = option(True, "write view.html: the sequence in a browser (orbit, pick a point, step frames)")
 
 
 #: The commands (``scanmatch match``, ``run``, ``bench``) own their process, so

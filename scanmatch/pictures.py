@@ -240,7 +240,9 @@ def iter_track_positions(tracks: Tracks) -> Iterator[np.ndarray]:
 
 def frame_folder(root: Path, name: str) -> Path | None:
     """The per-frame run folder of frame ``name`` under a sequence folder, or None."""
-    for candidate in (root / name, root / Path(name).with_suffix("").as_posix()):
+    stem = Path(name).with_suffix("").as_posix()
+    # A sequence run writes frames/<name>/ (scanmatch.sequence.frame_output_dirs); other folders hold them at the top.
+    for candidate in (root / "frames" / name, root / "frames" / stem, root / name, root / stem):
         if (candidate / "mesh.ply").is_file():
             return candidate
     return None

@@ -188,8 +188,9 @@ def export_frame(frame_dir: Path, scan: ScanOutputs, template: Mesh, config: Pip
     """The per-frame export hook: called once per finished frame, after the frame's scan outputs
     (``mesh.ply``, the maps, ``template_on_scan.npz``, ``report.json``) are in ``frame_dir``.
 
-    Extra per-frame files (a textured mesh) are written here; the returned figures join the
-    frame's row of the sequence report. Nothing extra yet: the scan outputs are the frame's files.
+    The scan export already wrote the frame's textured mesh (``mesh_textured.obj``), coloured
+    PLYs and contact sheet; extra per-frame files go here, and the returned figures join the
+    frame's row of the sequence report. The default adds nothing.
     """
     return {}
 
@@ -331,11 +332,27 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
             tracks.abort()
             raise
         tracks.close()
+        pictures = _sequence_pictures(out, options) if any("error" not in row for row in rows) else {}
     for row, figures in zip(rows, per_frame):
         row.update(figures)
     report = _sequence_report(config, out, rows, consistency, prepare_seconds, time.perf_counter() - t_run)
+    report["pictures"] = pictures
     io.write_json(out / "report.json", report)
     return report
+
+
+def _sequence_pictures(out: Path, options) -> dict:
+    """``tracks.mp4`` and ``view.html`` of the finished sequence, as ``options`` asks; their seconds."""
+    from . import pictures
+
+    seconds = {}
+    for name, wanted, write in (("video", options.video, pictures.write_tracking_video),
+                                ("viewer", options.viewer, pictures.write_viewer)):
+        if wanted:
+            t0 = time.perf_counter()
+            write(out)
+            seconds[f"{name}_seconds"] = round(time.perf_counter() - t0, 3)
+    return seconds
 
 
 def _repair_backwards(t: int, scan: ScanOutputs, rows: list[dict], dirs: list[Path],

@@ -77,6 +77,19 @@ def test_sequence_report(finished):
     assert not (finished / ".tracks").exists() and not list(finished.rglob("*.tmp"))
 
 
+def test_each_frame_is_textured_and_the_sequence_is_drawn(finished):
+    for t in range(FRAMES):
+        frame = finished / "frames" / f"frame_{t:04d}"
+        mesh, face_uv, _, _ = io.read_obj_materials(frame / "mesh_textured.obj")
+        assert mesh.n_vertices == io.read_mesh(frame / "mesh.ply").n_vertices and np.isfinite(face_uv).all()
+        assert (frame / "contact_sheet.png").stat().st_size > 0
+    report = json.loads((finished / "report.json").read_text())
+    assert set(report["pictures"]) == {"video_seconds", "viewer_seconds"}
+    assert (finished / "tracks.mp4").read_bytes()[4:8] == b"ftyp"  # an MP4 container
+    page = (finished / "view.html").read_text()
+    assert page.startswith("<!DOCTYPE html>") and "frame_0002" in page
+
+
 def test_rerun_reuses_every_frame(finished, run_sequence):
     assert run_sequence(finished) == 0
     report = json.loads((finished / "report.json").read_text())
