@@ -125,11 +125,31 @@ def _share_reconstructions(source: Path, target: Path) -> None:
                 shutil.copy2(path, into / path.name)
 
 
+
+def score_tracks(manifest: dict, frames: list[dict], tracks: dict) -> list[dict[str, dict]]:
+    """Per frame, :func:`frame_scores` of each named track (``tracks``: name -> ``tracks.npz`` contents)
+    against the frames' truth meshes (in the template's vertex order) and scan coverage."""
+    from .correspondence import farthest_point_sampling
+
+    template = io.read_mesh(manifest["template"])
+    symmetry = io.read_map(manifest["template_symmetry"], n_expected=template.n_vertices,
+                           n_target=template.n_vertices) if manifest.get("template_symmetry") else None
+    sample = farthest_point_sampling(template.vertices, min(SAMPLE_SIZE, template.n_vertices))
+    scored = []
+    for t, frame in enumerate(frames):
+        truth = io.read_mesh(frame["truth_mesh"])
+        if truth.n_vertices != template.n_vertices:
+            raise InputError(f"{frame['truth_mesh']}: {truth.n_vertices} vertices, the template has "
+                             f"{template.n_vertices} (truth meshes are in the template's vertex order)")
+        face, bary = io.read_scan_gt(frame["ground_truth"])
+        scored.append(frame_scores({name: (tr["positions"][t], tr["visible"][t]) for name, tr in tracks.items()},
+                                   truth, covered_vertices(truth, face, bary), sample, symmetry))
+    return scored
+
 def run_tracking(data: str | None, out: str, limit: int | None = None, independent: int = 3,
                  overrides: list[str] | None = None) -> int:
     """The tracking suite (see the module docstring); ``limit``: the first frames only,
     ``independent``: frames also run as independent scans (throughput)."""
-    from .correspondence import farthest_point_sampling
     from .pipeline import run_pipeline
     from .sequence import run_sequence
 
@@ -161,21 +181,9 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
             raise InputError(f"{frame['name']}: {error}")
         independent_seconds.append(time.perf_counter() - t0)
 
-    template = io.read_mesh(manifest["template"])
-    symmetry = io.read_map(manifest["template_symmetry"], n_expected=template.n_vertices,
-                           n_target=template.n_vertices) if manifest.get("template_symmetry") else None
-    sample = farthest_point_sampling(template.vertices, min(SAMPLE_SIZE, template.n_vertices))
     tracks = {start: np.load(out_dir / start / "tracks.npz") for start in runs}
     rows = []
-    for t, frame in enumerate(frames):
-        truth = io.read_mesh(frame["truth_mesh"])
-        if truth.n_vertices != template.n_vertices:
-            raise InputError(f"{frame['truth_mesh']}: {truth.n_vertices} vertices, the template has "
-                             f"{template.n_vertices} (truth meshes are in the template's vertex order)")
-        face, bary = io.read_scan_gt(frame["ground_truth"])
-        covered = covered_vertices(truth, face, bary)
-        scores = frame_scores({s: (tr["positions"][t], tr["visible"][t]) for s, tr in tracks.items()}, truth,
-                              covered, sample, symmetry)
+    for t, (frame, scores) in enumerate(zip(frames, score_tracks(manifest, frames, tracks))):
         row = {"frame": frame["name"]}
         for start, score in scores.items():
             frame_row = runs[start]["report"]["per_frame"][t]
@@ -185,10 +193,11 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
             row[f"{start}_re_solved"] = frame_row.get("re_solved") is not None
         rows.append(row)
         print(f"{frame['name']}: " + "  ".join(f"{s} {scores[s]['error_x100']}" for s in scores), flush=True)
+    symmetry = manifest.get("template_symmetry")
     from .bench import write_rows_csv
 
     write_rows_csv(out_dir / "per_frame.csv", rows)
-    summary = _summary(rows, runs, independent_seconds, symmetry is not None)
+    summary = _summary(rows, runs, independent_seconds, bool(symmetry))
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0
