@@ -502,3 +502,53 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
             out[start:stop, s * SHOT_DIM:(s + 1) * SHOT_DIM] = hist
             valid[start:stop] &= ok
     return (out, valid) if return_valid else out
+
+
+#: Meshes with more vertices get SHOT on a decimated copy of this many vertices (see :func:`sampled_shot`).
+SHOT_SAMPLE_POINTS = 20_000
+
+
+def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, max_points: int = SHOT_SAMPLE_POINTS,
+                 *, out: np.ndarray | None = None) -> np.ndarray:
+    """SHOT whose cost stops growing with the mesh: computed on a copy of at most ``max_points`` vertices.
+
+    The radius is a fixed fraction of the shape, so on a dense mesh every
+    support holds more neighbours and plain :func:`shot` grows with the
+    square of the density. Beyond ``max_points`` vertices the mesh is
+    decimated (quadric edge collapse, Open3D) to about ``max_points``
+    vertices, SHOT is computed there, and every vertex takes the descriptor
+    of its nearest decimated vertex. A decimated mesh, not a random sample
+    of the vertices: SHOT's histograms count neighbours, and a random
+    sample's clumps and gaps make them much noisier than the evenly spread
+    vertices of a mesh of the same size. The descriptors vary on the scale
+    of the radius, far above the decimated spacing, so the nearest-vertex
+    carry loses little. Smaller meshes get plain :func:`shot`.
+
+    Args:
+        vertices: (n, 3) float; faces: (m, 3) int; radius: support radius (units of ``vertices``).
+        max_points: the decimated vertex count.
+        out: optional (n, 352) float64 C-contiguous array to write into.
+
+    Returns:
+        (n, 352) float64, as :func:`shot`.
+    """
+    import open3d as o3d
+
+    v = _check_vertices(vertices)
+    n = len(v)
+    f = _check_faces(faces, n)
+    if n <= max_points:
+        return shot(v, f, radius, out=out)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
+    coarse = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * max_points)
+    coarse_v, coarse_f = np.asarray(coarse.vertices), np.asarray(coarse.triangles).astype(np.int64)
+    used = np.unique(coarse_f)  # decimation can leave unreferenced vertices behind
+    desc = shot(coarse_v, coarse_f, radius)[used]
+    _, nearest = cKDTree(coarse_v[used]).query(v)
+    if out is None:
+        return desc[nearest]
+    if out.shape != (n, SHOT_DIM) or out.dtype != np.float64 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous float64 array of shape {(n, SHOT_DIM)}, "
+                         f"got {out.dtype} {out.shape}")
+    np.take(desc, nearest, axis=0, out=out)
+    return out

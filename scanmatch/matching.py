@@ -27,7 +27,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from . import correspondence as corr
-from .descriptors import SHOT_DIM, shot, shot_radius
+from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
@@ -251,9 +251,10 @@ def _shape_basis(points: np.ndarray, faces: np.ndarray, options: MatchOptions,
 
 def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, timings: dict[str, float],
                        out: np.ndarray | None = None) -> np.ndarray:
-    """(n, 352) SHOT field of a shape in canonical coordinates (written into ``out`` when given)."""
+    """(n, 352) SHOT field of a shape in canonical coordinates (written into ``out`` when given);
+    on a sample of a dense mesh (:func:`~scanmatch.descriptors.sampled_shot`)."""
     with timed(timings, "descriptors"), threadpool_limits(limits=1, user_api="blas"):
-        return shot(points, faces, radius, out=out)
+        return sampled_shot(points, faces, radius, out=out)
 
 
 def _prepared(mesh: Mesh, points: np.ndarray, basis: Eigenbasis, descriptors: np.ndarray) -> PreparedShape:

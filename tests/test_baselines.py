@@ -1,0 +1,186 @@
+"""The baseline methods: their numerical cores on problems with known answers, and end to end."""
+
+import json
+
+import numpy as np
+import pytest
+
+from data_tools.shapes import icosphere, ridged_sphere
+from scanmatch import baselines as bl
+from scanmatch.cli import main
+from scanmatch.comparison import parse_methods
+from scanmatch.descriptors import sampled_shot, shot
+from scanmatch.errors import InputError
+from scanmatch.matching import MatchOptions, match_partial
+from scanmatch.mesh import Mesh, submesh, subdivide, surface_area
+from scanmatch.solver import random_stiefel
+
+
+def _rotation_near_identity(k: int, angle: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    S = rng.standard_normal((k, k))
+    S = angle * (S - S.T) / np.linalg.norm(S - S.T)
+    w, V = np.linalg.eigh(1j * S)  # expm of a skew matrix, without scipy.linalg
+    return np.real(V @ np.diag(np.exp(-1j * w)) @ V.conj().T)
+
+
+def test_jad_recovers_a_rotation_of_the_data():
+    k, q = 12, 40
+    rng = np.random.default_rng(0)
+    B = rng.standard_normal((k, q))
+    Q_true = _rotation_near_identity(k, 0.3, 1)
+    A = Q_true.T @ B
+    evals = np.linspace(0.0, 1.0, k)
+    Q = bl.solve_jad(evals, A, B, mu=100.0, Q0=np.eye(k), steps=500)
+    np.testing.assert_allclose(Q.T @ Q, np.eye(k), atol=1e-9)
+    assert np.linalg.norm(A - Q.T @ B) < 0.05 * np.linalg.norm(A - B)
+
+
+def test_part_to_part_finds_the_shared_subspace():
+    k, r, q = 14, 5, 60
+    rng = np.random.default_rng(2)
+    P_true, Q_true = random_stiefel(k, r, 3), random_stiefel(k, r, 4)
+    shared = rng.standard_normal((r, q))
+    # Each shape's data: the shared part along its own r directions, plus its own rest.
+    A = P_true @ shared + (np.eye(k) - P_true @ P_true.T) @ rng.standard_normal((k, q))
+    B = Q_true @ shared + (np.eye(k) - Q_true @ Q_true.T) @ rng.standard_normal((k, q))
+    evals = np.zeros(k)  # no smoothness term: the data alone decide
+    start = [bl.polar_retraction(X + 0.2 * rng.standard_normal(X.shape)) for X in (P_true, Q_true)]
+    res = bl.solve_part_to_part(evals, evals, A, B, r, mu=1.0, P0=start[0], Q0=start[1], max_iter=300)
+    start_residual = np.linalg.norm(start[0].T @ A - start[1].T @ B, axis=0).sum()
+    assert res.objective < 0.02 * start_residual
+    for X in (res.P, res.Q):
+        np.testing.assert_allclose(X.T @ X, np.eye(r), atol=1e-9)
+
+
+def test_part_to_part_rank_is_the_area_ratio_of_the_smaller_shape():
+    assert bl.part_to_part_rank(1.0, 0.5, 50) == 25
+    assert bl.part_to_part_rank(0.5, 1.0, 50) == 25
+    assert bl.part_to_part_rank(1.0, 1.0, 50) == 50
+
+
+def test_functional_map_fit_is_exact_on_consistent_data():
+    rng = np.random.default_rng(5)
+    C_true, B = rng.standard_normal((10, 10)), rng.standard_normal((10, 30))
+    np.testing.assert_allclose(bl.fit_functional_map(C_true @ B, B), C_true, atol=1e-9)
+
+
+def test_slanted_mask_vanishes_on_its_line_and_grows_away_from_it():
+    W = bl.slanted_mask(8, 4, sigma=0.0)
+    # 1-based (i, j) = (2, 1), (4, 2), ...: j = (4 / 8) i.
+    assert W[1, 0] == pytest.approx(0.0) and W[3, 1] == pytest.approx(0.0)
+    assert W[0, 7] > W[0, 3] > W[0, 1]
+
+
+def _pfm_shape():
+    v, f = icosphere(2)
+    from scanmatch.laplacian import cotangent_laplacian, eigenbasis
+
+    L, mass = cotangent_laplacian(v, f)
+    basis = eigenbasis(L, mass, 8)
+    return bl.PfmShape.of(basis.evecs, basis.mass, v, f), v
+
+
+def _check_gradient(fun, x, seed):
+    rng = np.random.default_rng(seed)
+    direction = rng.standard_normal(x.shape)
+    _, grad = fun(x)
+    h = 1e-6
+    numeric = (fun(x + h * direction)[0] - fun(x - h * direction)[0]) / (2 * h)
+    assert numeric == pytest.approx(float(grad.ravel() @ direction.ravel()), rel=1e-3, abs=1e-6)
+
+
+def test_pfm_steps_descend_along_their_analytic_gradients(monkeypatch):
+    """Both PFM steps hand scipy a cost and its gradient: the gradients match finite differences,
+    and each step lowers its cost."""
+    shape, v = _pfm_shape()
+    rng = np.random.default_rng(6)
+    k, q = 8, 12
+    G = rng.standard_normal((len(v), q))
+    A = rng.standard_normal((k, q))
+    weights = bl.pfm_weights(q)
+    captured = {}
+    real_minimize = bl.minimize
+
+    def spy(fun, x0, **kwargs):
+        captured.setdefault(kwargs["method"], (fun, x0.copy()))
+        return real_minimize(fun, x0, **kwargs)
+
+    monkeypatch.setattr(bl, "minimize", spy)
+    C = bl.pfm_c_step(shape.psi.T @ (shape.mass[:, None] * G), A, np.eye(k), bl.slanted_mask(k, 4), 4, weights)
+    v = bl.pfm_v_step(C @ A, G, shape, 0.5, np.ones(len(v)), weights)
+    for method, (fun, x0) in captured.items():
+        x0 = x0 + 0.1 * rng.standard_normal(x0.shape)
+        if method == "CG":
+            _check_gradient(fun, x0, 7)
+        else:  # the v-step computes its products in float32: a looser check, at a larger step
+            _, grad = fun(x0)
+            d = rng.standard_normal(x0.shape)
+            numeric = (fun(x0 + 1e-3 * d)[0] - fun(x0 - 1e-3 * d)[0]) / 2e-3
+            assert numeric == pytest.approx(float(grad @ d), rel=2e-2)
+    assert captured["CG"][0](C.ravel())[0] < captured["CG"][0](np.eye(k).ravel())[0]
+    assert captured["L-BFGS-B"][0](v)[0] <= captured["L-BFGS-B"][0](np.ones(len(v)))[0]
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    v, f = ridged_sphere(4)
+    return Mesh(v, f, name="bumpy")
+
+
+@pytest.mark.parametrize("method", ["jad", "fmap", "fspm-p2p"])
+def test_every_method_maps_a_shape_onto_itself(bumpy, method):
+    res = match_partial(bumpy, bumpy, MatchOptions(method=method, k=30, cache=False, refine_rounds=2,
+                                                   assess=False))
+    assert res.method == method and res.map.shape == (bumpy.n_vertices,)
+    area = surface_area(bumpy.vertices, bumpy.faces)
+    error = np.linalg.norm(bumpy.vertices[res.map] - bumpy.vertices, axis=1).mean() / np.sqrt(area)
+    assert error < 0.05
+    assert res.report()["method"] == method
+
+
+def test_pfm_matches_a_part(bumpy):
+    part = submesh(bumpy, bumpy.vertices[:, 0] < 0.55)
+    res = match_partial(part, bumpy, MatchOptions(method="pfm", pfm_k=20, pfm_alternations=2, cache=False,
+                                                  refine_rounds=1, assess=False))
+    assert res.k == 20 and res.Q.shape == (20, 20)
+    lookup = {tuple(p): i for i, p in enumerate(bumpy.vertices)}
+    truth = np.array([lookup[tuple(p)] for p in part.vertices])
+    area = surface_area(bumpy.vertices, bumpy.faces)
+    error = np.linalg.norm(bumpy.vertices[res.map] - bumpy.vertices[truth], axis=1).mean() / np.sqrt(area)
+    assert error < 0.1
+
+
+def test_methods_are_parsed_and_checked():
+    assert parse_methods("fspm, pfm,fspm") == ["fspm", "pfm"]
+    with pytest.raises(InputError, match="unknown method"):
+        parse_methods("fspm,spectral")
+
+
+def test_cli_match_with_a_method_and_a_bad_method(bumpy, tmp_path, capsys):
+    from scanmatch import io
+
+    io.write_mesh(tmp_path / "a.ply", bumpy)
+    out, report = tmp_path / "a.map", tmp_path / "r.json"
+    assert main(["match", str(tmp_path / "a.ply"), str(tmp_path / "a.ply"), "--out", str(out), "--method", "jad",
+                 "--k", "20", "--no-cache", "--report", str(report)]) == 0
+    assert json.loads(report.read_text())["method"] == "jad"
+    assert len(io.read_map(out)) == bumpy.n_vertices
+    assert main(["match", str(tmp_path / "a.ply"), str(tmp_path / "a.ply"), "--out", str(out),
+                 "--method", "nope"]) == 2
+    assert main(["bench", "scaling", "--out", str(tmp_path / "b"), "--methods", "fspm"]) == 2
+    assert "--methods is for" in capsys.readouterr().err
+
+
+def test_sampled_shot_is_plain_shot_on_small_meshes_and_close_on_dense_ones():
+    v, f = ridged_sphere(4)
+    radius = 0.4  # about 100 neighbours at the decimated density, as 0.04 sqrt(area) at 20k vertices
+    np.testing.assert_array_equal(sampled_shot(v, f, radius), shot(v, f, radius))
+    fine_v, fine_f = subdivide(v, f, 1)
+    dense = sampled_shot(fine_v, fine_f, radius, max_points=len(v))
+    full = shot(fine_v, fine_f, radius)
+    cosine = np.einsum("ij,ij->i", dense, full)
+    assert np.median(cosine) > 0.85
+    out = np.empty_like(dense)
+    assert sampled_shot(fine_v, fine_f, radius, max_points=len(v), out=out) is out
+    np.testing.assert_array_equal(out, dense)
