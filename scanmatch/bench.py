@@ -152,6 +152,9 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
             # Mean over shapes of the per-shape mean (SHREC'16 style), and over all vertices.
             "mean_error_x100": round(100 * float(np.mean([r["error"] for r in members])), 2),
             "mean_error_x100_vertices": round(100 * float(all_err.mean()), 2),
+            # No symmetric forgiveness: a left/right flip counts as an error; and how many flipped.
+            "mean_direct_x100": round(100 * float(np.mean([r["error_direct"] for r in members])), 2),
+            "flipped_shapes": int(sum(r["used_sym"] for r in members)),
             # The same, had the matcher kept its first start, or picked the best candidate in hindsight.
             "mean_error_x100_first_start": round(100 * float(np.mean([r["error_first_start"] for r in members])), 2),
             "mean_error_x100_oracle": round(100 * float(np.mean([r["error_oracle"] for r in members])), 2),
@@ -161,12 +164,13 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
         }
     io.write_json(out_dir / "summary.json", summary)
     lines = [f"{'group':28s} {'shapes':>6s} {'err x100':>9s} {'<0.05':>6s} {'<0.10':>6s} {'solver+refine s':>15s} "
-             f"{'total s':>8s} {'first start':>11s} {'oracle':>7s}"]
+             f"{'total s':>8s} {'first start':>11s} {'oracle':>7s} {'direct':>7s} {'flipped':>7s}"]
     for group, s in summary["groups"].items():
         t = s["median_time_s"]
         lines.append(f"{group:28s} {s['shapes']:6d} {s['mean_error_x100']:9.2f} {s['under_0.05']:6.3f} "
                      f"{s['under_0.10']:6.3f} {t['solver'] + t['refine']:15.2f} {t['total']:8.2f} "
-                     f"{s['mean_error_x100_first_start']:11.2f} {s['mean_error_x100_oracle']:7.2f}")
+                     f"{s['mean_error_x100_first_start']:11.2f} {s['mean_error_x100_oracle']:7.2f} "
+                     f"{s['mean_direct_x100']:7.2f} {s['flipped_shapes']:7d}")
     text = "\n".join(lines) + "\n"
     with io.atomic_write(out_dir / "summary.txt", "w") as fh:
         fh.write(text)

@@ -156,10 +156,15 @@ def _check_output_path(path: str | None, flag: str) -> None:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from . import bench
 
-    if args.methods and args.suite not in ("shrec16-partial", "part-to-part"):
+    if args.methods and args.suite not in ("shrec16-partial", "part-to-part", "scaling"):
         from .errors import InputError
 
-        raise InputError(f"--methods is for shrec16-partial and part-to-part, not {args.suite}")
+        raise InputError(f"--methods is for shrec16-partial, part-to-part and scaling, not {args.suite}")
+    if args.suite == "scaling" and args.methods:
+        from .comparison import parse_methods, runtime_curve
+
+        runtime_curve(args.data, args.out, parse_methods(args.methods), _match_options(args))
+        return 0
     if args.suite == "shrec16-partial" and args.methods:
         from .comparison import compare_methods, parse_methods, shrec16_scored_pairs
 
@@ -265,7 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--limit", type=int, default=None,
                    help="at most this many shapes per set, or kids for shrec16-topology (quick runs)")
     b.add_argument("--methods", help="shrec16-partial, part-to-part: compare these methods (comma-separated, "
-                                     "e.g. fspm,pfm,jad,fmap) on the same pairs, scored alike")
+                                     "e.g. fspm,pfm,jad,fmap) on the same pairs, scored alike; scaling: "
+                                     "their runtime against the vertex count (Figure 13)")
     b.add_argument("--stride", type=int, default=1,
                    help="every STRIDE-th shape of each set only (a spread-out subset for slow methods)")
     b.add_argument("--pose-seed", type=int, default=0,

@@ -281,3 +281,90 @@ def part_to_part_pairs(data: str | None, limit: int | None = None) -> Iterator[S
         yield ScoredPair("part-to-part", pair_dir.name, part_a, part_b,
                          vertex_scorer(geo, full_area, b_vertices, gt, gt_sym),
                          1.0 - surface_area(part_a.vertices, part_a.faces) / full_area)
+
+
+#: Subdivision levels of the runtime curve (4^level times the vertices), and the last one each method runs:
+#: PFM's part step is vertex-sized, so its densest level would take most of an hour.
+RUNTIME_LEVELS = (0, 1, 2)
+RUNTIME_MAX_LEVEL = {"pfm": 1}
+
+
+def runtime_curve(data: str | None, out: str, methods: list[str], options: MatchOptions) -> dict:
+    """Figure 13: each method's time per match against the vertex count, with the accuracy kept.
+
+    The SHREC'16 pair cuts_david_shape_1 -> david, loop-midpoint subdivided
+    0, 1 and 2 times (10k to 160k vertices: only the vertex count changes,
+    and the original vertices keep their indices). Every match is a fresh
+    :func:`~scanmatch.matching.match_partial` without the eigenbasis cache,
+    timed per stage. Its error is measured on the original part vertices,
+    each matched full vertex taken to its nearest original one, so every
+    level is scored on the same ground truth. Writes ``runtime.json`` and
+    ``runtime.png`` into ``out``.
+    """
+    from scipy.spatial import cKDTree
+
+    from .bench import _rigid_motion
+    from .mesh import subdivide
+
+    folder = Path(data) if data else None
+    if folder is None or not (folder / "null" / "david.off").is_file():
+        raise InputError("--data is required for scaling (the SHREC'16 partial folder, holding null/david.off)")
+    part_path = folder / "cuts" / "cuts_david_shape_1.off"
+    part, full = io.read_mesh(part_path), io.read_mesh(folder / "null" / "david.off")
+    score = barycentric_scorer(ev.cached_geodesic_matrix(full.vertices, full.faces), full,
+                               io.read_baryc_gt(part_path.with_suffix(".baryc_gt")),
+                               io.read_baryc_gt(part_path.with_suffix(".baryc_gt_sym")))
+    R, t = _rigid_motion(0)
+    rows = []
+    for level in RUNTIME_LEVELS:
+        fine_part = Mesh(*subdivide(part.vertices @ R.T + t, part.faces, level), name=f"part-x{4 ** level}")
+        fine_full = Mesh(*subdivide(full.vertices, full.faces, level), name=f"david-x{4 ** level}")
+        original = cKDTree(full.vertices)
+        for method in methods:
+            if level > RUNTIME_MAX_LEVEL.get(method, max(RUNTIME_LEVELS)):
+                continue
+            result = match_partial(fine_part, fine_full, dataclasses.replace(options, method=method, cache=False))
+            _, on_original = original.query(fine_full.vertices[result.map[:part.n_vertices]])
+            direct, forgiven, _ = score(on_original)
+            row = {"method": method, "vertices_full": fine_full.n_vertices, "vertices_partial": fine_part.n_vertices,
+                   "error_direct_x100": round(100 * float(np.nanmean(direct)), 2),
+                   "error_x100": round(100 * float(np.nanmean(forgiven)), 2),
+                   **{f"{key}_s": round(value, 3) for key, value in result.timings.items()}}
+            rows.append(row)
+            print(f"{method:9s} {row['vertices_full']:7d} vertices: total {row['total_s']:.2f} s, descriptors "
+                  f"{row.get('descriptors_s', 0):.2f} s, solver+refine "
+                  f"{row.get('solver_s', 0) + row.get('refine_s', 0):.2f} s, map {row.get('map_s', 0):.2f} s, "
+                  f"error {row['error_x100']:.2f} (direct {row['error_direct_x100']:.2f})", flush=True)
+    summary = {"pair": "cuts_david_shape_1 -> david", "rows": rows}
+    for method in methods:
+        mine = [r for r in rows if r["method"] == method]
+        if len(mine) > 1:
+            summary[f"{method}_total_ratio"] = round(mine[-1]["total_s"] / mine[0]["total_s"], 2)
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    io.write_json(out_dir / "runtime.json", summary)
+    _plot_runtime(rows, methods, out_dir / "runtime.png")
+    print(f"wrote {out_dir}/runtime.json, runtime.png")
+    return summary
+
+
+def _plot_runtime(rows: list[dict], methods: list[str], path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.0, 4.0), dpi=150)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for method in methods:
+        mine = [r for r in rows if r["method"] == method]
+        ax.plot([r["vertices_full"] for r in mine], [r["total_s"] for r in mine], marker="o", label=f"{method} total")
+        ax.plot([r["vertices_full"] for r in mine], [r.get("solver_s", 0) + r.get("refine_s", 0) for r in mine],
+                marker="x", linestyle="--", label=f"{method} solver + refinement")
+    ax.set_xlabel("vertices (full shape)")
+    ax.set_ylabel("seconds per match")
+    ax.set_title("Runtime against vertex count (SHREC'16 david)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    with io.atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png")

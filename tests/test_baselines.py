@@ -12,7 +12,7 @@ from scanmatch.comparison import parse_methods
 from scanmatch.descriptors import sampled_shot, shot
 from scanmatch.errors import InputError
 from scanmatch.matching import MatchOptions, match_partial
-from scanmatch.mesh import Mesh, submesh, subdivide, surface_area
+from scanmatch.mesh import Mesh, subdivide, submesh, surface_area
 from scanmatch.solver import random_stiefel
 
 
@@ -168,7 +168,7 @@ def test_cli_match_with_a_method_and_a_bad_method(bumpy, tmp_path, capsys):
     assert len(io.read_map(out)) == bumpy.n_vertices
     assert main(["match", str(tmp_path / "a.ply"), str(tmp_path / "a.ply"), "--out", str(out),
                  "--method", "nope"]) == 2
-    assert main(["bench", "scaling", "--out", str(tmp_path / "b"), "--methods", "fspm"]) == 2
+    assert main(["bench", "speed", "--out", str(tmp_path / "b"), "--methods", "fspm"]) == 2
     assert "--methods is for" in capsys.readouterr().err
 
 
