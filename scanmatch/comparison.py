@@ -117,6 +117,7 @@ def compare_methods(pairs: Iterable[ScoredPair], methods: list[str], options: Ma
             errors.setdefault((method, pair.group), []).append(forgiven[np.isfinite(forgiven)])
             errors.setdefault((method, f"{pair.group} direct"), []).append(direct[np.isfinite(direct)])
             bar.update()
+        write_rows_csv(out_dir / "per_pair.csv", rows)  # after every pair: an interrupted run keeps its rows
     bar.close()
     write_rows_csv(out_dir / "per_pair.csv", rows)
     summary = {"options": dataclasses.asdict(options), "methods": methods,

@@ -184,3 +184,29 @@ def test_sampled_shot_is_plain_shot_on_small_meshes_and_close_on_dense_ones():
     out = np.empty_like(dense)
     assert sampled_shot(fine_v, fine_f, radius, max_points=len(v), out=out) is out
     np.testing.assert_array_equal(out, dense)
+
+
+def test_faust_cut_pairs_are_reproducible_and_their_truth_scores_zero(shared_data, tmp_path):
+    from data_tools.faust_cuts import KEPT_AREA, make_pair
+    from scanmatch import io
+    from scanmatch.comparison import part_to_part_pairs
+
+    faust = shared_data / "faust_r"
+    if not (faust / "off").is_dir():
+        pytest.skip("faust_r not in the shared data")
+    first = make_pair(faust, 0, 11, tmp_path / "p" / "pair_00", seed=3)
+    again = make_pair(faust, 0, 11, tmp_path / "q", seed=3)
+    assert first == again
+    assert (tmp_path / "p" / "pair_00" / "gt.map").read_text() == (tmp_path / "q" / "gt.map").read_text()
+    assert all(KEPT_AREA[0] <= first[key] <= KEPT_AREA[1] for key in ("kept_area_a", "kept_area_b"))
+    assert 0 < first["a_vertices_matchable"] < first["a_vertices"]
+    (pair,) = part_to_part_pairs(str(tmp_path / "p"))
+    folder = tmp_path / "p" / "pair_00"
+    b_vertices = io.read_map(folder / "b_vertices.map")
+    gt = io.read_map(folder / "gt.map")
+    on_b = np.isin(gt, b_vertices)
+    truth = np.zeros(pair.partial.n_vertices, dtype=np.int64)
+    truth[on_b] = np.searchsorted(b_vertices, gt[on_b])  # b_vertices is sorted (np.unique)
+    direct, forgiven, flipped = pair.score(truth)
+    assert np.nanmax(direct) == 0.0 and not flipped
+    assert np.isfinite(direct).sum() == on_b.sum()
