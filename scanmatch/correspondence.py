@@ -74,6 +74,38 @@ def spectral_map(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray,
     return nearest_rows(query, psi_full @ Q)
 
 
+def spectral_map_dense(phi_partial: np.ndarray, psi_full: np.ndarray, Q: np.ndarray, full_positions: np.ndarray,
+                       reference: np.ndarray, candidates: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`spectral_map` for meshes too large to compare every pair: coarse, then local.
+
+    Each part vertex is first matched among the ``reference`` full vertices
+    (brute force), then among the ``candidates`` full vertices nearest in
+    space to that coarse match. The aligned embedding varies smoothly over
+    the surface, so its nearest row lies next to the coarse one; a single
+    search of every full row costs a KD-tree in r dimensions minutes on
+    ~100k-vertex meshes, where the unmatched part of the full shape, shrunk
+    towards the origin of the embedding, crowds the tree.
+
+    Args:
+        phi_partial, psi_full, Q: as in :func:`spectral_map`.
+        full_positions: (n, 3) float full-shape vertex positions.
+        reference: (m,) int the full vertices of the coarse search.
+        candidates: full vertices of each local search.
+
+    Returns:
+        match (p,) int64 and the embedding distance (p,) float of each match.
+    """
+    r = Q.shape[1]
+    query = phi_partial[:, :r]
+    embedded = psi_full @ Q
+    coarse, _ = nearest_rows(query, embedded[reference])
+    _, local = cKDTree(full_positions).query(full_positions[reference[coarse]], k=candidates)
+    distance = np.linalg.norm(embedded[local] - query[:, None, :], axis=2)
+    best = distance.argmin(axis=1)
+    rows = np.arange(len(query))
+    return local[rows, best].astype(np.int64), distance[rows, best]
+
+
 def map_disagreement(images: np.ndarray) -> np.ndarray:
     """Mean distance between where every two candidate maps send the same samples.
 

@@ -509,12 +509,25 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             objectives, best = _pick(partial, full, opts, problem, found.Qs)
         Q = found.Qs[best]
         with timed(timings, "map"):
-            match, _ = corr.spectral_map(partial.basis.evecs, full.basis.evecs, Q)
+            match = final_map(partial, full, Q)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
                        timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best,
                        problem=problem)
+
+
+#: Part x full vertex pairs beyond which the final map searches coarse, then locally.
+DENSE_MAP_PAIRS = 4e8
+
+
+def final_map(partial: PreparedShape, full: PreparedShape, Q: np.ndarray) -> np.ndarray:
+    """(p,) int64 the point map of the transform Q (k, r): every pair compared, or on meshes
+    beyond :data:`DENSE_MAP_PAIRS` :func:`~scanmatch.correspondence.spectral_map_dense`."""
+    phi, psi = partial.basis.evecs, full.basis.evecs
+    if len(phi) * len(psi) <= DENSE_MAP_PAIRS:
+        return corr.spectral_map(phi, psi, Q)[0]
+    return corr.spectral_map_dense(phi, psi, Q, full.positions, _reference_rows(len(psi)))[0]
 
 
 @dataclass

@@ -210,3 +210,19 @@ def test_faust_cut_pairs_are_reproducible_and_their_truth_scores_zero(shared_dat
     direct, forgiven, flipped = pair.score(truth)
     assert np.nanmax(direct) == 0.0 and not flipped
     assert np.isfinite(direct).sum() == on_b.sum()
+
+
+def test_dense_final_map_agrees_with_the_exhaustive_one():
+    from scanmatch.correspondence import spectral_map, spectral_map_dense
+    from scanmatch.laplacian import cotangent_laplacian, eigenbasis
+
+    v, f = ridged_sphere(4)
+    L, mass = cotangent_laplacian(v, f)
+    psi = eigenbasis(L, mass, 20).evecs
+    rng = np.random.default_rng(8)
+    Q = np.linalg.qr(rng.standard_normal((20, 20)))[0][:, :12]
+    phi = (psi @ Q)[::3] + 1e-3 * rng.standard_normal((len(v[::3]), 12))
+    exhaustive, _ = spectral_map(phi, psi, Q)
+    dense, residual = spectral_map_dense(phi, psi, Q, v, np.arange(0, len(v), 5))
+    assert np.mean(dense == exhaustive) > 0.98
+    assert residual.shape == dense.shape
