@@ -226,3 +226,23 @@ def test_dense_final_map_agrees_with_the_exhaustive_one():
     dense, residual = spectral_map_dense(phi, psi, Q, v, np.arange(0, len(v), 5))
     assert np.mean(dense == exhaustive) > 0.98
     assert residual.shape == dense.shape
+
+
+def test_compare_methods_writes_both_figures_and_the_direct_error(bumpy, tmp_path):
+    from scanmatch import evaluation as ev
+    from scanmatch.comparison import ScoredPair, compare_methods, vertex_scorer
+
+    part = submesh(bumpy, bumpy.vertices[:, 0] < 0.55)
+    lookup = {tuple(p): i for i, p in enumerate(bumpy.vertices)}
+    truth = np.array([lookup[tuple(p)] for p in part.vertices])
+    geo = ev.geodesic_matrix(bumpy.vertices, bumpy.faces)
+    everything = np.arange(bumpy.n_vertices)
+    score = vertex_scorer(geo, surface_area(bumpy.vertices, bumpy.faces), everything, truth, truth)
+    pair = ScoredPair("test", "bumpy-part", part, bumpy, score, 0.3)
+    summary = compare_methods([pair], ["fspm", "jad"], MatchOptions(k=20, starts=1, refine_rounds=1, cache=False,
+                                                                     assess=False), str(tmp_path), "test")
+    for name in ("per_pair.csv", "summary.json", "summary.txt", "cumulative_test.png", "missing_area.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    fspm = summary["results"]["fspm"]["test"]
+    assert fspm["pairs"] == 1 and fspm["mean_direct_x100"] == fspm["mean_error_x100"] < 5.0
+    assert summary["results"]["jad"]["test"]["median_seconds"] > 0
