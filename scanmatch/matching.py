@@ -27,7 +27,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from . import correspondence as corr
-from .descriptors import SHOT_DIM, shot, shot_radius
+from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
@@ -254,9 +254,10 @@ def _shape_basis(points: np.ndarray, faces: np.ndarray, options: MatchOptions,
 
 def _shape_descriptors(points: np.ndarray, faces: np.ndarray, radius: float, timings: dict[str, float],
                        out: np.ndarray | None = None) -> np.ndarray:
-    """(n, 352) SHOT field of a shape in canonical coordinates (written into ``out`` when given)."""
+    """(n, 352) SHOT field of a shape in canonical coordinates (written into ``out`` when given);
+    on a sample of a dense mesh (:func:`~scanmatch.descriptors.sampled_shot`)."""
     with timed(timings, "descriptors"), threadpool_limits(limits=1, user_api="blas"):
-        return shot(points, faces, radius, out=out)
+        return sampled_shot(points, faces, radius, out=out)
 
 
 def _prepared(mesh: Mesh, points: np.ndarray, basis: Eigenbasis, descriptors: np.ndarray) -> PreparedShape:
@@ -583,12 +584,25 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
             objectives, best = _pick(partial, full, opts, problem, found.Qs)
         Q = found.Qs[best]
         with timed(timings, "map"):
-            match, _ = corr.spectral_map(partial.basis.evecs, full.basis.evecs, Q)
+            match = final_map(partial, full, Q)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
                        timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best,
                        problem=problem)
+
+
+#: Part x full vertex pairs beyond which the final map searches coarse, then locally.
+DENSE_MAP_PAIRS = 4e8
+
+
+def final_map(partial: PreparedShape, full: PreparedShape, Q: np.ndarray) -> np.ndarray:
+    """(p,) int64 the point map of the transform Q (k, r): every pair compared, or on meshes
+    beyond :data:`DENSE_MAP_PAIRS` :func:`~scanmatch.correspondence.spectral_map_dense`."""
+    phi, psi = partial.basis.evecs, full.basis.evecs
+    if len(phi) * len(psi) <= DENSE_MAP_PAIRS:
+        return corr.spectral_map(phi, psi, Q)[0]
+    return corr.spectral_map_dense(phi, psi, Q, full.positions, _reference_rows(len(psi)))[0]
 
 
 @dataclass
