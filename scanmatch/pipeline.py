@@ -390,6 +390,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         resolve_orientation,
     )
     from .matching import (
+        MapJudge,
         MatchOptions,
         assess_match,
         common_unit,
@@ -418,15 +419,22 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         match, swaps = repair_symmetric_swaps(
             mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
             match, symmetry, orientation=score)
-        # Then all parts labelled jointly: undoes swaps the one-region-at-a-time repair cannot.
-        match, relabel = relabel_mirrored_parts(mesh.vertices, mesh.faces, template.vertices, template.faces,
-                                                match, symmetry, orientation=score)
-        swaps["joint_relabelling"] = relabel
-        if swaps["regions_mirrored"] or info["flipped"] or relabel["mirrored_fraction"]:
+        if swaps["regions_mirrored"] or info["flipped"]:
             # Mirrored regions leave seams and half-turned limbs: refining from the edited map makes it
             # one smooth map again (the refinement's orientation term settles the turned limbs).
             match = refine_from_map(result, match, options)
             swaps["refined_after_repair"] = True
+        # Then the finished map's parts labelled jointly: undoes swaps the one-region-at-a-time repair
+        # cannot (both arms on each other). Refined again only if that keeps the repair: a refinement
+        # can slide back into the swap, judged by the distortion the confidence uses.
+        match, relabel = relabel_mirrored_parts(mesh.vertices, mesh.faces, template.vertices, template.faces,
+                                                match, symmetry, orientation=score)
+        if relabel["mirrored_fraction"]:
+            refined = refine_from_map(result, match, options)
+            judge = MapJudge(result.partial, result.full, score)
+            relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
+            match = refined if relabel["refined"] else match
+        swaps["joint_relabelling"] = relabel
         # Distortions in the common unit (sqrt of the template's area), comparable across scans.
         unit = common_unit(template)
         for key in ("distortion_before", "distortion_after"):
