@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
             path = make_crane(Path(args.data), Path(args.out), args.frames, args.step, args.seed)
     except InputError as exc:
         print(f"data_tools.sequence: error: {exc}", file=sys.stderr)
-        return 1
+        return 2
     print(f"wrote {path}")
     return 0
 

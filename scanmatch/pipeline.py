@@ -411,7 +411,6 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     from .matching import (
         MapJudge,
         MatchOptions,
-        assess_match,
         common_unit,
         geodesic_solver,
         match_from_map,
@@ -437,7 +436,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     figures = result.report()
     figures["start"] = "cold" if start_map is None else "warm"
     match = result.map
-    score = None
+    score = judge = None
     if orientation == "auto" and symmetry is not None:
         # The whole-body mirror test (orientation), then limb swaps (geodesic distortion);
         # the matcher's geodesic solvers are reused.
@@ -460,7 +459,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
                                                 match, symmetry, orientation=score)
         if relabel["mirrored_fraction"]:
             refined = refine_from_map(result, match, options)
-            judge = MapJudge(result.partial, result.full, score)
+            judge = MapJudge(result.partial, result.full, score)  # reused for the final assessment
             relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
             match = refined if relabel["refined"] else match
         swaps["joint_relabelling"] = relabel
@@ -471,7 +470,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         figures["orientation"] = {**info, **swaps}
     arrays = {"map": match}
     if options.assess:
-        assessment = assess_match(result.partial, result.full, match, score)
+        assessment = (judge or MapJudge(result.partial, result.full, score))(match)
         figures["confidence"] = assessment.report()
         arrays["confidence"] = assessment.vertex_confidence
     return arrays, figures
