@@ -307,7 +307,7 @@ def _cmd_cache(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from . import pictures
+    from . import io, pictures
     from .errors import InputError
 
     _check_output_path(args.out, "--out")
@@ -322,7 +322,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     else:
         run = pictures.read_scan_run(folder)
         path = Path(args.out) if args.out else folder / "contact_sheet.png"
-        pictures.write_png(path, pictures.sheet_of_run(run, title=folder.resolve().name))
+        io.write_png(path, pictures.sheet_of_run(run, title=folder.resolve().name))
     print(path)
     return 0
 

@@ -835,6 +835,26 @@ def _reference_rows(n_full: int) -> np.ndarray:
     return np.sort(np.random.default_rng(0).choice(n_full, REFINE_REFERENCE, replace=False))
 
 
+def heat_kernel_data(phi: Eigenbasis, psi: Eigenbasis, samples: np.ndarray, reference: np.ndarray,
+                     sample_match: np.ndarray, sample_residual: np.ndarray,
+                     opts: MatchOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One refinement round's data term: the best-fitting ``refine_keep`` of the samples' matches
+    become heat kernels on both shapes.
+
+    Args:
+        samples: (s,) part vertices; reference: full vertices the matches index into;
+        sample_match: (s,) int rows of ``reference``; sample_residual: (s,) float their residuals.
+
+    Returns:
+        A_h (k, a) and B_h (k, a) heat-kernel coefficients, and the (a,) full anchor vertices.
+    """
+    t_heat = opts.heat_time / psi.evals[-1]
+    anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
+    targets = reference[sample_match[anchors]]
+    return (corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat),
+            corr.heat_kernel_coefficients(psi.evecs, psi.evals, targets, t_heat), targets)
+
+
 def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray, r: int,
             samples: np.ndarray, opts: MatchOptions, rounds: int,
             orientation: OrientationTerm | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -845,7 +865,6 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray,
     iterations (b,) each ran.
     """
     iterations = np.zeros(len(Qs), dtype=np.int64)
-    t_heat = opts.heat_time / psi.evals[-1]
     refine_opts = _solver_options(opts, opts.refine_iter)
     # Anchors only need approximate matches: search a fixed subset of at most
     # REFINE_REFERENCE full vertices so the rounds cost the same on any mesh.
@@ -856,9 +875,9 @@ def _refine(phi: Eigenbasis, psi: Eigenbasis, evals: np.ndarray, Qs: np.ndarray,
         for Q in Qs:
             # Only the samples' matches feed the next round: map just those.
             sample_match, sample_residual = corr.spectral_map(phi.evecs, psi_reference, Q, rows=samples)
-            anchors = corr.select_anchors(samples, sample_residual, opts.refine_keep)
-            A_h.append(corr.heat_kernel_coefficients(phi.evecs, phi.evals, samples[anchors], t_heat))
-            B_h.append(corr.heat_kernel_coefficients(psi.evecs, psi.evals, reference[sample_match[anchors]], t_heat))
+            a_h, b_h, _ = heat_kernel_data(phi, psi, samples, reference, sample_match, sample_residual, opts)
+            A_h.append(a_h)
+            B_h.append(b_h)
         results = solve_partial_batch(evals, np.stack(A_h), np.stack(B_h), r, Qs, options=refine_opts,
                                       orientation=orientation if opts.refine_orientation else None)
         iterations += [res.iterations for res in results]

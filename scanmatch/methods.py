@@ -27,6 +27,8 @@ from .matching import (
     SpectralProblem,
     _reference_rows,
     descriptor_start,
+    heat_kernel_data,
+    normalised_coefficients,
     spectral_problem,
     timed,
 )
@@ -48,15 +50,11 @@ def refine_rounds(partial: PreparedShape, full: PreparedShape, problem: Spectral
     any mesh.
     """
     phi, psi = partial.basis, full.basis
-    t_heat = opts.heat_time / psi.evals[-1]
     reference = _reference_rows(psi.evecs.shape[0])
     phi_samples, psi_reference = phi.evecs[problem.samples], psi.evecs[reference]
     for _ in range(opts.refine_rounds):
         match, residual = point_map(transform, phi_samples, psi_reference)
-        anchors = corr.select_anchors(problem.samples, residual, opts.refine_keep)
-        targets = reference[match[anchors]]
-        A_h = corr.heat_kernel_coefficients(phi.evecs, phi.evals, problem.samples[anchors], t_heat)
-        B_h = corr.heat_kernel_coefficients(psi.evecs, psi.evals, targets, t_heat)
+        A_h, B_h, targets = heat_kernel_data(phi, psi, problem.samples, reference, match, residual, opts)
         transform = resolve(A_h, B_h, targets, transform)
     return transform
 
@@ -110,7 +108,7 @@ def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
     shape = bl.PfmShape.of(psi.evecs, psi.mass, full.positions, full.mesh.faces)
     part_area = partial.area / full.area
     # The same normalisation as the spectral problem's coefficients.
-    norm = float(np.linalg.norm(psi.project(full.descriptors), axis=0).mean())
+    norm = float(normalised_coefficients(full)[1])
 
     def point_map(Cv, phi_rows, psi_rows):
         return bl.pfm_matches(phi_rows, psi_rows, Cv[0])
@@ -127,14 +125,6 @@ def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
 
     C, v = bl.solve_pfm(problem.A, full.descriptors / norm, shape, part_area, problem.rank, opts.pfm_alternations)
     return (C, v), point_map, resolve, {}
-
-
-def _final_map(method: str, transform: object, phi: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    if method == "jad":
-        return corr.spectral_map(phi, psi, transform)[0]
-    if method == "fspm-p2p":
-        return corr.nearest_rows(phi @ transform[0], psi @ transform[1])[0]
-    return bl.pfm_matches(phi, psi, transform[0])[0]
 
 
 SOLVERS = {"jad": _jad, "fspm-p2p": _p2p, "pfm": _pfm}
@@ -171,7 +161,7 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
             with timed(timings, "refine"):
                 transform = refine_rounds(partial, full, problem, opts, transform, point_map, resolve)
             with timed(timings, "map"):
-                match = _final_map(opts.method, transform, phi.evecs, psi.evecs)
+                match = point_map(transform, phi.evecs, psi.evecs)[0]
             rank = extra.get("rank", problem.rank)
     timings["total"] = time.perf_counter() - t_start
     Q = transform[1] if opts.method == "fspm-p2p" else transform[0] if opts.method == "pfm" else transform

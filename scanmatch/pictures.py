@@ -30,14 +30,6 @@ from .export import correspondence_colors
 from .mesh import Mesh
 
 
-def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
-    """Write an (h, w, 3) uint8 RGB image as PNG, atomically."""
-    from PIL import Image
-
-    with io.atomic_write(path, "wb") as fh:
-        Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(fh, format="PNG")
-
-
 def _read_report(folder: Path) -> dict:
     path = folder / "report.json"
     if not path.is_file():
@@ -142,7 +134,7 @@ def write_contact_sheet(folder: str | os.PathLike, mesh: Mesh, mesh_map: np.ndar
     folder = Path(folder)
     run = ScanRun(mesh, np.asarray(mesh_map), template, _template_visible(folder, template.n_vertices), None)
     path = folder / "contact_sheet.png"
-    write_png(path, sheet_of_run(run, title=folder.name))
+    io.write_png(path, sheet_of_run(run, title=folder.name))
     return path
 
 

@@ -25,6 +25,7 @@ Cache modifier) and ``report.json``.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import re
@@ -119,6 +120,12 @@ def match_options(config: PipelineConfig) -> MatchOptions:
     return MatchOptions(**params)
 
 
+@functools.cache
+def _source_digest() -> str:
+    """This module's source hash (read once per process)."""
+    return hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:12]
+
+
 def prepare_sequence_template(config: PipelineConfig) -> SequenceTemplate:
     """The one place a sequence prepares its template (kept in memory for the whole loop)."""
     context = template_context(config)
@@ -171,8 +178,7 @@ def frame_matcher(template: SequenceTemplate, previous: ScanOutputs | None, reso
 
     digest = hashlib.sha1(previous.mesh.vertices.tobytes() + previous.map.tobytes()).hexdigest()
     # The warm logic lives here, outside the match stage's hashed code: its own source joins the key.
-    code = hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:12]
-    return warm, f"warm:{resolve_gap}:{audit}:{digest}:{code}"
+    return warm, f"warm:{resolve_gap}:{audit}:{digest}:{_source_digest()}"
 
 
 def _score(match_figures: dict) -> float:

@@ -13,6 +13,7 @@ gives the same bits as one that prepares it itself.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
@@ -67,6 +68,7 @@ class PreparedTemplate:
     figures: dict = field(default_factory=dict)
 
 
+@functools.cache
 def _code_hash() -> str:
     package = Path(__file__).resolve().parent
     h = hashlib.sha1()

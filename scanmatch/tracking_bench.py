@@ -181,7 +181,10 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
             raise InputError(f"{frame['name']}: {error}")
         independent_seconds.append(time.perf_counter() - t0)
 
-    tracks = {start: np.load(out_dir / start / "tracks.npz") for start in runs}
+    tracks = {}
+    for start in runs:  # read once: an npz entry is read from the zip again at every access
+        with np.load(out_dir / start / "tracks.npz") as stored:
+            tracks[start] = {"positions": stored["positions"], "visible": stored["visible"]}
     rows = []
     for t, (frame, scores) in enumerate(zip(frames, score_tracks(manifest, frames, tracks))):
         row = {"frame": frame["name"]}
