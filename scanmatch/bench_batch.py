@@ -133,10 +133,9 @@ def _template_seconds(template: Path, settings: list[str]) -> dict:
 
     from . import template_cache
     from .config import load_pipeline
-    from .matching import MatchOptions
 
     config = load_pipeline("scan_to_template", [f"inputs.template={template}", *settings])
-    options = MatchOptions(**{k: v for k, v in config.match.model_dump().items() if k != "orientation"})
+    options = config.match.matcher_options()
     mesh = io.read_mesh(template)
     with tempfile.TemporaryDirectory() as cache, threadpool_limits(limits=1, user_api="blas"):
         computed, loaded = [], []

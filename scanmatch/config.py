@@ -134,6 +134,10 @@ class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
         # YAML 1.1 reads a bare `off` as False.
         return "off" if value is False else value
 
+    def matcher_options(self) -> MatchOptions:
+        """The :class:`MatchOptions` of this section (without the pipeline's own ``orientation``)."""
+        return MatchOptions(**self.model_dump(exclude={"orientation"}))
+
 
 ExportConfig = _section(ExportOptions)
 

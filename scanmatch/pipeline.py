@@ -1054,12 +1054,10 @@ def _prepare_batch_template(config: PipelineConfig) -> None:
     load it from the disk cache (:mod:`scanmatch.template_cache`) instead of each preparing it."""
     from threadpoolctl import threadpool_limits
 
-    from .matching import MatchOptions
     from .template_cache import prepare_template
 
-    params = {k: v for k, v in config.match.model_dump().items() if k != "orientation"}
     with threadpool_limits(limits=1, user_api="blas"):
-        prepare_template(_template(config)[0], MatchOptions(**params))
+        prepare_template(_template(config)[0], config.match.matcher_options())
 
 
 def _run_single(job: ScanJob, show_progress: bool) -> tuple[str, dict | None, str | None]:

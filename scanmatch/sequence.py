@@ -115,9 +115,7 @@ class SequenceTemplate:
 def match_options(config: PipelineConfig) -> MatchOptions:
     """The matcher options of a pipeline configuration (its ``match`` section without the
     pipeline's own keys)."""
-    params = config.match.model_dump()
-    params.pop("orientation")
-    return MatchOptions(**params)
+    return config.match.matcher_options()
 
 
 @functools.cache
