@@ -31,6 +31,10 @@ def flaky_task(kind: str, marker: str) -> str:
     """``ok...``; ``raise``; ``die-once`` (kills its process on the first call only); ``die`` (always)."""
     if kind == "raise":
         raise ValueError("a bug")
+    if kind == "die":
+        # Not at once: a task its worker had already taken (die-once) must get to run its first
+        # attempt before this death breaks the pool, or its retry would be that first attempt.
+        time.sleep(1.0)
     if kind == "die" or (kind == "die-once" and not os.path.exists(marker)):
         Path(marker).touch()
         os.kill(os.getpid(), signal.SIGKILL)
