@@ -39,7 +39,19 @@ log = logging.getLogger("scanmatch.pipeline")
 
 
 def file_digest(path: Path) -> str:
-    """sha1 of a file's bytes (inputs are keyed by content, not by name)."""
+    """sha1 of a file's bytes (inputs are keyed by content, not by name).
+
+    Remembered per process by path, size and modification time: a batch
+    asks for the template's digest once per scan, and an edited file
+    changes its size or time.
+    """
+    stat = Path(path).stat()
+    return _file_digest(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _file_digest(path: str, size: int, mtime_ns: int) -> str:
+    del size, mtime_ns  # part of the cache key only
     h = hashlib.sha1()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
@@ -738,15 +750,38 @@ class TemplateContext:
 
 
 def template_context(cfg: PipelineConfig) -> TemplateContext:
-    """The :class:`TemplateContext` of a configuration (reads the template, detects its symmetry)."""
-    template, symmetry = _template(cfg)
+    """The :class:`TemplateContext` of a configuration (reads the template, detects its symmetry).
+
+    Kept per process for the last few templates, by the files' contents and
+    the settings the symmetry depends on: a batch worker reads its template
+    once, not once per scan. Callers must not modify the returned arrays.
+    """
+    if not cfg.inputs.template:
+        raise InputError("inputs.template is not set (use --set inputs.template=PATH)")
     template_key = file_digest(Path(cfg.inputs.template))
-    if cfg.inputs.template_symmetry:
-        sym_key, symmetry_figures = file_digest(Path(cfg.inputs.template_symmetry)), {"source": "file"}
-    else:
-        symmetry, symmetry_figures = _detected_symmetry(cfg, template)
-        sym_key = hashlib.sha1(symmetry.tobytes()).hexdigest() if symmetry is not None else ""
-    return TemplateContext(template, symmetry, symmetry_figures, f"{template_key}:{sym_key}")
+    sym_file_key = file_digest(Path(cfg.inputs.template_symmetry)) if cfg.inputs.template_symmetry else ""
+    return _template_context(cfg, (template_key, sym_file_key, cfg.inputs.template, cfg.inputs.template_symmetry,
+                                   cfg.inputs.detect_symmetry, cfg.match.orientation))
+
+
+_template_contexts: dict[tuple, TemplateContext] = {}
+
+
+def _template_context(cfg: PipelineConfig, key: tuple) -> TemplateContext:
+    context = _template_contexts.get(key)
+    if context is None:
+        template, symmetry = _template(cfg)
+        template_key, sym_file_key = key[:2]
+        if cfg.inputs.template_symmetry:
+            sym_key, symmetry_figures = sym_file_key, {"source": "file"}
+        else:
+            symmetry, symmetry_figures = _detected_symmetry(cfg, template)
+            sym_key = hashlib.sha1(symmetry.tobytes()).hexdigest() if symmetry is not None else ""
+        context = TemplateContext(template, symmetry, symmetry_figures, f"{template_key}:{sym_key}")
+        _template_contexts[key] = context
+        while len(_template_contexts) > 2:
+            _template_contexts.pop(next(iter(_template_contexts)))
+    return context
 
 
 @dataclass

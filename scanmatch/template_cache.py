@@ -53,8 +53,6 @@ class PreparedTemplate:
         key: the content hash it is stored under.
         seconds: what preparing it cost when it was computed (not loaded).
         loaded: whether it came from the disk cache.
-        symmetry: (n,) int64 left/right self-map of the template, when asked for and found.
-        symmetry_quality: the detection's quality in [0, 1] (None when not detected).
     """
 
     shape: PreparedShape
@@ -63,8 +61,6 @@ class PreparedTemplate:
     key: str
     seconds: float
     loaded: bool
-    symmetry: np.ndarray | None = None
-    symmetry_quality: float | None = None
     figures: dict = field(default_factory=dict)
 
 
@@ -84,7 +80,7 @@ def template_key(mesh: Mesh, options: MatchOptions) -> str:
                      options.allow_disconnected, count if options.orientation_weight > 0 else 0, _code_hash())
 
 
-def prepare_template(mesh: Mesh, options: MatchOptions, *, detect_symmetry: bool = False,
+def prepare_template(mesh: Mesh, options: MatchOptions, *,
                      cache_dir: Path | None | bool = None) -> PreparedTemplate:
     """The template's side of every match, computed once and cached by content.
 
@@ -92,7 +88,6 @@ def prepare_template(mesh: Mesh, options: MatchOptions, *, detect_symmetry: bool
         mesh: the template (full shape).
         options: the matcher's options (k, Laplacian, SHOT radius and the
             orientation term's size select the entry).
-        detect_symmetry: also its left/right map (:func:`scanmatch.symmetry.cached_symmetry`).
         cache_dir: the cache folder (default: that of the options'
             eigenbasis cache, ``match.cache_dir``, ``$SCANMATCH_CACHE`` or
             ``~/.cache/scanmatch``; none with ``cache`` off); False: compute,
@@ -121,11 +116,6 @@ def prepare_template(mesh: Mesh, options: MatchOptions, *, detect_symmetry: bool
         _memory[key] = prepared
         while len(_memory) > _MEMORY_SLOTS:
             _memory.pop(next(iter(_memory)))
-    if detect_symmetry and prepared.symmetry_quality is None:
-        from .symmetry import cached_symmetry
-
-        found = cached_symmetry(mesh.vertices, mesh.faces, None if cache_dir is False else cache_dir)
-        prepared.symmetry, prepared.symmetry_quality = found.map, float(found.quality)
     return prepared
 
 
