@@ -217,7 +217,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return _run_sequence(config, out, args)
     if args.dry_run:
         for row in plan(config, out):
-            state = "finished before (stages cached)" if row["finished_before"] else "to run"
+            state = {"skip": "finished before: skipped", "rerun": "to run (cached stages reused)",
+                     "run": "to run"}[row["state"]]
             print(f"{row['scan']} -> {row['out']}: {state}")
         print(f"pipeline {args.pipeline} is valid")
         return 0

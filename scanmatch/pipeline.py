@@ -943,13 +943,19 @@ class _LazyArrays(Mapping):
 
 
 def plan(config: PipelineConfig, out: Path) -> list[dict]:
-    """What a run would do, without doing it (``--dry-run``)."""
+    """What a run would do, without doing it (``--dry-run``): per scan, ``state`` is ``skip``
+    (a batch's scan finished before with the same inputs, options and code: the test the run
+    itself makes, :func:`scanmatch.batch.finished_report`), ``rerun`` (earlier outputs there:
+    cached stages are reused) or ``run``."""
+    from .batch import finished_report, job_fingerprint
+
     scans = resolve_scans(config.inputs.scan)
     _template(config)
     rows = []
     for scan, target in zip(scans, scan_output_dirs(scans, out)):
-        done = (target / "report.json").exists()
-        rows.append({"scan": str(scan), "out": str(target), "finished_before": done})
+        skip = len(scans) > 1 and finished_report(target, job_fingerprint(ScanJob(config, scan, target))) is not None
+        state = "skip" if skip else "rerun" if (target / "report.json").exists() else "run"
+        rows.append({"scan": str(scan), "out": str(target), "state": state})
     return rows
 
 

@@ -133,6 +133,18 @@ def test_a_batch_contains_a_bad_scan_and_tables_every_scan(local_batch, batch_in
     assert _final_outputs(out / "subjA" / "0001") == _final_outputs(out / "subjB" / "0001")
 
 
+def test_a_dry_run_tells_what_a_rerun_would_skip(local_batch, batch_inputs, scan_inputs, capsys):
+    out, _ = local_batch
+    capsys.readouterr()
+    assert main([*_batch_args(scan_inputs, batch_inputs, out), "--dry-run"]) == 0
+    states = [line.split(": ", 1)[1] for line in capsys.readouterr().out.splitlines() if " -> " in line]
+    assert states == ["finished before: skipped", "finished before: skipped", "to run"]
+    # Another option is another result: the run would redo the scans, from their cached stages.
+    assert main([*_batch_args(scan_inputs, batch_inputs, out, "--set", "export.corr=true"), "--dry-run"]) == 0
+    states = [line.split(": ", 1)[1] for line in capsys.readouterr().out.splitlines() if " -> " in line]
+    assert states[:2] == ["to run (cached stages reused)"] * 2
+
+
 def test_a_rerun_skips_finished_scans_and_force_reruns_them(local_batch, batch_inputs, scan_inputs, capsys):
     out, _ = local_batch
     finished = (out / "subjA" / "0001" / "report.json").stat().st_mtime_ns
