@@ -152,6 +152,7 @@ class RunConfig(_Section):
                           "dask_jobqueue.SLURMCluster")
     cluster_options: dict[str, Any] = Field(
         default_factory=dict, description="dask: keyword arguments of run.cluster (or of the LocalCluster)")
+    worker_scans: int = Field(20, ge=0, description=RUN_KEY_HELP["worker_scans"])
 
 
 class PipelineConfig(_Section):

@@ -20,6 +20,7 @@ import contextlib
 import importlib
 import logging
 import os
+import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -54,11 +55,15 @@ class LocalExecutor:
 
     At most ``workers`` tasks are submitted at a time, so a task whose
     future fails with a broken pool was running (not merely queued); the
-    workers end with this process, however it ends.
+    workers end with this process, however it ends. With
+    ``tasks_per_worker`` > 0 (Python 3.11+) a worker process is replaced
+    after that many tasks, so what the native libraries of a long batch
+    fragment or keep is given back and a worker's memory stays bounded.
     """
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, tasks_per_worker: int = 0) -> None:
         self.workers = max(1, workers)
+        self.tasks_per_worker = tasks_per_worker if sys.version_info >= (3, 11) else 0
         self._pool = None
 
     def __enter__(self) -> LocalExecutor:
@@ -73,8 +78,9 @@ class LocalExecutor:
 
         self._stop(kill=True)
         pin_worker_threads()
+        recycle = {"max_tasks_per_child": self.tasks_per_worker} if self.tasks_per_worker else {}
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                         initializer=_worker_start, initargs=(os.getpid(),))
+                                         initializer=_worker_start, initargs=(os.getpid(),), **recycle)
         return self._pool
 
     def _stop(self, kill: bool) -> None:
@@ -223,4 +229,4 @@ def make_executor(run_config: Any, n_tasks: int) -> LocalExecutor | DaskExecutor
     workers = min(run_config.jobs or usable_cpu_count(), max(1, n_tasks))
     if run_config.executor == "dask":
         return DaskExecutor(workers, run_config.scheduler, run_config.cluster, run_config.cluster_options)
-    return LocalExecutor(workers)
+    return LocalExecutor(workers, run_config.worker_scans)

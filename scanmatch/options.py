@@ -262,6 +262,9 @@ RUN_KEY_HELP = {
     "executor": "where a batch's scans run: local worker processes, or a Dask cluster",
     "scheduler": "dask: the address of a running scheduler (tcp://host:8786) or its scheduler file (.json); "
                  "unset: a LocalCluster of `jobs` worker processes, or run.cluster",
+    "worker_scans": "local: a worker process is replaced by a fresh one after this many scans, so a long "
+                    "batch's memory stays bounded (0 = never; Python 3.11+); on Dask, the cluster's worker "
+                    "lifetime options do this",
 }
 
 

@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -60,6 +61,13 @@ def _check_flaky(results: dict[str, tuple]) -> None:
 
 def test_local_workers_that_die_fail_only_their_task(tmp_path):
     _check_flaky(_run_flaky(LocalExecutor(2), tmp_path))
+
+
+@pytest.mark.skipif(sys.version_info < (3, 11), reason="replacing workers needs Python 3.11's max_tasks_per_child")
+def test_local_workers_are_replaced_after_their_share_of_tasks():
+    with LocalExecutor(1, tasks_per_worker=2) as executor:
+        pids = [r.value for r in sorted(executor.run(os.getpid, [()] * 5), key=lambda r: r.index)]
+    assert len(set(pids[:2])) == 1 and len(set(pids)) == 3  # two tasks per process, then a fresh one
 
 
 @pytest.fixture(scope="module")
