@@ -16,6 +16,8 @@ Files per pair folder: ``a.ply``, ``b.ply`` (the parts), ``b_full.ply``,
 kept areas, seed). The same seed gives the same files.
 
     python -m data_tools.faust_cuts --data ../shared/data/faust_r --out out/faust_cuts --pairs 10
+    python -m data_tools.faust_cuts --data ../shared/data/faust_r --out out/faust_cuts_holdout \
+        --seed 100 --first 10 --shift 4      # other people pairs, poses and cuts
     scanmatch bench part-to-part --data out/faust_cuts --out out/bench_p2p --methods fspm-p2p,fspm,jad
 """
 
@@ -107,9 +109,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="output folder (one sub-folder per pair)")
     parser.add_argument("--pairs", type=int, default=10, help="number of pairs")
     parser.add_argument("--seed", type=int, default=0, help="seed of the cuts (pair i uses seed + i)")
+    parser.add_argument("--first", type=int, default=0,
+                        help="index of the first pair in the inter-subject list (10: each person against the one "
+                             "two after, instead of the next; a hold-out of other people pairs)")
+    parser.add_argument("--shift", type=int, default=0, help="other poses of the second person (hold-out sets)")
     args = parser.parse_args(argv)
+    if args.pairs < 1 or args.first < 0:
+        print("faust_cuts: error: --pairs must be >= 1 and --first >= 0", file=sys.stderr)
+        return 2
     try:
-        for i, (a_id, b_id) in enumerate(inter_subject_pairs(args.pairs)):
+        pairs = inter_subject_pairs(args.first + args.pairs, shift=args.shift)[args.first:]
+        for i, (a_id, b_id) in enumerate(pairs):
             record = make_pair(Path(args.data), a_id, b_id, Path(args.out) / f"pair_{i:02d}", args.seed + i)
             print(json.dumps(record))
     except InputError as exc:

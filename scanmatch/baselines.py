@@ -57,12 +57,16 @@ def _sym(X: np.ndarray) -> np.ndarray:
 
 
 def stiefel_descent(cost_grad: Callable[[list[np.ndarray]], tuple[float, list[np.ndarray]]],
-                    points: list[np.ndarray], steps: int, step: float = 1.0
+                    points: list[np.ndarray], steps: int, step: float = 1.0, barzilai_borwein: bool = False
                     ) -> tuple[list[np.ndarray], float, float]:
     """Riemannian gradient descent on a product of Stiefel manifolds.
 
     Armijo backtracking from a step that doubles after every accepted one
-    (so a warm-started caller keeps its scale), polar retraction.
+    (so a warm-started caller keeps its scale), polar retraction. With
+    ``barzilai_borwein`` the next trial step is instead the short
+    Barzilai-Borwein step ``|s.y| / y.y`` of the last move (s the change of
+    the points, y that of the Riemannian gradients), as in the eq. 14 solver:
+    on an ill-conditioned cost it takes far fewer steps than doubling.
 
     Args:
         cost_grad: ``points -> (value, Euclidean gradients)`` of the smooth cost.
@@ -87,9 +91,25 @@ def stiefel_descent(cost_grad: Callable[[list[np.ndarray]], tuple[float, list[np
             step *= 0.5
         if trial_value > value:  # no descent at the smallest step: stationary to round-off
             break
+        if barzilai_borwein:
+            step = _short_bb_step(points, trial, rgrads, trial_grads, step)
+        else:
+            step *= 2.0
         points, value, grads = trial, trial_value, trial_grads
-        step *= 2.0
     return points, value, step
+
+
+def _short_bb_step(points: list[np.ndarray], trial: list[np.ndarray], rgrads: list[np.ndarray],
+                   trial_grads: list[np.ndarray], step: float) -> float:
+    """The short Barzilai-Borwein step ``|s.y| / y.y`` between two points of the product manifold
+    (twice the last step when it is undefined), kept within [1e-8, 1e8]."""
+    sy = yy = 0.0
+    for X_old, X_new, g_old, G_new in zip(points, trial, rgrads, trial_grads):
+        y = (G_new - X_new @ _sym(X_new.T @ G_new)) - g_old
+        sy += float(np.vdot(X_new - X_old, y))
+        yy += float(np.vdot(y, y))
+    trial_step = abs(sy) / yy if abs(sy) > 1e-30 and yy > 1e-30 else 2.0 * step
+    return min(max(trial_step, 1e-8), 1e8)
 
 
 def _off_diagonal_gradient(X: np.ndarray, evals: np.ndarray) -> tuple[float, np.ndarray]:
@@ -149,7 +169,8 @@ def part_to_part_objective(P: np.ndarray, Q: np.ndarray, evals_m: np.ndarray, ev
 
 def solve_part_to_part(evals_m: np.ndarray, evals_n: np.ndarray, A: np.ndarray, B: np.ndarray, r: int,
                        mu: float = 1.0, P0: np.ndarray | None = None, Q0: np.ndarray | None = None,
-                       max_iter: int = 150, inner_iter: int = 4, seed: int = 0) -> PartToPartResult:
+                       max_iter: int = 150, inner_iter: int = 4, seed: int = 0,
+                       barzilai_borwein: bool = False) -> PartToPartResult:
     """Eq. 16 by MADMM on ``St(k, r) x St(k, r)``.
 
     Split ``Z = P^T A - Q^T B``; the (P, Q)-step is a few Riemannian gradient
@@ -186,7 +207,7 @@ def solve_part_to_part(evals_m: np.ndarray, evals_n: np.ndarray, A: np.ndarray, 
             return (off_p + off_q + 0.5 * rho * float((D * D).sum()),
                     [g_p + rho * (A @ D.T), g_q - rho * (B @ D.T)])
 
-        (P, Q), _, step = stiefel_descent(cost_grad, [P, Q], inner_iter, step)
+        (P, Q), _, step = stiefel_descent(cost_grad, [P, Q], inner_iter, step, barzilai_borwein)
         R = P.T @ A - Q.T @ B
         Z_old = Z
         Z = prox_l21(R + U, mu / rho)
@@ -200,6 +221,34 @@ def solve_part_to_part(evals_m: np.ndarray, evals_n: np.ndarray, A: np.ndarray, 
         elif s_norm > 10.0 * r_norm:
             rho, U = 0.5 * rho, 2.0 * U
     return PartToPartResult(P, Q, part_to_part_objective(P, Q, evals_m, evals_n, A, B, mu), it)
+
+
+#: Part-to-part refinement: a sample's match is trusted when the match's own nearest point back
+#: on the first shape lies within this distance of the sample (units of sqrt(second shape's area)),
+#: and at least this fraction of the samples (the most consistent) is always kept.
+P2P_ROUND_TRIP = 0.1
+P2P_MIN_TRUSTED = 0.2
+
+
+def round_trip_consistent(positions: np.ndarray, samples: np.ndarray, back: np.ndarray,
+                          tolerance: float = P2P_ROUND_TRIP, min_fraction: float = P2P_MIN_TRUSTED) -> np.ndarray:
+    """(s,) bool the samples whose round trip (to their match on the other shape, and from there
+    to its nearest point back) ends within ``tolerance`` of where it began.
+
+    Part to part, a point off the overlap has no true match, but the point map gives it one; its
+    match's own match usually lies elsewhere, so this test drops most such points (and mismatched
+    ones) from the anchors without knowing the overlap. When fewer than ``min_fraction`` pass
+    (a poor early map), the ``min_fraction`` most consistent are kept so that refinement can go on.
+
+    Args:
+        positions: (p, 3) float the first shape's vertices (canonical units).
+        samples: (s,) int its sampled vertices; back: (s,) int each one's round-trip vertex.
+    """
+    trip = np.linalg.norm(positions[back] - positions[samples], axis=1)
+    ok = trip <= tolerance
+    if ok.sum() < min_fraction * len(samples):
+        ok = trip <= np.quantile(trip, min_fraction)
+    return ok
 
 
 def part_to_part_rank(area_m: float, area_n: float, k: int) -> int:

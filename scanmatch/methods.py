@@ -38,23 +38,31 @@ from .options import MatchOptions
 PointMap = Callable[[object, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 #: A method's re-solve on heat-kernel data: (A_h (k, a), B_h (k, a), full anchor vertices (a,), transform) -> transform.
 Resolve = Callable[[np.ndarray, np.ndarray, np.ndarray, object], object]
+#: Which sample matches may become anchors: (transform, samples (s,), their full-shape vertices (s,)) -> (s,) bool.
+Trusted = Callable[[object, np.ndarray, np.ndarray], np.ndarray]
 
 
 def refine_rounds(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions,
-                  transform: object, point_map: PointMap, resolve: Resolve) -> object:
-    """FSPM's refinement for any method: ``opts.refine_rounds`` rounds of anchors -> heat kernels -> re-solve.
+                  transform: object, point_map: PointMap, resolve: Resolve, rounds: int | None = None,
+                  trusted: Trusted | None = None) -> object:
+    """FSPM's refinement for any method: ``rounds`` (default ``opts.refine_rounds``) rounds of
+    anchors -> heat kernels -> re-solve.
 
-    The samples are ``problem.samples``; anchors keep the ``refine_keep``
-    best-fitting matches; full-shape matches are searched among the same
-    fixed vertex subset as FSPM's refinement, so the rounds cost the same on
-    any mesh.
+    The samples are ``problem.samples`` (only those ``trusted`` accepts, when
+    given); anchors keep the ``refine_keep`` best-fitting matches; full-shape
+    matches are searched among the same fixed vertex subset as FSPM's
+    refinement, so the rounds cost the same on any mesh.
     """
     phi, psi = partial.basis, full.basis
     reference = _reference_rows(psi.evecs.shape[0])
     phi_samples, psi_reference = phi.evecs[problem.samples], psi.evecs[reference]
-    for _ in range(opts.refine_rounds):
+    for _ in range(opts.refine_rounds if rounds is None else rounds):
         match, residual = point_map(transform, phi_samples, psi_reference)
-        A_h, B_h, targets = heat_kernel_data(phi, psi, problem.samples, reference, match, residual, opts)
+        samples = problem.samples
+        if trusted is not None:
+            keep = trusted(transform, samples, reference[match])
+            samples, match, residual = samples[keep], match[keep], residual[keep]
+        A_h, B_h, targets = heat_kernel_data(phi, psi, samples, reference, match, residual, opts)
         transform = resolve(A_h, B_h, targets, transform)
     return transform
 
@@ -80,8 +88,16 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
 
     def resolve(A_h, B_h, targets, PQ):
         res = bl.solve_part_to_part(evals_m, problem.evals, A_h, B_h, PQ[0].shape[1], opts.mu, *PQ,
-                                    max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+                                    max_iter=opts.refine_iter, inner_iter=opts.inner_iter,
+                                    barzilai_borwein=True)
         return res.P, res.Q
+
+    def trusted(PQ, samples, targets):
+        # Part to part, a sample off the overlap has no true match, yet every sample gets one:
+        # only matches whose way back lands near where they started become anchors.
+        P, Q = PQ
+        back, _ = corr.nearest_rows(full.basis.evecs[targets] @ Q, partial.basis.evecs @ P)
+        return bl.round_trip_consistent(partial.positions, samples, back)
 
     k = len(problem.evals)
     rank = bl.part_to_part_rank(partial.area, full.area, k)
@@ -93,14 +109,16 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
         P0 = np.eye(k)[:, :r]
         res = bl.solve_part_to_part(evals_m, problem.evals, problem.A, problem.B, r, opts.mu, P0,
                                     descriptor_start(problem.A[:r], problem.B),
-                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter)
+                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter, barzilai_borwein=True)
         # Objectives of different ranks are compared per basis function (the data term grows with r).
         score = res.objective / r
         tried[r] = round(score, 6)
         if best is None or score < best[0]:
             best = (score, res)
     res = best[1]
-    return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried}
+    refinement = {"rounds": opts.p2p_refine_rounds, "trusted": trusted}
+    return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried,
+                                                "refinement": refinement}
 
 
 def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions):
@@ -159,7 +177,8 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
             with timed(timings, "solver"):
                 transform, point_map, resolve, extra = SOLVERS[opts.method](partial, full, problem, opts)
             with timed(timings, "refine"):
-                transform = refine_rounds(partial, full, problem, opts, transform, point_map, resolve)
+                transform = refine_rounds(partial, full, problem, opts, transform, point_map, resolve,
+                                          **extra.pop("refinement", {}))
             with timed(timings, "map"):
                 match = point_map(transform, phi.evecs, psi.evecs)[0]
             rank = extra.get("rank", problem.rank)

@@ -164,6 +164,8 @@ class MatchOptions:
     p2p_rank_sweep: tuple[float, ...] = option((), "fspm-p2p: also solve at these multiples of the area-ratio "
                                                    "rank and keep the lowest objective per basis function "
                                                    "(empty: the area-ratio rank alone)", gt=0)
+    p2p_refine_rounds: int = option(10, "fspm-p2p: refinement rounds (both bases move, so from the descriptor "
+                                        "solve it takes more rounds to settle than fspm's)", ge=0)
     assess: bool = option(True, "measure how sure the map is (geodesic distortion, orientation) and flag a map "
                                 "that is probably wrong", cli="--no-assess")
     cache: bool = option(True, "read and write the eigenbasis cache", cli="--no-cache")
