@@ -36,7 +36,8 @@ def test_jad_recovers_a_rotation_of_the_data():
     assert np.linalg.norm(A - Q.T @ B) < 0.05 * np.linalg.norm(A - B)
 
 
-def test_part_to_part_finds_the_shared_subspace():
+@pytest.mark.parametrize("barzilai_borwein", [False, True])
+def test_part_to_part_finds_the_shared_subspace(barzilai_borwein):
     k, r, q = 14, 5, 60
     rng = np.random.default_rng(2)
     P_true, Q_true = random_stiefel(k, r, 3), random_stiefel(k, r, 4)
@@ -46,11 +47,25 @@ def test_part_to_part_finds_the_shared_subspace():
     B = Q_true @ shared + (np.eye(k) - Q_true @ Q_true.T) @ rng.standard_normal((k, q))
     evals = np.zeros(k)  # no smoothness term: the data alone decide
     start = [bl.polar_retraction(X + 0.2 * rng.standard_normal(X.shape)) for X in (P_true, Q_true)]
-    res = bl.solve_part_to_part(evals, evals, A, B, r, mu=1.0, P0=start[0], Q0=start[1], max_iter=300)
+    res = bl.solve_part_to_part(evals, evals, A, B, r, mu=1.0, P0=start[0], Q0=start[1], max_iter=300,
+                                barzilai_borwein=barzilai_borwein)
     start_residual = np.linalg.norm(start[0].T @ A - start[1].T @ B, axis=0).sum()
     assert res.objective < 0.02 * start_residual
     for X in (res.P, res.Q):
         np.testing.assert_allclose(X.T @ X, np.eye(r), atol=1e-9)
+
+
+def test_round_trip_consistency_keeps_the_samples_that_come_back():
+    positions = np.array([[0.0, 0, 0], [0.05, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [2.02, 0, 0]])
+    samples = np.array([0, 2, 3])
+    # 0 comes back to its neighbour 1 (0.05 away), 2 to 0 (1.0 away), 3 to 4 (0.02 away).
+    back = np.array([1, 0, 4])
+    np.testing.assert_array_equal(bl.round_trip_consistent(positions, samples, back, tolerance=0.1),
+                                  [True, False, True])
+    # None passes a tight tolerance: the most consistent fraction is kept all the same.
+    np.testing.assert_array_equal(
+        bl.round_trip_consistent(positions, samples, back, tolerance=0.001, min_fraction=0.3),
+        [False, False, True])
 
 
 def test_part_to_part_rank_is_the_area_ratio_of_the_smaller_shape():
@@ -139,6 +154,26 @@ def test_every_method_maps_a_shape_onto_itself(bumpy, method):
     assert res.report()["method"] == method
 
 
+def test_part_to_part_matches_the_overlap_of_two_parts(scan_inputs):
+    from data_tools.faust_cuts import cut_part
+    from scanmatch import io
+
+    # The generated body cut twice across its height: the upper and the lower 70 %, overlapping
+    # in the middle 40 %; only that band has true matches.
+    body = io.read_mesh(scan_inputs["template"])
+    height = body.vertices[:, 1]
+    low, high = np.quantile(height, [0.3, 0.7])
+    (part_a, _), (part_b, _) = cut_part(body, height < high, "a"), cut_part(body, height > low, "b")
+    res = match_partial(part_a, part_b, MatchOptions(method="fspm-p2p", k=30, cache=False, p2p_refine_rounds=3,
+                                                     assess=False))
+    assert res.P.shape == res.Q.shape == (30, res.rank)
+    lookup = {tuple(p): i for i, p in enumerate(part_b.vertices)}
+    rows, truth = np.array([(i, lookup[tuple(p)]) for i, p in enumerate(part_a.vertices) if tuple(p) in lookup]).T
+    area = surface_area(body.vertices, body.faces)
+    error = np.linalg.norm(part_b.vertices[res.map[rows]] - part_b.vertices[truth], axis=1) / np.sqrt(area)
+    assert np.median(error) < 0.05
+
+
 def test_pfm_matches_a_part(bumpy):
     part = submesh(bumpy, bumpy.vertices[:, 0] < 0.55)
     res = match_partial(part, bumpy, MatchOptions(method="pfm", pfm_k=20, pfm_alternations=2, cache=False,
@@ -210,6 +245,21 @@ def test_faust_cut_pairs_are_reproducible_and_their_truth_scores_zero(shared_dat
     direct, forgiven, flipped = pair.score(truth)
     assert np.nanmax(direct) == 0.0 and not flipped
     assert np.isfinite(direct).sum() == on_b.sum()
+
+
+def test_faust_cuts_hold_out_takes_other_people_pairs_and_poses(shared_data, tmp_path, capsys):
+    from data_tools.faust_cuts import main as faust_cuts
+
+    faust = shared_data / "faust_r"
+    if not (faust / "off").is_dir():
+        pytest.skip("faust_r not in the shared data")
+    assert faust_cuts(["--data", str(faust), "--out", str(tmp_path), "--pairs", "1", "--first", "10",
+                       "--shift", "4", "--seed", "100"]) == 0
+    record = json.loads((tmp_path / "pair_00" / "pair.json").read_text())
+    # Pair 10 of the inter-subject list: person 0 against person 2, whose pose moves with the shift.
+    assert (record["a"], record["b"], record["seed"]) == ("tr_reg_000", "tr_reg_026", 100)
+    assert faust_cuts(["--data", str(faust), "--out", str(tmp_path), "--first", "-1"]) == 2
+    assert "--first" in capsys.readouterr().err
 
 
 def test_dense_final_map_agrees_with_the_exhaustive_one():
