@@ -167,14 +167,38 @@ def part_to_part_objective(P: np.ndarray, Q: np.ndarray, evals_m: np.ndarray, ev
             + mu * float(np.linalg.norm(R, axis=0).sum()))
 
 
+def part_to_part_orientation(P: np.ndarray, Q: np.ndarray, O_m: np.ndarray, O_n: np.ndarray
+                             ) -> tuple[float, np.ndarray, np.ndarray]:
+    """The orientation term of two bases: ``sum_j ||P^T O_m[j] P - Q^T O_n[j] Q||_F^2``, and its
+    Euclidean gradients in P and Q.
+
+    ``O[j]`` is the operator ``<n, grad f_j x grad .>`` of a matched function f_j
+    (:func:`scanmatch.orientation.orientation_operators`) in each shape's eigenbasis; in the new
+    bases a map that keeps left and right commutes with them, so the two (r, r) operators agree,
+    while a mirrored map flips their sign. The part-to-part form of the term FSPM adds to eq. 14.
+
+    Args:
+        P, Q: (k, r) float; O_m, O_n: (m, k, k) float operators on the first / second shape.
+    """
+    OP, OQ = O_m @ P, O_n @ Q                                    # (m, k, r)
+    D = P.T @ OP - Q.T @ OQ                                      # (m, r, r)
+    Dt = np.swapaxes(D, 1, 2)
+    grad_p = 2.0 * (OP @ Dt + np.swapaxes(O_m, 1, 2) @ P @ D).sum(axis=0)
+    grad_q = -2.0 * (OQ @ Dt + np.swapaxes(O_n, 1, 2) @ Q @ D).sum(axis=0)
+    return float((D * D).sum()), grad_p, grad_q
+
+
 def solve_part_to_part(evals_m: np.ndarray, evals_n: np.ndarray, A: np.ndarray, B: np.ndarray, r: int,
                        mu: float = 1.0, P0: np.ndarray | None = None, Q0: np.ndarray | None = None,
                        max_iter: int = 150, inner_iter: int = 4, seed: int = 0,
-                       barzilai_borwein: bool = False) -> PartToPartResult:
+                       barzilai_borwein: bool = False,
+                       orientation: tuple[np.ndarray, np.ndarray] | None = None,
+                       orientation_weight: float = 0.0) -> PartToPartResult:
     """Eq. 16 by MADMM on ``St(k, r) x St(k, r)``.
 
     Split ``Z = P^T A - Q^T B``; the (P, Q)-step is a few Riemannian gradient
-    steps on ``off(P^T L_M P) + off(Q^T L_N Q) + rho/2 ||P^T A - Q^T B - Z + U||^2``;
+    steps on ``off(P^T L_M P) + off(Q^T L_N Q) + rho/2 ||P^T A - Q^T B - Z + U||^2``
+    (+ the weighted :func:`part_to_part_orientation` term);
     the Z-step is the l2,1 column shrinkage; rho adapts by residual
     balancing, as in :func:`scanmatch.solver.solve_partial_batch`.
 
@@ -183,9 +207,12 @@ def solve_part_to_part(evals_m: np.ndarray, evals_n: np.ndarray, A: np.ndarray, 
         A, B: (k, q) float coefficients of the same descriptor channels on both shapes.
         r: rank, 1 <= r <= k.
         P0, Q0: (k, r) warm starts (seeded random Stiefel points when None).
+        barzilai_borwein: see :func:`stiefel_descent`.
+        orientation: (O_m, O_n), each (m, k, k), the orientation operators of both shapes, used
+            when ``orientation_weight > 0``.
 
     Returns:
-        PartToPartResult.
+        PartToPartResult (its objective is eq. 16's, without the orientation term).
     """
     k = len(evals_m)
     P = polar_retraction(P0) if P0 is not None else random_stiefel(k, r, seed)
@@ -204,8 +231,13 @@ def solve_part_to_part(evals_m: np.ndarray, evals_n: np.ndarray, A: np.ndarray, 
             off_p, g_p = _off_diagonal_gradient(P_, evals_m)
             off_q, g_q = _off_diagonal_gradient(Q_, evals_n)
             D = P_.T @ A - Q_.T @ B - target
-            return (off_p + off_q + 0.5 * rho * float((D * D).sum()),
-                    [g_p + rho * (A @ D.T), g_q - rho * (B @ D.T)])
+            value, grad_p, grad_q = off_p + off_q + 0.5 * rho * float((D * D).sum()), g_p + rho * (A @ D.T), \
+                g_q - rho * (B @ D.T)
+            if orientation is not None and orientation_weight > 0:
+                o, o_p, o_q = part_to_part_orientation(P_, Q_, *orientation)
+                value, grad_p, grad_q = (value + orientation_weight * o, grad_p + orientation_weight * o_p,
+                                         grad_q + orientation_weight * o_q)
+            return value, [grad_p, grad_q]
 
         (P, Q), _, step = stiefel_descent(cost_grad, [P, Q], inner_iter, step, barzilai_borwein)
         R = P.T @ A - Q.T @ B

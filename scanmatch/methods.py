@@ -27,12 +27,14 @@ from .matching import (
     SpectralProblem,
     _reference_rows,
     descriptor_start,
+    full_orientation_operators,
     heat_kernel_data,
     normalised_coefficients,
     spectral_problem,
     timed,
 )
 from .options import MatchOptions
+from .orientation import orientation_operators
 
 #: A method's point map: (transform, part eigenvector rows, full eigenvector rows) -> (matches, residuals).
 PointMap = Callable[[object, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -100,6 +102,7 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
         return bl.round_trip_consistent(partial.positions, samples, back)
 
     k = len(problem.evals)
+    orientation = _p2p_orientation(partial, full, problem, opts) if opts.orientation_weight > 0 else None
     rank = bl.part_to_part_rank(partial.area, full.area, k)
     ranks = sorted({int(np.clip(round(rank * f), 2, k)) for f in opts.p2p_rank_sweep}) or [rank]
     best, tried = None, {}
@@ -109,7 +112,8 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
         P0 = np.eye(k)[:, :r]
         res = bl.solve_part_to_part(evals_m, problem.evals, problem.A, problem.B, r, opts.mu, P0,
                                     descriptor_start(problem.A[:r], problem.B),
-                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter, barzilai_borwein=True)
+                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter, barzilai_borwein=True,
+                                    orientation=orientation, orientation_weight=opts.orientation_weight)
         # Objectives of different ranks are compared per basis function (the data term grows with r).
         score = res.objective / r
         tried[r] = round(score, 6)
@@ -119,6 +123,20 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
     refinement = {"rounds": opts.p2p_refine_rounds, "trusted": trusted}
     return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried,
                                                 "refinement": refinement}
+
+
+def _p2p_orientation(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem,
+                     opts: MatchOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Both shapes' (m, k, k) orientation operators for eq. 16, built as FSPM's
+    (:func:`~scanmatch.matching.orientation_term`): the same descriptor directions and scale, but
+    the first shape's on its whole basis (P rotates it), both made skew like FSPM's."""
+    count = min(opts.orientation_functions, problem.B.shape[1], problem.B.shape[0])
+    directions, O_full = full_orientation_operators(full, problem.B, count)
+    phi = partial.basis
+    O_part = orientation_operators(partial.positions, partial.mesh.faces, phi.evecs,
+                                   phi.evecs @ (problem.A @ directions))
+    scale = float(np.linalg.norm(O_full, axis=(1, 2)).mean())
+    return tuple(0.5 * (O - O.transpose(0, 2, 1)) / scale for O in (O_part, O_full))
 
 
 def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions):
