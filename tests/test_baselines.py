@@ -55,6 +55,22 @@ def test_part_to_part_finds_the_shared_subspace(barzilai_borwein):
         np.testing.assert_allclose(X.T @ X, np.eye(r), atol=1e-9)
 
 
+def test_part_to_part_orientation_term_and_its_gradient():
+    k, r, m = 7, 3, 2
+    rng = np.random.default_rng(0)
+    O = rng.standard_normal((m, k, k))
+    O = O - O.transpose(0, 2, 1)
+    P = random_stiefel(k, r, 1)
+    # The same operators seen through the same basis agree; mirrored (negated) ones do not.
+    assert bl.part_to_part_orientation(P, P, O, O)[0] < 1e-20
+    assert bl.part_to_part_orientation(P, P, O, -O)[0] > 1.0
+    Q, E, F, h = random_stiefel(k, r, 2), rng.standard_normal((k, r)), rng.standard_normal((k, r)), 1e-6
+    value, grad_p, grad_q = bl.part_to_part_orientation(P, Q, O, O[::-1])
+    numeric = (bl.part_to_part_orientation(P + h * E, Q + h * F, O, O[::-1])[0]
+               - bl.part_to_part_orientation(P - h * E, Q - h * F, O, O[::-1])[0]) / (2 * h)
+    assert numeric == pytest.approx(np.vdot(grad_p, E) + np.vdot(grad_q, F), rel=1e-6)
+
+
 def test_round_trip_consistency_keeps_the_samples_that_come_back():
     positions = np.array([[0.0, 0, 0], [0.05, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [2.02, 0, 0]])
     samples = np.array([0, 2, 3])
