@@ -7,7 +7,8 @@ method reads the same normalised spectral problem
 (:func:`~scanmatch.matching.spectral_problem`) and, except ``fmap`` (which
 has ZoomOut), is refined by the same rounds as FSPM: the trusted matches of
 the refinement samples become heat-kernel data, the method re-solves
-warm-started, ``refine_rounds`` times.
+warm-started, ``refine_rounds`` times (``fspm-p2p``: ``p2p_refine_rounds``
+times, trusting only round-trip-consistent matches, see :func:`_p2p`).
 """
 
 from __future__ import annotations
