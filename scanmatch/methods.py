@@ -7,7 +7,8 @@ method reads the same normalised spectral problem
 (:func:`~scanmatch.matching.spectral_problem`) and, except ``fmap`` (which
 has ZoomOut), is refined by the same rounds as FSPM: the trusted matches of
 the refinement samples become heat-kernel data, the method re-solves
-warm-started, ``refine_rounds`` times.
+warm-started, ``refine_rounds`` times (``fspm-p2p``: ``p2p_refine_rounds``
+times, trusting only round-trip-consistent matches, see :func:`_p2p`).
 """
 
 from __future__ import annotations
@@ -27,34 +28,44 @@ from .matching import (
     SpectralProblem,
     _reference_rows,
     descriptor_start,
+    full_orientation_operators,
     heat_kernel_data,
     normalised_coefficients,
     spectral_problem,
     timed,
 )
 from .options import MatchOptions
+from .orientation import orientation_operators
 
 #: A method's point map: (transform, part eigenvector rows, full eigenvector rows) -> (matches, residuals).
 PointMap = Callable[[object, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 #: A method's re-solve on heat-kernel data: (A_h (k, a), B_h (k, a), full anchor vertices (a,), transform) -> transform.
 Resolve = Callable[[np.ndarray, np.ndarray, np.ndarray, object], object]
+#: Which sample matches may become anchors: (transform, samples (s,), their full-shape vertices (s,)) -> (s,) bool.
+Trusted = Callable[[object, np.ndarray, np.ndarray], np.ndarray]
 
 
 def refine_rounds(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions,
-                  transform: object, point_map: PointMap, resolve: Resolve) -> object:
-    """FSPM's refinement for any method: ``opts.refine_rounds`` rounds of anchors -> heat kernels -> re-solve.
+                  transform: object, point_map: PointMap, resolve: Resolve, rounds: int | None = None,
+                  trusted: Trusted | None = None) -> object:
+    """FSPM's refinement for any method: ``rounds`` (default ``opts.refine_rounds``) rounds of
+    anchors -> heat kernels -> re-solve.
 
-    The samples are ``problem.samples``; anchors keep the ``refine_keep``
-    best-fitting matches; full-shape matches are searched among the same
-    fixed vertex subset as FSPM's refinement, so the rounds cost the same on
-    any mesh.
+    The samples are ``problem.samples`` (only those ``trusted`` accepts, when
+    given); anchors keep the ``refine_keep`` best-fitting matches; full-shape
+    matches are searched among the same fixed vertex subset as FSPM's
+    refinement, so the rounds cost the same on any mesh.
     """
     phi, psi = partial.basis, full.basis
     reference = _reference_rows(psi.evecs.shape[0])
     phi_samples, psi_reference = phi.evecs[problem.samples], psi.evecs[reference]
-    for _ in range(opts.refine_rounds):
+    for _ in range(opts.refine_rounds if rounds is None else rounds):
         match, residual = point_map(transform, phi_samples, psi_reference)
-        A_h, B_h, targets = heat_kernel_data(phi, psi, problem.samples, reference, match, residual, opts)
+        samples = problem.samples
+        if trusted is not None:
+            keep = trusted(transform, samples, reference[match])
+            samples, match, residual = samples[keep], match[keep], residual[keep]
+        A_h, B_h, targets = heat_kernel_data(phi, psi, samples, reference, match, residual, opts)
         transform = resolve(A_h, B_h, targets, transform)
     return transform
 
@@ -80,10 +91,19 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
 
     def resolve(A_h, B_h, targets, PQ):
         res = bl.solve_part_to_part(evals_m, problem.evals, A_h, B_h, PQ[0].shape[1], opts.mu, *PQ,
-                                    max_iter=opts.refine_iter, inner_iter=opts.inner_iter)
+                                    max_iter=opts.refine_iter, inner_iter=opts.inner_iter,
+                                    barzilai_borwein=True)
         return res.P, res.Q
 
+    def trusted(PQ, samples, targets):
+        # Part to part, a sample off the overlap has no true match, yet every sample gets one:
+        # only matches whose way back lands near where they started become anchors.
+        P, Q = PQ
+        back, _ = corr.nearest_rows(full.basis.evecs[targets] @ Q, partial.basis.evecs @ P)
+        return bl.round_trip_consistent(partial.positions, samples, back)
+
     k = len(problem.evals)
+    orientation = _p2p_orientation(partial, full, problem, opts) if opts.orientation_weight > 0 else None
     rank = bl.part_to_part_rank(partial.area, full.area, k)
     ranks = sorted({int(np.clip(round(rank * f), 2, k)) for f in opts.p2p_rank_sweep}) or [rank]
     best, tried = None, {}
@@ -93,14 +113,31 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
         P0 = np.eye(k)[:, :r]
         res = bl.solve_part_to_part(evals_m, problem.evals, problem.A, problem.B, r, opts.mu, P0,
                                     descriptor_start(problem.A[:r], problem.B),
-                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter)
+                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter, barzilai_borwein=True,
+                                    orientation=orientation, orientation_weight=opts.orientation_weight)
         # Objectives of different ranks are compared per basis function (the data term grows with r).
         score = res.objective / r
         tried[r] = round(score, 6)
         if best is None or score < best[0]:
             best = (score, res)
     res = best[1]
-    return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried}
+    refinement = {"rounds": opts.p2p_refine_rounds, "trusted": trusted}
+    return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried,
+                                                "refinement": refinement}
+
+
+def _p2p_orientation(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem,
+                     opts: MatchOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Both shapes' (m, k, k) orientation operators for eq. 16, built as FSPM's
+    (:func:`~scanmatch.matching.orientation_term`): the same descriptor directions and scale, but
+    the first shape's on its whole basis (P rotates it), both made skew like FSPM's."""
+    count = min(opts.orientation_functions, problem.B.shape[1], problem.B.shape[0])
+    directions, O_full = full_orientation_operators(full, problem.B, count)
+    phi = partial.basis
+    O_part = orientation_operators(partial.positions, partial.mesh.faces, phi.evecs,
+                                   phi.evecs @ (problem.A @ directions))
+    scale = float(np.linalg.norm(O_full, axis=(1, 2)).mean())
+    return tuple(0.5 * (O - O.transpose(0, 2, 1)) / scale for O in (O_part, O_full))
 
 
 def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions):
@@ -159,7 +196,8 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
             with timed(timings, "solver"):
                 transform, point_map, resolve, extra = SOLVERS[opts.method](partial, full, problem, opts)
             with timed(timings, "refine"):
-                transform = refine_rounds(partial, full, problem, opts, transform, point_map, resolve)
+                transform = refine_rounds(partial, full, problem, opts, transform, point_map, resolve,
+                                          **extra.pop("refinement", {}))
             with timed(timings, "map"):
                 match = point_map(transform, phi.evecs, psi.evecs)[0]
             rank = extra.get("rank", problem.rank)
