@@ -45,8 +45,10 @@ def test_match_writes_map_corr_and_report(pair, capsys, tmp_path):
     for key in ("k", "rank", "iterations", "timings"):
         assert key in rep
     timings = rep["timings"]
+    # A stage's seconds are summed over the two processes that may run it side by side (both shapes'
+    # descriptors at once), so under load a stage can exceed the wall time, never twice it.
     for key in ("laplacian", "eigen", "descriptors", "solver", "refine", "map"):
-        assert 0 < timings[key] < timings["total"], key
+        assert 0 < timings[key] < 2 * timings["total"], key
 
 
 def _bad_inputs(pair, tmp_path):
