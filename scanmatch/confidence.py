@@ -85,6 +85,13 @@ def vertex_distortion(part_distances: np.ndarray, full_distances: np.ndarray, ma
         return np.where(counts > 0, total / np.maximum(counts, 1), np.nan) / unit
 
 
+def mean_distortion(per_vertex: np.ndarray) -> float:
+    """The map's distortion: the mean of :func:`vertex_distortion` (p,) over the vertices a source
+    reaches (inf when none is)."""
+    reached = np.isfinite(per_vertex)
+    return float(per_vertex[reached].mean()) if reached.any() else float("inf")
+
+
 def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray, unit: float,
                orientation_score: float | None = None) -> MapAssessment:
     """Confidence of a map from its geodesic distortion and its orientation score.
@@ -101,8 +108,7 @@ def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np
         :class:`MapAssessment`.
     """
     per_vertex = vertex_distortion(part_distances, full_distances, match, unit)
-    reached = np.isfinite(per_vertex)
-    distortion = float(per_vertex[reached].mean()) if reached.any() else float("inf")
+    distortion = mean_distortion(per_vertex)
     confidence = np.clip(1.0 - np.nan_to_num(per_vertex, nan=DISTORTION_ZERO_CONFIDENCE)
                          / DISTORTION_ZERO_CONFIDENCE, 0.0, 1.0)
     low = float((confidence < 0.5).mean())

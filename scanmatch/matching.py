@@ -98,12 +98,14 @@ class MatchResult:
     full: PreparedShape | None = None
     candidates: np.ndarray | None = None            # (c, k, r) every candidate's final Q
     candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (the lowest wins by default)
-    chosen: int | None = None                       # index of the winner in candidates (either pick)
+    chosen: int | None = None                       # index of the winner in candidates (any pick)
+    candidate_distortions: np.ndarray | None = None # (c,) their maps' geodesic distortions (pick="distortion")
     assessment: MapAssessment | None = None         # how sure the map is (``options.assess``)
     problem: SpectralProblem | None = None          # the spectral problem solved (reused by refine_from_map)
     method: str = "fspm"                            # the method that made the map (MatchOptions.method)
     P: np.ndarray | None = None                     # fspm-p2p: the part's (k, r) basis transform
     details: dict = field(default_factory=dict)     # method-specific figures (e.g. the ranks a sweep tried)
+    judge: MapJudge | None = None                   # the distortion pick's judge (reused for the assessment)
 
     def report(self) -> dict:
         """The scalar figures of the match, timings rounded to 0.1 ms (for JSON reports)."""
@@ -332,7 +334,8 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     result.partial, result.full = prepared_partial, prepared_full
     if opts.assess:
         with timed(timings, "confidence"):
-            result.assessment = assess_match(prepared_partial, prepared_full, result.map)
+            judge = result.judge or MapJudge(prepared_partial, prepared_full)
+            result.assessment = judge(result.map)
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
     return result
 
@@ -356,24 +359,46 @@ class MapJudge:
                  orientation: Callable[[np.ndarray], float] | None = None) -> None:
         """``orientation``: the shapes' :func:`~scanmatch.correspondence.orientation_scorer` when
         the caller has one already."""
-        from .correspondence import orientation_scorer
         from .mesh import edge_length_graph, graph_distances
 
         mesh_p, mesh_f = partial.mesh, full.mesh
         self.sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
         self.part_distances = graph_distances(edge_length_graph(mesh_p.vertices, mesh_p.faces), self.sources)
         self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces)
-        self.orientation = orientation or orientation_scorer(mesh_p.vertices, mesh_p.faces, mesh_f.vertices,
-                                                             mesh_f.faces)
+        self._orientation = orientation
+        self._meshes = (mesh_p, mesh_f)
         self.unit = common_unit(mesh_f)
+
+    @property
+    def orientation(self) -> Callable[[np.ndarray], float]:
+        """The orientation scorer, built on first use (the distortion pick does not need it)."""
+        if self._orientation is None:
+            from .correspondence import orientation_scorer
+
+            mesh_p, mesh_f = self._meshes
+            self._orientation = orientation_scorer(mesh_p.vertices, mesh_p.faces, mesh_f.vertices, mesh_f.faces)
+        return self._orientation
 
     def __call__(self, match: np.ndarray) -> MapAssessment:
         """The assessment of one (p,) map."""
         from .confidence import assess_map
+
+        return assess_map(self.part_distances, self._full_distances(match), match, self.unit,
+                          self.orientation(match))
+
+    def distortion(self, match: np.ndarray) -> float:
+        """The geodesic distortion of one (p,) map alone (the assessment's ``distortion`` figure,
+        without its orientation test), in units of sqrt(full area)."""
+        from .confidence import mean_distortion, vertex_distortion
+
+        return mean_distortion(vertex_distortion(self.part_distances, self._full_distances(match), match,
+                                                 self.unit))
+
+    def _full_distances(self, match: np.ndarray) -> np.ndarray:
+        """(s, n) edge-path distances on the full shape from the sources' images under ``match``."""
         from .mesh import graph_distances
 
-        full_distances = graph_distances(self.full_graph, match[self.sources])
-        return assess_map(self.part_distances, full_distances, match, self.unit, self.orientation(match))
+        return graph_distances(self.full_graph, match[self.sources])
 
 
 def refine_from_map(result: MatchResult, match: np.ndarray, opts: MatchOptions) -> np.ndarray:
@@ -579,17 +604,20 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     with threadpool_limits(limits=1, user_api="blas"):
         problem = spectral_problem(partial, full, opts, timings=timings)
         seeds = list(range(opts.seed, opts.seed + opts.starts))
-        found = _all_candidates(partial, full, opts, problem, seeds, timings)
+        judge = CandidateJudge(partial, full) if opts.pick == "distortion" else None
+        found = _all_candidates(partial, full, opts, problem, seeds, timings, judge)
         with timed(timings, "refine"):  # the pick compares refined candidates: part of refinement
-            objectives, best = _pick(partial, full, opts, problem, found.Qs)
+            objectives, best = _pick(partial, full, opts, problem, found.Qs, judge)
         Q = found.Qs[best]
         with timed(timings, "map"):
-            match = final_map(partial, full, Q)
+            match = final_map(partial, full, Q) if judge is None else judge.maps[best]
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
                        timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best,
-                       problem=problem)
+                       problem=problem,
+                       candidate_distortions=None if judge is None else judge.distortions(found.Qs),
+                       judge=None if judge is None else judge.judge)
 
 
 #: Part x full vertex pairs beyond which the final map searches coarse, then locally.
@@ -633,25 +661,50 @@ class _Candidates:
 def _adaptive_starts(opts: MatchOptions) -> bool:
     """Whether the first two candidates decide if the further starts are solved at all.
 
-    When the first two maps agree a further start rarely wins the objective
-    pick, so it is skipped; when they disagree it is solved too. On SHREC'16
-    that kept the errors close to those of solving every start for a good
-    part less solver time. Not for the consensus pick (a medoid needs every
-    candidate), nor with coarse bases (candidates are solved in batches per
-    basis size, not seed by seed), nor for two starts or fewer.
+    When the first two maps agree (and, for the distortion pick, one of them
+    is hardly distorted) a further start rarely wins the pick, so it is
+    skipped; otherwise it is solved too. On SHREC'16 that kept the errors
+    close to those of solving every start for a good part less solver time.
+    Not for the consensus pick (a medoid needs every candidate), nor with
+    coarse bases (candidates are solved in batches per basis size, not seed
+    by seed), nor for two starts or fewer.
     """
-    return opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
+    return (opts.agreement > 0 and opts.pick in ("objective", "distortion") and opts.starts > 2
+            and not opts.coarse_ks)
+
+
+class CandidateJudge:
+    """The distortion pick's view of the candidates: each one's point map and its geodesic
+    distortion (:meth:`MapJudge.distortion`), computed once per candidate, in candidate order."""
+
+    def __init__(self, partial: PreparedShape, full: PreparedShape) -> None:
+        self.partial, self.full = partial, full
+        self.judge = MapJudge(partial, full)
+        self.maps: list[np.ndarray] = []      # (p,) int64 per candidate judged so far
+        self._distortions: list[float] = []
+
+    def distortions(self, Qs: np.ndarray) -> np.ndarray:
+        """(c,) the distortions of the maps of candidates Qs (c, k, r); those of a longer list
+        judged before are reused (the candidates only ever grow at the end)."""
+        for Q in Qs[len(self.maps):]:
+            match = final_map(self.partial, self.full, Q)
+            self.maps.append(match)
+            self._distortions.append(self.judge.distortion(match))
+        return np.array(self._distortions[:len(Qs)])
 
 
 def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
-                    seeds: list[int], timings: dict[str, float]) -> _Candidates:
+                    seeds: list[int], timings: dict[str, float], judge: CandidateJudge | None = None) -> _Candidates:
     """Every candidate the pick chooses from: the scheduling of :func:`_candidates`.
 
     Without :func:`_adaptive_starts`, one candidate per seed. With it, the
     first two seeds, then the rest only when those two maps disagree by more
-    than ``opts.agreement``; when side jobs are allowed the rest start at once
+    than ``opts.agreement`` or (with the distortion pick's ``judge``) both
+    are distorted by more than ``opts.further_distortion``: a limb laid on
+    the wrong one or a part shrunk onto a smaller region, which a second
+    start often repeats. When side jobs are allowed the rest start at once
     in a forked child, in case they are needed (the same bits as solving them
-    afterwards here; the child is killed when the first two agree).
+    afterwards here; the child is killed when the first two settle it).
     """
     if not _adaptive_starts(opts):
         return _candidates(partial, full, opts, problem, seeds, timings)
@@ -662,7 +715,11 @@ def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOpti
                                                   partial, full, opts, problem, seeds[2:]))
         first = _candidates(partial, full, opts, problem, seeds[:2], timings)
         gap = _map_disagreement(partial.basis, full.basis, full.positions, first.Qs, problem.samples)
-        if not gap > opts.agreement:
+        settled = not gap > opts.agreement
+        if settled and judge is not None:
+            with timed(timings, "refine"):
+                settled = bool(judge.distortions(first.Qs).min() <= opts.further_distortion)
+        if settled:
             return first
         more, more_timings = (further.result() if further
                               else _further_candidates(partial, full, opts, problem, seeds[2:]))
@@ -671,9 +728,15 @@ def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOpti
 
 
 def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
-          Qs: np.ndarray) -> tuple[np.ndarray, int]:
+          Qs: np.ndarray, judge: CandidateJudge | None = None) -> tuple[np.ndarray, int]:
     """The eq. 14 objectives (c,) of candidates Qs (c, k, r) and the index of the winner.
 
+    ``pick="distortion"`` (with its ``judge``): the candidate whose map
+    keeps geodesic distances best (ties: the lower objective). The
+    objective measures how well the descriptors fit, and a map that lays a
+    limb on the wrong one or shrinks a small part onto a smaller region can
+    fit them as well as the right map; distances from well-spread sources
+    on the part cannot come out right for such a map.
     ``pick="objective"``: the lowest objective. ``pick="consensus"``: the
     candidate whose map the others agree with (the medoid), because the
     objective alone can prefer a part laid on its mirror image; two
@@ -683,6 +746,8 @@ def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, probl
     best = int(np.argmin(objectives))
     if opts.pick == "consensus" and len(Qs) > 2:
         best = _consensus_pick(partial.basis, full.basis, full.positions, Qs, problem.samples)
+    elif opts.pick == "distortion" and judge is not None:
+        best = int(np.lexsort((objectives, judge.distortions(Qs)))[0])
     return objectives, best
 
 

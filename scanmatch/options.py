@@ -138,8 +138,8 @@ class MatchOptions:
     mu: float = option(1.0, "weight of the descriptor data term", gt=0)
     max_iter: int = option(150, "MADMM iterations of the descriptor solve", ge=1)
     inner_iter: int = option(4, "manifold steps per MADMM iteration", ge=1)
-    starts: int = option(3, "solver starts, one candidate each: the descriptor fit, then seeded random "
-                            "points (see pick)", ge=1)
+    starts: int = option(6, "solver starts, one candidate each: the descriptor fit, then seeded random "
+                            "points (see pick and agreement)", ge=1)
     coarse_ks: tuple[int, ...] = option((), "also start every seed from these coarse basis sizes, refined and "
                                             "lifted to k (a size >= k adds nothing)", ge=2, cli="--coarse-k")
     coarse_rounds: int = option(2, "refinement rounds of coarse candidates before they are lifted to k", ge=0)
@@ -151,10 +151,15 @@ class MatchOptions:
     refine_keep: float = option(0.9, "anchors kept per round: the best-matched fraction", gt=0, le=1)
     refine_orientation: bool = option(False, "the orientation term in the refinement rounds too")
     heat_time: float = option(3.0, "heat-kernel time in units of 1 / (largest full eigenvalue)", gt=0)
-    agreement: float = option(0.05, "objective pick: starts beyond two only if the first two maps differ by "
-                                    "more (mean distance, units of sqrt(full area); 0 = every start)", ge=0)
-    pick: str = option("objective", "the winning candidate: lowest eq. 14 objective, or consensus (the medoid "
-                                    "map; needs 3+ candidates)", choices=("objective", "consensus"))
+    agreement: float = option(0.05, "objective and distortion picks: starts beyond two only if the first two maps "
+                                    "differ by more (mean distance, units of sqrt(full area); 0 = every start)",
+                              ge=0)
+    further_distortion: float = option(0.05, "distortion pick: starts beyond two also when the first two maps' "
+                                             "lowest geodesic distortion is above this (units of sqrt(full area))",
+                                       ge=0)
+    pick: str = option("distortion", "the winning candidate: lowest geodesic distortion of its map (see "
+                                     "confidence), lowest eq. 14 objective, or consensus (the medoid map; needs 3+ "
+                                     "candidates)", choices=("distortion", "objective", "consensus"))
     orientation_weight: float = option(2.0, "weight of the orientation-preserving term (0 = off)", ge=0)
     orientation_functions: int = option(8, "descriptor directions the orientation term uses", ge=1)
     seed: int = option(0, "seed of the random starts")
