@@ -60,3 +60,10 @@ def test_half_the_body_on_the_wrong_side_is_flagged(body):
     x = mesh.vertices[:, 0]
     result = _swapped(body, x > 0.02)  # the left half laid on the right one: the body folded
     assert result.flagged and result.score < 0.5
+
+
+def test_mean_distortion_skips_unreached_vertices():
+    from scanmatch.confidence import mean_distortion
+
+    assert mean_distortion(np.array([0.1, np.nan, 0.3])) == pytest.approx(0.2)
+    assert mean_distortion(np.array([np.nan, np.nan])) == float("inf")

@@ -46,9 +46,11 @@ def test_partial_match_is_accurate(bumpy, bumpy_part):
     assert res.map.shape == (bumpy_part.n_vertices,)
     assert res.rank < res.k
     assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
-    # FAST: 2 seeds at k = 30 and no coarse basis, so two candidates; the lowest objective wins.
+    # FAST: 2 seeds at k = 30 and no coarse basis, so two candidates; the least distorted map wins
+    # (ties: the lower objective).
     assert res.candidates.shape == (2, res.k, res.rank)
-    best = int(np.argmin(res.candidate_objectives))
+    best = int(np.lexsort((res.candidate_objectives, res.candidate_distortions))[0])
+    assert res.chosen == best
     assert res.objective == res.candidate_objectives[best]
     np.testing.assert_array_equal(res.Q, res.candidates[best])
     # Reports and benchmarks read the stages from a plain dict of seconds.
@@ -170,7 +172,7 @@ def test_parallel_preparation_reports_a_failure_in_the_child(bumpy, bumpy_part, 
 def test_third_start_only_when_the_first_two_disagree(bumpy, bumpy_part):
     from scanmatch.matching import _map_disagreement, refinement_samples
 
-    three = {**FAST, "starts": 3}
+    three = {**FAST, "starts": 3, "further_distortion": 1e9}  # only the agreement decides here
     agreeing = match_partial(bumpy_part, bumpy, MatchOptions(**three, agreement=1e9))
     assert agreeing.candidates.shape[0] == 2  # any two maps "agree": no third solve
     gap = _map_disagreement(agreeing.partial.basis, agreeing.full.basis, agreeing.full.positions,
@@ -236,3 +238,32 @@ def test_one_start_from_a_spectral_problem(bumpy, bumpy_part):
     off = MatchOptions(**{**FAST, "orientation_weight": 0.0})
     unoriented = spectral_problem(part, full, off)
     assert unoriented.orientation is None and solve_and_refine(part, full, off, unoriented)[1] > 0
+
+
+def test_distortion_pick_takes_the_least_distorted_map(bumpy, bumpy_part):
+    from scanmatch.matching import MapJudge, final_map
+
+    opts = MatchOptions(**{**FAST, "starts": 3, "agreement": 0})
+    res = match_partial(bumpy_part, bumpy, opts)
+    judge = MapJudge(res.partial, res.full)
+    distortions = [judge.distortion(final_map(res.partial, res.full, Q)) for Q in res.candidates]
+    np.testing.assert_allclose(res.candidate_distortions, distortions)
+    assert res.chosen == int(np.argmin(distortions))
+    np.testing.assert_array_equal(res.map, final_map(res.partial, res.full, res.Q))
+    # The assessment judges the chosen map with the same distances: its distortion is the pick's.
+    assert res.assessment.figures["distortion"] == pytest.approx(distortions[res.chosen], abs=1e-5)
+    assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
+    with pytest.raises(InputError, match="further_distortion"):
+        MatchOptions(further_distortion=-1).validate()
+
+
+def test_further_starts_when_both_first_maps_are_distorted(bumpy, bumpy_part):
+    # The first two maps always "agree" here; whether the third start is solved is the distortion's call.
+    three = {**FAST, "starts": 3, "agreement": 1e9}
+    relaxed = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=1e9))
+    assert relaxed.candidates.shape[0] == 2
+    strict = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=0, workers=2))
+    assert strict.candidates.shape[0] == 3  # any real map has some distortion > 0
+    serial = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=0, workers=1))
+    np.testing.assert_array_equal(strict.map, serial.map)
+    np.testing.assert_array_equal(strict.candidates[:2], relaxed.candidates)
