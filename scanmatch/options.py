@@ -254,6 +254,7 @@ PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
     "max_iter": 300,
     "refine_iter": 60,
     "coarse_ks": (30,),
+    "starts": 3,  # x 2 basis sizes: six candidates for the medoid (measured so; match's six are for its own pick)
     "pick": "consensus",
     "refine_orientation": True,
 }
