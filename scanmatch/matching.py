@@ -604,12 +604,14 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     with threadpool_limits(limits=1, user_api="blas"):
         problem = spectral_problem(partial, full, opts, timings=timings)
         seeds = list(range(opts.seed, opts.seed + opts.starts))
-        judge = CandidateJudge(partial, full) if opts.pick == "distortion" else None
+        judge = CandidateJudge(partial, full, timings) if opts.pick == "distortion" else None
         found = _all_candidates(partial, full, opts, problem, seeds, timings, judge)
+        if judge is not None:
+            judge.distortions(found.Qs)  # every candidate mapped and judged, each under its own stage
         with timed(timings, "refine"):  # the pick compares refined candidates: part of refinement
             objectives, best = _pick(partial, full, opts, problem, found.Qs, judge)
         Q = found.Qs[best]
-        with timed(timings, "map"):
+        with timed(timings, "map"):  # the distortion pick has mapped every candidate already
             match = final_map(partial, full, Q) if judge is None else judge.maps[best]
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
@@ -675,10 +677,12 @@ def _adaptive_starts(opts: MatchOptions) -> bool:
 
 class CandidateJudge:
     """The distortion pick's view of the candidates: each one's point map and its geodesic
-    distortion (:meth:`MapJudge.distortion`), computed once per candidate, in candidate order."""
+    distortion (:meth:`MapJudge.distortion`), computed once per candidate, in candidate order.
+    ``timings`` receives the maps' seconds under ``map`` (the winner's map is one of them) and
+    the distortions' under ``refine`` (the pick counts as refinement)."""
 
-    def __init__(self, partial: PreparedShape, full: PreparedShape) -> None:
-        self.partial, self.full = partial, full
+    def __init__(self, partial: PreparedShape, full: PreparedShape, timings: dict[str, float]) -> None:
+        self.partial, self.full, self.timings = partial, full, timings
         self.judge = MapJudge(partial, full)
         self.maps: list[np.ndarray] = []      # (p,) int64 per candidate judged so far
         self._distortions: list[float] = []
@@ -687,9 +691,11 @@ class CandidateJudge:
         """(c,) the distortions of the maps of candidates Qs (c, k, r); those of a longer list
         judged before are reused (the candidates only ever grow at the end)."""
         for Q in Qs[len(self.maps):]:
-            match = final_map(self.partial, self.full, Q)
+            with timed(self.timings, "map"):
+                match = final_map(self.partial, self.full, Q)
             self.maps.append(match)
-            self._distortions.append(self.judge.distortion(match))
+            with timed(self.timings, "refine"):
+                self._distortions.append(self.judge.distortion(match))
         return np.array(self._distortions[:len(Qs)])
 
 
@@ -717,8 +723,7 @@ def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOpti
         gap = _map_disagreement(partial.basis, full.basis, full.positions, first.Qs, problem.samples)
         settled = not gap > opts.agreement
         if settled and judge is not None:
-            with timed(timings, "refine"):
-                settled = bool(judge.distortions(first.Qs).min() <= opts.further_distortion)
+            settled = bool(judge.distortions(first.Qs).min() <= opts.further_distortion)
         if settled:
             return first
         more, more_timings = (further.result() if further
