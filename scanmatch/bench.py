@@ -205,7 +205,10 @@ def _confidence_columns(confidence: dict | None) -> dict:
     """Table columns for a report's confidence (none when it has none)."""
     if confidence is None:
         return {}
-    return {"confidence_score": confidence.get("score"), "flagged": confidence.get("flagged")}
+    # The flag's inputs go in the table too: a changed flag rule can be judged on stored runs
+    # (:func:`run_flag_check`) without rerunning them.
+    return {"confidence_score": confidence.get("score"), "flagged": confidence.get("flagged"),
+            **{key: confidence.get(key) for key in FLAG_FIGURES}}
 
 
 def flag_precision_recall(failed: list[bool], flagged: list[bool]) -> dict:
@@ -229,6 +232,81 @@ def flag_precision_recall(failed: list[bool], flagged: list[bool]) -> dict:
 
     return {"failed": int(failed_.sum()), "flagged": int(flagged_.sum()), "hits": hits,
             "precision": ratio(int(flagged_.sum())), "recall": ratio(int(failed_.sum()))}
+
+
+#: The confidence figures :func:`scanmatch.confidence.judge_figures` decides the flag from.
+FLAG_FIGURES = ("distortion", "low_confidence_fraction", "orientation_score")
+#: The per-map tables of the benchmarks that carry a confidence, and the run folders beside them.
+FLAG_TABLES = ("per_pair.csv", "per_shape.csv")
+
+
+def _stored_flag_rows(folder: Path) -> list[dict]:
+    """One row per map of a finished benchmark folder: set, map, direct error, stored flag, figures.
+
+    The figures come from the table's columns, or, in tables written before
+    they were columns, from ``runs/<map>/report.json``; a map with neither is
+    left out (its flag cannot be judged again).
+
+    Raises:
+        InputError: the folder holds no benchmark table.
+    """
+    table = next((folder / name for name in FLAG_TABLES if (folder / name).is_file()), None)
+    if table is None:
+        raise InputError(f"{folder}: no {' or '.join(FLAG_TABLES)} (a faust-scans or shrec16-topology output)")
+    with open(table, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    out = []
+    for row in rows:
+        name = row.get("pair") or row.get("kid") or ""
+        figures = {key: row.get(key) for key in FLAG_FIGURES}
+        if not figures["distortion"]:
+            report = folder / "runs" / name / "report.json"
+            stored = report_confidence(json.loads(report.read_text())) if report.is_file() else None
+            if stored is None:
+                continue
+            figures = {key: stored.get(key) for key in FLAG_FIGURES}
+        out.append({"set": folder.name, "map": name, "direct": float(row["direct"]),
+                    "stored_flag": row.get("flagged") in ("True", "true", "1"),
+                    **{key: (float(v) if v not in (None, "") else None) for key, v in figures.items()}})
+    return out
+
+
+def run_flag_check(folders: list[str], out: str) -> int:
+    """The confidence flag of the current rule on the maps of finished benchmark runs, without rerunning them.
+
+    Every map's stored figures (:data:`FLAG_FIGURES`) are judged again by
+    :func:`scanmatch.confidence.judge_figures` and the flag is checked against
+    the maps whose direct error exceeds :data:`FAILED_ERROR_X100`, per folder
+    and over their union (the stored flag beside it). Writes ``flags.csv``
+    and ``summary.json`` into ``out``.
+
+    Raises:
+        InputError: no folder given, or one that is no benchmark output.
+    """
+    from .confidence import judge_figures
+
+    if not folders:
+        raise InputError("--data is required for flag (finished faust-scans / shrec16-topology output folders)")
+    rows = [row for folder in folders for row in _stored_flag_rows(Path(folder))]
+    if not rows:
+        raise InputError("no map in those folders has stored confidence figures")
+    for row in rows:
+        score, reasons = judge_figures(row["distortion"], row["low_confidence_fraction"], row["orientation_score"])
+        row.update(score=round(score, 4), flagged=bool(reasons), reasons="; ".join(reasons))
+
+    def check(group: list[dict], flag_key: str) -> dict:
+        return flag_precision_recall([r["direct"] > FAILED_ERROR_X100 for r in group], [r[flag_key] for r in group])
+
+    summary = {"failed_means": f"direct error x100 > {FAILED_ERROR_X100:g}", "maps": len(rows),
+               "union": check(rows, "flagged"), "union_stored_flag": check(rows, "stored_flag"),
+               "per_set": {name: check([r for r in rows if r["set"] == name], "flagged")
+                           for name in dict.fromkeys(r["set"] for r in rows)}}
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_rows_csv(out_dir / "flags.csv", rows)
+    io.write_json(out_dir / "summary.json", summary)
+    print(json.dumps(summary, indent=1))
+    return 0
 
 
 def _flag_summary(rows: list[dict], error_key: str) -> dict | None:

@@ -193,6 +193,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return bench.run_texture(args.data, args.out, overrides=args.set)
     if args.suite == "batch":
         return bench.run_batch(args.data, args.out, count=args.limit, overrides=args.set)
+    if args.suite == "flag":
+        return bench.run_flag_check([d for d in (args.data or "").split(",") if d], args.out)
     if args.suite == "tracking":
         from .tracking_bench import run_tracking
 
@@ -387,13 +389,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks on real data")
     b.add_argument("suite", choices=["shrec16-partial", "shrec16-topology", "faust-scans", "scaling", "speed",
-                                     "part-to-part", "texture", "batch", "tracking"])
+                                     "part-to-part", "texture", "batch", "tracking", "flag"])
     b.add_argument("--data", help="dataset folder (shrec16-partial, speed, scaling: the SHREC'16 folder with "
                                   "cuts/, holes/, null/; shrec16-topology: the TOPKIDS folder with kid00.off, "
                                   "kidXX.off, kidXX_ref.txt, kidXX_sym.txt; faust-scans, texture: pair folders made "
                                   "by data_tools.faust_scans; part-to-part: pair folders made by "
                                   "data_tools.faust_cuts; batch: a folder made by data_tools.batch_scans; "
-                                  "tracking: a sequence folder made by data_tools.sequence)")
+                                  "tracking: a sequence folder made by data_tools.sequence; flag: finished faust-scans "
+                                  "and shrec16-topology output folders, comma-separated)")
     b.add_argument("--independent", type=int, default=3,
                    help="tracking: frames also run as independent scans, for the throughput comparison")
     b.add_argument("--out", required=True, help="output folder")

@@ -25,14 +25,17 @@ import numpy as np
 #: A vertex whose distances to the sources are off by this much on average (in units of
 #: sqrt(template area)) has confidence 0: the scale of a limb laid on its mirror limb.
 DISTORTION_ZERO_CONFIDENCE = 0.15
-#: A map whose mean distortion exceeds this (same unit) is flagged: above what partiality,
-#: holes and another body shape cause in most correct maps, below maps torn in many places
-#: (set on FAUST scans, inter-subject FAUST scans and TOPKIDS; docs/benchmarks.md).
-DISTORTION_FLAG = 0.075
-#: A map is flagged when more than this fraction of its vertices has confidence below 1/2.
-#: Topological merges (a hand glued to a hip) lower the confidence around the glue of correct
-#: maps too, so the bar is high: it catches maps torn nearly everywhere.
-LOW_CONFIDENCE_FLAG = 0.5
+#: A map whose mean distortion reaches the zero-confidence level (its average vertex is off by a
+#: limb's width) is flagged. Topological merges of correct maps (a hand glued to the hip, arms fused
+#: with the torso) shorten many distances on the scan and raise the mean a lot, so a bar below the
+#: zero-confidence level flags correct merged scans as often as wrong maps (docs/benchmarks.md,
+#: "Inter-subject and flag (session 10)").
+DISTORTION_FLAG = DISTORTION_ZERO_CONFIDENCE
+#: A map is flagged when more than this fraction of its vertices has confidence below 1/2. A
+#: merge lowers the confidence of the glued limbs and of what they are glued to, but a correct map
+#: keeps the rest consistent; a whole-body turn, a torso laid on a leg or a map mirrored in many
+#: parts leaves no consistent third.
+LOW_CONFIDENCE_FLAG = 2 / 3
 #: A map whose orientation score is below this is flagged: a correct map keeps the
 #: handedness of most test triangles, a whole-body mirror reverses nearly all of them
 #: (the score of correct maps varies with the meshes' quality, so the bar is low).
@@ -106,21 +109,39 @@ def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np
     confidence = np.clip(1.0 - np.nan_to_num(per_vertex, nan=DISTORTION_ZERO_CONFIDENCE)
                          / DISTORTION_ZERO_CONFIDENCE, 0.0, 1.0)
     low = float((confidence < 0.5).mean())
+    score, reasons = judge_figures(distortion, low, orientation_score)
+    figures = {"distortion": round(distortion, 5), "low_confidence_fraction": round(low, 4)}
+    if orientation_score is not None:
+        figures["orientation_score"] = round(float(orientation_score), 4)
+    return MapAssessment(confidence, score, bool(reasons), reasons, figures)
+
+
+def judge_figures(distortion: float, low_fraction: float,
+                  orientation_score: float | None = None) -> tuple[float, tuple[str, ...]]:
+    """The per-map score and the flag's reasons from a map's three figures.
+
+    Args:
+        distortion: mean per-vertex distortion, in units of sqrt(full area).
+        low_fraction: fraction of the part vertices with confidence below 1/2.
+        orientation_score: in [-1, 1], or None when it could not be computed.
+
+    Returns:
+        The score in [0, 1] (below 1/2 exactly when flagged) and the reasons
+        in words (empty: not flagged). Kept apart from :func:`assess_map` so
+        stored figures (a report, a benchmark table) can be judged again.
+    """
     reasons = []
     if distortion > DISTORTION_FLAG:
-        reasons.append(f"geodesic distortion {distortion:.3f} (above {DISTORTION_FLAG}): the map is torn or "
+        reasons.append(f"geodesic distortion {distortion:.3f} (above {DISTORTION_FLAG:.3g}): the map is torn or "
                        f"folded in many places")
-    if low > LOW_CONFIDENCE_FLAG:
-        reasons.append(f"{low:.0%} of the vertices have low confidence (above {LOW_CONFIDENCE_FLAG:.0%}): a part "
-                       f"is laid on the wrong limb or side")
+    if low_fraction > LOW_CONFIDENCE_FLAG:
+        reasons.append(f"{low_fraction:.0%} of the vertices have low confidence (above {LOW_CONFIDENCE_FLAG:.0%}): "
+                       f"no consistent part is left (a turned, torn or largely mirrored map)")
     if orientation_score is not None and orientation_score < ORIENTATION_FLAG:
         reasons.append(f"orientation score {orientation_score:.2f} (below {ORIENTATION_FLAG}): the map is "
                        f"mirrored, wholly or in part")
     # Each measure is 1/2 at its flag level, so the score is below 1/2 exactly when the map is flagged.
-    parts = [1.0 - distortion / (2 * DISTORTION_FLAG), 1.0 - low / (2 * LOW_CONFIDENCE_FLAG)]
+    parts = [1.0 - distortion / (2 * DISTORTION_FLAG), 1.0 - low_fraction / (2 * LOW_CONFIDENCE_FLAG)]
     if orientation_score is not None:
         parts.append(0.5 + (orientation_score - ORIENTATION_FLAG) / (2 * (1.0 - ORIENTATION_FLAG)))
-    figures = {"distortion": round(distortion, 5), "low_confidence_fraction": round(low, 4)}
-    if orientation_score is not None:
-        figures["orientation_score"] = round(float(orientation_score), 4)
-    return MapAssessment(confidence, float(np.clip(min(parts), 0.0, 1.0)), bool(reasons), tuple(reasons), figures)
+    return float(np.clip(min(parts), 0.0, 1.0)), tuple(reasons)

@@ -13,6 +13,7 @@ from scanmatch import io
 from scanmatch.bench import (
     flag_precision_recall,
     report_confidence,
+    run_flag_check,
     topkids_ground_truth,
     topkids_shapes,
     vertex_map_scores,
@@ -87,6 +88,31 @@ def test_report_confidence_top_level_then_match_stage():
     assert report_confidence({"k": 50}) is None
     assert report_confidence({"confidence": {"score": 0.3, "flagged": True}})["flagged"] is True
     assert report_confidence({"stages": {"match": {"confidence": {"score": 0.9, "flagged": False}}}})["score"] == 0.9
+
+
+def test_flag_check_judges_stored_figures_again_from_tables_and_reports(tmp_path):
+    # A table with the figures as columns, and an older one whose figures are only in the run reports.
+    bench_a, bench_b = tmp_path / "a", tmp_path / "b"
+    bench_a.mkdir()
+    bench_b.mkdir()
+    write_rows_csv(bench_a / "per_shape.csv", [
+        {"kid": "kid01", "direct": 3.0, "flagged": True, "distortion": 0.03, "low_confidence_fraction": 0.1,
+         "orientation_score": 0.6},
+        {"kid": "kid02", "direct": 30.0, "flagged": False, "distortion": 0.2, "low_confidence_fraction": 0.9,
+         "orientation_score": 0.5}])
+    write_rows_csv(bench_b / "per_pair.csv", [{"pair": "p1", "direct": 20.0, "flagged": False},
+                                              {"pair": "p2", "direct": 2.0, "flagged": False}])
+    (bench_b / "runs" / "p1").mkdir(parents=True)
+    io.write_json(bench_b / "runs" / "p1" / "report.json", {"stages": {"match": {"confidence": {
+        "distortion": 0.02, "low_confidence_fraction": 0.0, "orientation_score": -0.8}}}})
+    assert run_flag_check([str(bench_a), str(bench_b)], str(tmp_path / "out")) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    # p2 has no figures anywhere: left out. kid02 (torn) and p1 (mirrored) are flagged, kid01 is not.
+    assert summary["maps"] == 3
+    assert summary["union"] == {"failed": 2, "flagged": 2, "hits": 2, "precision": 1.0, "recall": 1.0}
+    assert summary["union_stored_flag"]["hits"] == 0 and summary["per_set"]["a"]["flagged"] == 1
+    with pytest.raises(InputError, match="per_pair.csv or per_shape.csv"):
+        run_flag_check([str(tmp_path)], str(tmp_path / "out2"))
 
 
 def test_write_rows_csv_header_holds_optional_columns(tmp_path):

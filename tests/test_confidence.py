@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from data_tools.humanoid import rest_body, symmetry_map
-from scanmatch.confidence import assess_map
+from scanmatch.confidence import DISTORTION_FLAG, LOW_CONFIDENCE_FLAG, ORIENTATION_FLAG, assess_map, judge_figures
 from scanmatch.correspondence import farthest_point_sampling, orientation_score
 from scanmatch.mesh import edge_length_graph, graph_distances, surface_area
 
@@ -60,3 +60,16 @@ def test_half_the_body_on_the_wrong_side_is_flagged(body):
     x = mesh.vertices[:, 0]
     result = _swapped(body, x > 0.02)  # the left half laid on the right one: the body folded
     assert result.flagged and result.score < 0.5
+
+
+def test_judge_figures_flags_each_failure_alone_and_scores_below_half_exactly_then():
+    assert judge_figures(0.03, 0.1, 0.6) == (judge_figures(0.03, 0.1, 0.6)[0], ())
+    assert judge_figures(0.03, 0.1, 0.6)[0] > 0.5
+    for figures, word in (((DISTORTION_FLAG * 1.1, 0.1, 0.6), "distortion"),
+                          ((0.03, LOW_CONFIDENCE_FLAG + 0.05, 0.6), "low confidence"),
+                          ((0.03, 0.1, ORIENTATION_FLAG - 0.2), "mirrored")):
+        score, reasons = judge_figures(*figures)
+        assert score < 0.5 and len(reasons) == 1 and word in reasons[0]
+    # Topological merges: a correct map can have half its vertices at low confidence and stay unflagged.
+    assert judge_figures(0.09, 0.5, 0.5)[1] == ()
+    assert judge_figures(0.03, 0.1, None)[1] == ()
