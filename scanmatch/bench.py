@@ -134,7 +134,8 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
                "error_first_start": candidate_errors[0], "error_oracle": min(candidate_errors),
                "chosen_candidate": result.chosen,
                "under_0.05": float(np.nanmean(err[~np.isnan(err)] <= 0.05)),
-               "under_0.10": float(np.nanmean(err[~np.isnan(err)] <= 0.10))}
+               "under_0.10": float(np.nanmean(err[~np.isnan(err)] <= 0.10)),
+               **_confidence_columns(report_confidence(result.report()))}
         row.update({f"t_{k}": round(result.timings.get(k, 0.0), 4) for k in TIMING_KEYS})
         rows.append(row)
         for group in (set_name, f"{set_name}/{cls}", f"{set_name}/{'null' if null_pose else 'other'}-pose"):
@@ -241,7 +242,7 @@ FLAG_TABLES = ("per_pair.csv", "per_shape.csv")
 
 
 def _stored_flag_rows(folder: Path) -> list[dict]:
-    """One row per map of a finished benchmark folder: set, map, direct error, stored flag, figures.
+    """One row per map of a finished benchmark folder: set, map, direct error x100, stored flag, figures.
 
     The figures come from the table's columns, or, in tables written before
     they were columns, from ``runs/<map>/report.json``; a map with neither is
@@ -252,12 +253,13 @@ def _stored_flag_rows(folder: Path) -> list[dict]:
     """
     table = next((folder / name for name in FLAG_TABLES if (folder / name).is_file()), None)
     if table is None:
-        raise InputError(f"{folder}: no {' or '.join(FLAG_TABLES)} (a faust-scans or shrec16-topology output)")
+        raise InputError(f"{folder}: no {' or '.join(FLAG_TABLES)} (a faust-scans, shrec16-partial or "
+                         f"shrec16-topology output)")
     with open(table, newline="") as fh:
         rows = list(csv.DictReader(fh))
     out = []
     for row in rows:
-        name = row.get("pair") or row.get("kid") or ""
+        name = row.get("pair") or row.get("kid") or row.get("shape") or ""
         figures = {key: row.get(key) for key in FLAG_FIGURES}
         if not figures["distortion"]:
             report = folder / "runs" / name / "report.json"
@@ -265,7 +267,9 @@ def _stored_flag_rows(folder: Path) -> list[dict]:
             if stored is None:
                 continue
             figures = {key: stored.get(key) for key in FLAG_FIGURES}
-        out.append({"set": folder.name, "map": name, "direct": float(row["direct"]),
+        # shrec16-partial tables hold errors as fractions (error_direct), the others x100 (direct).
+        direct = float(row["direct"]) if "direct" in row else 100 * float(row["error_direct"])
+        out.append({"set": folder.name, "map": name, "direct": direct,
                     "stored_flag": row.get("flagged") in ("True", "true", "1"),
                     **{key: (float(v) if v not in (None, "") else None) for key, v in figures.items()}})
     return out
