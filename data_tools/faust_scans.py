@@ -14,9 +14,11 @@ the pipeline a scan and a template in different units. FAUST_r shapes are
 unit-normalised, so the people's own size differences are gone before that,
 and between two people the area rescaling removes what is left of them:
 the inter-subject pairs test a change of body shape and pose, not of size.
-Scan and template stay in FAUST's frame (same up axis, the subject facing the
-same way): a pipeline hint that assumes a shared capture frame
-(:mod:`scanmatch.turns`) is honest on these pairs, not on scans in general.
+Scan and template stay in FAUST's frame, which most poses share (same up
+axis, the subject facing the same way) but not all (in 008_to_080 the
+subject stands turned about 109 degrees): a hint that assumes a shared
+capture frame (:mod:`scanmatch.turns`) is measured here with its premise
+sometimes false.
 
     python -m data_tools.faust_scans --data ../shared/data/faust_r --out out/faust_inputs
     scanmatch bench faust-scans --data out/faust_inputs --out out/bench_faust

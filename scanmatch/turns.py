@@ -18,7 +18,9 @@ have normals pointing roughly the same way. A change of pose turns limbs,
 but the torso and head keep their facing, so the mean agreement of a correct
 map is clearly positive, and a turned one puts front normals on back ones.
 :func:`resolve_turn_in_frame` compares the map with its refined whole-body
-mirror by that agreement. It is a hint, not a default: scans taken in
+mirror by that agreement, and the orientation score keeps a veto (a refined
+mirror that still reverses the handedness is a mirror, not a turned-back
+body). It is a hint, not a default: scans taken in
 another frame (hand-held, a turntable, a template from another tool) would
 be judged against the wrong directions.
 
@@ -50,12 +52,18 @@ def normal_agreement(part_normals: np.ndarray, full_normals: np.ndarray, match: 
 
 def resolve_turn_in_frame(match: np.ndarray, symmetry: np.ndarray, refine: Callable[[np.ndarray], np.ndarray],
                           agreement: Callable[[np.ndarray], float],
+                          orientation: Callable[[np.ndarray], float] | None = None,
                           margin: float = FRAME_TURN_MARGIN) -> tuple[np.ndarray, dict]:
     """Keep ``match`` or its refined whole-body mirror, whichever agrees better with the shared frame.
 
     The mirror ``symmetry[match]`` of a turned map is on the right side but
     still turned (front on back); the refinement (with its orientation term)
-    turns it back round, so the mirror is judged refined.
+    turns it back round, so the mirror is judged refined. A refined mirror
+    that still reverses the handedness (orientation score below 0) is no
+    turned-back body but a mirrored one, and is never taken: the orientation
+    test keeps its say on mirrors, and a scan whose subject stands turned in
+    the capture frame (the hint's premise false) is not flipped on the word
+    of its normals.
 
     Args:
         match: (p,) int the map after the mirror handling.
@@ -63,14 +71,21 @@ def resolve_turn_in_frame(match: np.ndarray, symmetry: np.ndarray, refine: Calla
         refine: (p,) map -> (p,) map, the matcher's refinement from a point map
             (:func:`scanmatch.matching.refine_from_map`).
         agreement: (p,) map -> its :func:`normal_agreement` (both shapes' normals in the shared frame).
+        orientation: optional (p,) map -> orientation score in [-1, 1]
+            (:func:`scanmatch.correspondence.orientation_scorer`); without it no veto.
         margin: how much higher the mirror's agreement must be.
 
     Returns:
-        The chosen (p,) map and figures: both agreements and whether the map was turned back.
+        The chosen (p,) map and figures: both agreements, the refined mirror's
+        orientation score, whether the map was turned back.
     """
     kept = agreement(match)
     mirror = refine(symmetry[match])
     turned = agreement(mirror)
-    figures = {"normal_agreement": round(kept, 4), "mirror_normal_agreement": round(turned, 4),
-               "turned_back": bool(turned > kept + margin)}
-    return (mirror if figures["turned_back"] else match), figures
+    figures = {"normal_agreement": round(kept, 4), "mirror_normal_agreement": round(turned, 4)}
+    take = turned > kept + margin
+    if orientation is not None:
+        figures["mirror_orientation_score"] = round(orientation(mirror), 4)
+        take = take and figures["mirror_orientation_score"] >= 0.0
+    figures["turned_back"] = bool(take)
+    return (mirror if take else match), figures

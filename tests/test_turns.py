@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from data_tools.humanoid import rest_body, symmetry_map
+from scanmatch.correspondence import orientation_scorer
 from scanmatch.mesh import vertex_normals
 from scanmatch.turns import FRAME_TURN_MARGIN, normal_agreement, resolve_turn_in_frame
 
@@ -60,3 +61,18 @@ def test_the_refined_mirror_is_what_is_judged(body):
     chosen, figures = resolve_turn_in_frame(turned, symmetry, refine, _agreement(mesh))
     assert len(calls) == 1 and np.array_equal(calls[0], symmetry[turned])
     assert np.array_equal(chosen, identity) and figures["mirror_normal_agreement"] == pytest.approx(1.0)
+
+
+def test_a_refined_mirror_that_still_reverses_the_handedness_is_refused(body):
+    mesh, symmetry, turned = body
+    v, f = mesh.vertices, mesh.faces
+    score = orientation_scorer(v, f, v, f)
+    # Unrefined, the turned map's mirror is the body seen from behind: the normals agree better,
+    # but its handedness is reversed, so it is a mirror, not a turned-back body.
+    chosen, figures = resolve_turn_in_frame(turned, symmetry, lambda m: m, _agreement(mesh), orientation=score)
+    assert figures["mirror_orientation_score"] < 0 and not figures["turned_back"]
+    assert np.array_equal(chosen, turned)
+    identity = np.arange(mesh.n_vertices)
+    chosen, figures = resolve_turn_in_frame(turned, symmetry, lambda m: identity, _agreement(mesh),
+                                            orientation=score)
+    assert figures["turned_back"] and np.array_equal(chosen, identity)
