@@ -76,3 +76,14 @@ def test_a_refined_mirror_that_still_reverses_the_handedness_is_refused(body):
     chosen, figures = resolve_turn_in_frame(turned, symmetry, lambda m: identity, _agreement(mesh),
                                             orientation=score)
     assert figures["turned_back"] and np.array_equal(chosen, identity)
+
+
+def test_turn_study_ground_truth_takes_the_nearest_inlier_points_vertex():
+    from data_tools.turn_study import mesh_ground_truth
+
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 5, 5]])
+    face = np.array([0, 1, -1])  # the far point is an outlier: never a ground truth
+    bary = np.array([[1.0, 0, 0], [0, 0.2, 0.8], [np.nan] * 3])
+    truth = mesh_ground_truth(np.array([[0.1, 0, 0], [0.9, 0, 0], [4.9, 5, 5]]), points, face, bary, faces)
+    assert truth.tolist() == [0, 2, 2]
