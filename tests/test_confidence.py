@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from data_tools.humanoid import rest_body, symmetry_map
-from scanmatch.confidence import assess_map
+from scanmatch.confidence import DISTORTION_FLAG, LOW_CONFIDENCE_FLAG, ORIENTATION_FLAG, assess_map, judge_figures
 from scanmatch.correspondence import farthest_point_sampling, orientation_score
 from scanmatch.mesh import edge_length_graph, graph_distances, surface_area
 
@@ -67,3 +67,16 @@ def test_mean_distortion_skips_unreached_vertices():
 
     assert mean_distortion(np.array([0.1, np.nan, 0.3])) == pytest.approx(0.2)
     assert mean_distortion(np.array([np.nan, np.nan])) == float("inf")
+
+
+def test_judge_figures_flags_each_failure_alone_and_scores_below_half_exactly_then():
+    assert judge_figures(0.03, 0.1, 0.6) == (judge_figures(0.03, 0.1, 0.6)[0], ())
+    assert judge_figures(0.03, 0.1, 0.6)[0] > 0.5
+    for figures, word in (((DISTORTION_FLAG * 1.1, 0.1, 0.6), "distortion"),
+                          ((0.03, LOW_CONFIDENCE_FLAG + 0.05, 0.6), "low confidence"),
+                          ((0.03, 0.1, ORIENTATION_FLAG - 0.2), "mirrored")):
+        score, reasons = judge_figures(*figures)
+        assert score < 0.5 and len(reasons) == 1 and word in reasons[0]
+    # Topological merges: a correct map can have half its vertices at low confidence and stay unflagged.
+    assert judge_figures(0.09, 0.5, 0.5)[1] == ()
+    assert judge_figures(0.03, 0.1, None)[1] == ()
