@@ -224,6 +224,6 @@ def export_textured(out: Path, mesh: Mesh, mesh_map: np.ndarray, atlas, *, point
                                          mesh_map=mesh_map, atlas=atlas)
         io.write_png(out / SCAN_COLORS_IMAGE, rgba)
         io.write_png(out / SCAN_COLORS_MASK, seen)
-        atlas_texels, _ = tx.rasterize_uv(atlas.texture.face_uv, h, w)
+        atlas_texels, _ = atlas.image_texels
         figures["scan_colors_seen_fraction"] = round(float(seen[atlas_texels >= 0].mean()), 4)
     return figures

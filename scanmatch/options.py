@@ -68,6 +68,10 @@ class CleanOptions:
     reattach_factor: float = option(4.0, "filtered points this close to a kept point (spacings) inherit its match",
                                     ge=0)
     min_points: int = option(1000, "fewest points left after cleaning", ge=3)
+    max_points: int = option(60_000, "denser scans are first voxel-downsampled to about this many points, "
+                                     "before the outlier tests (0 = keep every point): the reconstruction "
+                                     "resolves no more (Poisson depth 8: about two points per octree cell on a "
+                                     "body), more only cost time", ge=0)
 
 
 @dataclass
@@ -224,6 +228,9 @@ class SequenceOptions:
                                 gt=0)
     audit_every: int = option(10, "also solve frame 1 and every n-th frame cold, to catch a wrong map the warm "
                                   "start would carry on (0 = never)", ge=0)
+    workers: int = option(0, "processes: 2 = the next frames are reconstructed (clean to remesh) in a second "
+                             "process while this one matches and exports; 1 = all in this one; 0 = 2 when this "
+                             "process may use two CPUs and is not a batch worker", ge=0, le=2)
     pc2: bool = option(True, "write tracks.pc2 (Blender's Mesh Cache modifier) and template_tracked.ply")
     # On by default: what a person looks at first; the video costs about a second per frame.
     video: bool = option(True, "write tracks.mp4: the tracked template next to each frame's scan")

@@ -788,6 +788,9 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
         _template_atlas(cfg)
 
     lazy: dict[str, tuple[str, _LazyArrays]] = {}
+    # A stage computed while another computes (a lazy upstream) counts its CPU seconds here, so that
+    # each stage's computed_cpu_seconds is its own (CPU time: what the work costs on a loaded machine).
+    nested_cpu: list[float] = []
 
     def stage(name: str, params: dict, upstream: str, compute: Callable[[], tuple[dict, dict]]) -> tuple[dict, str]:
         nonlocal forced
@@ -797,15 +800,21 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
         def materialize() -> dict:
             if progress:
                 progress(name)
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.process_time()
             hit = None if is_forced else store.load(name, key)
             if hit is None:
+                nested_cpu.append(0.0)
                 try:
                     arrays, figures = compute()
                 except ScanmatchError as exc:
                     raise InputError(f"stage {name}: {exc}") from None
+                cpu = time.process_time() - cpu0
+                inner = nested_cpu.pop()
+                if nested_cpu:
+                    nested_cpu[-1] += cpu
                 # Kept with the stage's output, so that a later run loading it can tell what it saved.
                 figures["computed_seconds"] = round(time.perf_counter() - t0, 3)
+                figures["computed_cpu_seconds"] = round(cpu - inner, 3)
                 store.save(name, key, arrays, figures)
                 cached = False
             else:
@@ -832,22 +841,24 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
     clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, context.key, stage, matcher,
                                         matcher_key)
     mesh_map = matched["map"]  # the match's work (or its loading) is done here, not inside the export's time
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     # Before the export: its contact sheet shows the template's coverage from this file.
     on_scan = template_on_scan(mesh.vertices, mesh.faces, mesh_map, template.vertices, template.faces,
                                matched.get("confidence"), **cfg.on_scan.model_dump())
     io.write_npz(out / "template_on_scan.npz", on_scan.arrays())
-    on_scan_record = StageRecord("template_on_scan", "", False, time.perf_counter() - t0, on_scan.report())
+    on_scan_record = StageRecord("template_on_scan", "", False, time.perf_counter() - t0,
+                                 {**on_scan.report(), "cpu_seconds": round(time.process_time() - cpu0, 3)})
 
     if progress:
         progress("export")
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     from .export import export_results
 
     atlas = _template_atlas(cfg) if cfg.export.textured or (cfg.export.scan_colors and "colors" in load) else None
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
                                     mesh_map, template, cfg.export.model_dump(), matched.get("confidence"),
                                     atlas=atlas, point_colors=load.get("colors"))
+    export_figures["cpu_seconds"] = round(time.process_time() - cpu0, 3)
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
     for name, (key, arrays) in lazy.items():
         if not arrays.materialized:  # a stage whose output no later stage needed this time

@@ -213,6 +213,34 @@ def _voxel_groups(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarr
     return rep[by_row].astype(np.int64), rank[inverse]
 
 
+def _voxel_to_count(points: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_voxel_groups` at the voxel edge that leaves about ``target`` representatives.
+
+    On a surface the occupied voxels go as 1 / edge^2: the first edge is the one at which
+    ``len(points)`` points at their spacing would fill ``target`` voxels, then it is corrected from
+    the count reached, up to three times (the closest count is kept: isolated outliers fill a voxel
+    each at any edge, so the count may stay a little above ``target``).
+
+    Args:
+        points: (n, 3) float, finite, n > target.
+        target: wanted number of representatives.
+
+    Returns:
+        ``(rep, group)`` as :func:`_voxel_groups`.
+    """
+    edge = (_spacing(points) or 1.0) * math.sqrt(len(points) / target)
+    best: tuple[np.ndarray, np.ndarray] | None = None
+    for _ in range(4):
+        rep, group = _voxel_groups(points, edge)
+        if best is None or abs(len(rep) - target) < abs(len(best[0]) - target):
+            best = rep, group
+        if abs(len(rep) - target) <= 0.03 * target:
+            break
+        edge *= math.sqrt(len(rep) / target)
+    assert best is not None
+    return best
+
+
 # --------------------------------------------------------------------------- #
 # scale
 # --------------------------------------------------------------------------- #
@@ -346,10 +374,14 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
                  reattach_factor: float = _CLEAN.reattach_factor,
                  min_points: int = _CLEAN.min_points,
                  max_noise_to_spacing: float = _CLEAN.max_noise_to_spacing,
+                 max_points: int = _CLEAN.max_points,
                  ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Remove invalid rows, outliers and stray clusters; optionally downsample.
 
-    Steps, in order: non-finite rows; Open3D statistical outlier removal
+    Steps, in order: non-finite rows; with more than ``max_points`` of them,
+    voxel downsampling to about ``max_points`` (:func:`_voxel_to_count`: the
+    member nearest each voxel's centroid stands for it, and every later step
+    sees the representatives only); Open3D statistical outlier removal
     (mean distance to ``nb_neighbors`` neighbours above the global mean by
     more than ``std_ratio`` standard deviations); Open3D radius outlier
     removal (too few neighbours within ``radius_factor`` spacings); the
@@ -398,6 +430,14 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
             by :func:`noise_estimate`) are downsampled to voxels of three
             noise widths, unless ``voxel_factor`` is coarser already; 0
             never adapts.
+        max_points: a denser scan is downsampled to about this many points
+            first (0: never). The reconstruction cannot use more: Poisson at
+            depth 8 resolves cells of 1/230 of the scan's extent, and the
+            matcher sees a remesh of a few thousand vertices. A voxel then
+            spans a few raw spacings, far less than a limb, so a point the
+            outlier tests would have dropped but that shares a voxel with
+            the surface is on it at that resolution; ``spacing`` and every
+            length in spacings refer to the representatives.
 
     Returns:
         ``(kept, figures)``; ``kept`` holds two arrays:
@@ -447,6 +487,11 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
         raise InputError(f"clean: all {n} points have NaN or infinite coordinates")
     if len(rows) < min_points:
         raise InputError(f"clean: only {len(rows)} finite points (need at least {min_points})")
+    finite_rows, presampled = rows, None
+    if max_points and len(rows) > max(max_points, min_points):
+        rep, presampled = _voxel_to_count(pts[rows], int(max(max_points, min_points)))
+        rows = rows[rep]
+    presampled_points = len(rows)
 
     # Statistical outliers: scale-free by construction.
     _, ind = _cloud(pts[rows]).remove_statistical_outlier(nb_neighbors=int(nb_neighbors),
@@ -522,6 +567,8 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
 
     merged_into = np.full(n, -1, dtype=np.int64)
     merged_into[rows] = new_pos[group]
+    if presampled is not None:  # every finite point follows its voxel's representative (-1 if it was dropped)
+        merged_into[finite_rows] = merged_into[finite_rows[rep]][presampled]
     reattached = 0
     if reattach_factor > 0 and len(kept):
         lost = np.flatnonzero(np.isfinite(pts).all(axis=1) & (merged_into < 0))
@@ -537,6 +584,7 @@ def clean_points(points: np.ndarray, normals: np.ndarray | None = None, *,
     figures = {
         "points_in": int(n),
         "nan_removed": int(nan_removed),
+        "presampled_points": int(presampled_points),
         "statistical_removed": int(statistical_removed),
         "radius_removed": int(radius_removed),
         "voxel_merged": int(voxel_merged),

@@ -15,7 +15,11 @@ order, with three differences from a batch of unrelated scans:
   more consistent with the previous frame kept;
 - frames are streamed: only the previous frame's mesh and map are held,
   tracks go to memory-mapped files and the point cache is appended frame by
-  frame, so memory does not grow with the sequence's length.
+  frame, so memory does not grow with the sequence's length;
+- a frame's reconstruction (clean to remesh) does not depend on the frames
+  before it, so with ``sequence.workers`` 2 (the default on two CPUs) a
+  second process reconstructs the next frames into their stage caches while
+  this one matches and exports the current frame (:class:`ReconstructAhead`).
 
 Outputs in ``DIR``: ``frames/<name>/`` (each frame's scan outputs, as
 ``scanmatch run`` writes them, ``template_on_scan.npz`` among them),
@@ -124,9 +128,10 @@ def _source_digest() -> str:
     return hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:12]
 
 
-def prepare_sequence_template(config: PipelineConfig) -> SequenceTemplate:
-    """The one place a sequence prepares its template (kept in memory for the whole loop)."""
-    context = template_context(config)
+def prepare_sequence_template(config: PipelineConfig, context: TemplateContext | None = None) -> SequenceTemplate:
+    """The one place a sequence prepares its template (kept in memory for the whole loop);
+    ``context``: the template already read."""
+    context = context or template_context(config)
     return SequenceTemplate(context, prepare_template(context.mesh, match_options(config)).shape)
 
 
@@ -177,6 +182,97 @@ def frame_matcher(template: SequenceTemplate, previous: ScanOutputs | None, reso
     digest = hashlib.sha1(previous.mesh.vertices.tobytes() + previous.map.tobytes()).hexdigest()
     # The warm logic lives here, outside the match stage's hashed code: its own source joins the key.
     return warm, f"warm:{resolve_gap}:{audit}:{digest}:{_source_digest()}"
+
+
+#: The stages of a frame that do not depend on the frames before it (reconstructed ahead).
+RECONSTRUCTION_STAGES = ("load", "clean", "normals", "reconstruct", "remesh")
+#: Frames reconstructed ahead of the one being matched (two: the second process is not left idle while
+#: this one solves an audited frame cold too).
+FRAMES_AHEAD = 2
+
+
+class _ReconstructionDone(Exception):
+    """Raised in place of the match of :func:`reconstruct_frame`: the stages before it are stored."""
+
+
+def _stop_before_match(up: dict, params: dict) -> tuple[dict, dict]:
+    raise _ReconstructionDone
+
+
+def reconstruct_frame(job: ScanJob, context: TemplateContext) -> float:
+    """The stages before the match of one frame, computed into the frame's stage cache (the run that
+    then processes the frame loads them instead); returns the CPU seconds it took."""
+    from threadpoolctl import threadpool_limits
+
+    cpu0 = time.process_time()
+    with threadpool_limits(limits=1, user_api="blas"):
+        try:
+            run_scan_outputs(job, None, context, _stop_before_match, "reconstruct-ahead")
+        except _ReconstructionDone:
+            pass
+    return time.process_time() - cpu0
+
+
+def reconstruct_ahead_wanted(workers: int) -> bool:
+    """Whether ``sequence.workers`` (2 yes, 1 no, 0 when this process may use two CPUs and is not
+    itself a batch worker) asks for the second process."""
+    from .parallel import in_worker_process, usable_cpu_count
+
+    if workers:
+        return workers >= 2
+    return not in_worker_process() and usable_cpu_count() >= 2
+
+
+class ReconstructAhead:
+    """Frames reconstructed in a second process, :data:`FRAMES_AHEAD` ahead of the one being processed.
+
+    The process is spawned (not forked: Open3D's and BLAS's thread pools do not survive a fork) once
+    per run. A frame whose reconstruction failed there is left to the run, which computes it again
+    and reports the error as for any frame.
+    """
+
+    def __init__(self, jobs: list[ScanJob], context: TemplateContext) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.jobs, self.context = jobs, context
+        self.pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+        self.futures: dict = {}
+
+    def _submit_through(self, t: int) -> None:
+        for s in range(min(t, len(self.jobs) - 1) + 1):
+            if s not in self.futures:
+                self.futures[s] = self.pool.submit(reconstruct_frame, self.jobs[s], self.context)
+
+    def start(self) -> None:
+        """Queue the first frames (before the template is prepared here: both then run at once)."""
+        self._submit_through(FRAMES_AHEAD - 1)
+
+    def wait(self, t: int) -> tuple[bool, float]:
+        """Frame t's reconstruction finished (and the next ones queued): (done there, its CPU seconds)."""
+        self._submit_through(t + FRAMES_AHEAD)
+        future = self.futures.get(t)
+        if future is None:
+            return False, 0.0
+        try:
+            return True, round(float(future.result()), 3)
+        except Exception as exc:  # noqa: BLE001 - this frame's own run gives the error its place
+            log.info("frame %s: reconstruction ahead failed (%s); computed in the run", self.jobs[t].scan, exc)
+            return False, 0.0
+
+    def close(self) -> None:
+        for future in self.futures.values():
+            future.cancel()
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _frame_force(force: set[str], reconstructed: bool) -> set[str]:
+    """The stages a frame recomputes: after its reconstruction ahead (which honoured ``force``), only
+    the match when an earlier stage was forced (forcing a stage forces those after it)."""
+    if not reconstructed:
+        return force
+    rest = force - set(RECONSTRUCTION_STAGES)
+    return rest | {"match"} if force & set(RECONSTRUCTION_STAGES) else rest
 
 
 def _score(match_figures: dict) -> float:
@@ -295,18 +391,30 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
     t_run = time.perf_counter()
     with OutputLock(out), _run_log(out), threadpool_limits(limits=1, user_api="blas"):
         t0 = time.perf_counter()
-        template = prepare_sequence_template(config)
+        context = template_context(config)
+        dirs = frame_output_dirs(frames, out)
+        jobs = [ScanJob(config, frame, target, force or set()) for frame, target in zip(frames, dirs)]
+        ahead = ReconstructAhead(jobs, context) if reconstruct_ahead_wanted(options.workers) else None
+        if ahead:
+            ahead.start()
+        template = prepare_sequence_template(config, context)
         prepare_seconds = time.perf_counter() - t0
         mesh = template.context.mesh
-        dirs = frame_output_dirs(frames, out)
         tracks = TrackWriter(out, [d.name for d in dirs], mesh, options.pc2)
+        reconstructed: dict[int, float] = {}  # frames reconstructed ahead: the CPU seconds it took there
 
         def solve(t: int, start: ScanOutputs | None, audit: bool) -> tuple[dict, ScanOutputs]:
             matcher, key = frame_matcher(template, start, options.resolve_gap, audit)
-            t_frame = time.perf_counter()
-            report, scan = run_scan_outputs(ScanJob(config, frames[t], dirs[t], force or set()), None,
-                                            template.context, matcher, key)
+            if ahead and t not in reconstructed:
+                done, cpu = ahead.wait(t)
+                if done:
+                    reconstructed[t] = cpu
+            t_frame, cpu0 = time.perf_counter(), time.process_time()
+            job = ScanJob(config, frames[t], dirs[t], _frame_force(force or set(), t in reconstructed))
+            report, scan = run_scan_outputs(job, None, template.context, matcher, key)
             row = _frame_row(dirs[t].name, report, time.perf_counter() - t_frame)
+            row["cpu_seconds"] = round(time.process_time() - cpu0, 3)
+            row["reconstructed_ahead_cpu_seconds"] = reconstructed.get(t)
             row["peak_memory_mb"] = peak_memory_mb()["process"]  # so far: flat when nothing accumulates
             row.update(frame_export(dirs[t], scan, mesh, config))
             tracks.put(t, scan.on_scan.positions, scan.on_scan.visible, scan.on_scan.confidence)
@@ -315,6 +423,7 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
         rows: list[dict] = []
         previous: ScanOutputs | None = None
         held = mesh.vertices.astype(np.float32)  # a failed frame holds the last good positions
+        t_last = time.perf_counter()
         try:
             for t in tqdm(range(len(frames)), desc="sequence", unit="frame", file=sys.stderr,
                           disable=not show_progress):
@@ -326,15 +435,22 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
                     log.error("frame %s failed: %s", frames[t], exc)
                     rows.append({"frame": dirs[t].name, "scan": str(frames[t]), "error": str(exc)})
                     tracks.put(t, held, np.zeros(mesh.n_vertices, bool), np.zeros(mesh.n_vertices, np.float32))
+                    t_last = time.perf_counter()
                     continue
                 rows.append(row)
                 if row.get("re_anchored"):
                     _repair_backwards(t, scan, rows, dirs, solve, template.context.mesh, options.resolve_gap)
+                # Wall time from the frame before to this one done (waits and repairs included): throughput.
+                row["interval_seconds"] = round(time.perf_counter() - t_last, 3)
+                t_last = time.perf_counter()
                 held, previous = scan.on_scan.positions, scan
             per_frame, consistency = tracks.consistency(common_unit(mesh))
         except BaseException:
             tracks.abort()
             raise
+        finally:
+            if ahead:
+                ahead.close()
         tracks.close()
         pictures = _sequence_pictures(out, options) if any("error" not in row for row in rows) else {}
     for row, figures in zip(rows, per_frame):
@@ -400,6 +516,9 @@ def _sequence_report(config: PipelineConfig, out: Path, rows: list[dict], consis
                      prepare_seconds: float, seconds: float) -> dict:
     done = [r for r in rows if "error" not in r]
     frame_seconds = [r["seconds"] for r in done]
+    later = done[1:]  # frame 0 is solved cold in every run
+    intervals = [r["interval_seconds"] for r in later if r.get("interval_seconds") is not None]
+    cpu = [r["cpu_seconds"] + (r.get("reconstructed_ahead_cpu_seconds") or 0.0) for r in later]
     return {
         "template": str(config.inputs.template), "version": code_version(), "outputs": str(out),
         "frames": len(rows), "frames_failed": len(rows) - len(done),
@@ -408,6 +527,11 @@ def _sequence_report(config: PipelineConfig, out: Path, rows: list[dict], consis
         "start": config.sequence.start,
         "seconds": round(seconds, 3), "template_prepare_seconds": round(prepare_seconds, 3),
         "median_seconds_per_frame": round(float(np.median(frame_seconds)), 3) if frame_seconds else None,
+        # Frames after the first: wall time between finished frames (with a second process reconstructing
+        # ahead, the frame's own seconds leave its reconstruction out) and CPU seconds in both processes.
+        "median_interval_seconds": round(float(np.median(intervals)), 3) if intervals else None,
+        "median_cpu_seconds_per_frame": round(float(np.median(cpu)), 3) if cpu else None,
+        "reconstructed_ahead": sum(r.get("reconstructed_ahead_cpu_seconds") is not None for r in done),
         "frames_repaired": sum("repaired_from" in r for r in rows),
         "temporal_consistency": consistency,
         "peak_memory_mb": peak_memory_mb(),

@@ -12,6 +12,7 @@ Pure numerics (arrays in, arrays out; files are read and written by
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -521,6 +522,19 @@ class TemplateAtlas:
     raster: np.ndarray
     generated: bool = False
 
+    # Per-template constants of the bakes, computed at their first use and then kept with the atlas
+    # (a batch worker or a sequence textures every scan with one atlas).
+    @functools.cached_property
+    def image_texels(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`rasterize_uv` of the template's UVs at its image's size: (h, w) face, (h, w, 3) weights."""
+        h, w = self.texture.image.shape[:2]
+        return rasterize_uv(self.texture.face_uv, h, w)
+
+    @functools.cached_property
+    def raster_islands(self) -> np.ndarray:
+        """(size, size) int64 the UV island under each texel of ``raster``, -1 off the atlas."""
+        return np.where(self.raster >= 0, self.layout.island[np.maximum(self.raster, 0)], -1)
+
 
 #: Side of the raster that inverts a template's atlas (a texel: about 1/1000 of the atlas' width).
 ATLAS_RASTER_SIZE = 1024
@@ -830,7 +844,8 @@ def _fill_seam_bands(surface: np.ndarray, covered: np.ndarray, scan_vertices: np
     in 3D) and shows the scan point with the same weights.
     """
     h, w = covered.shape
-    t_face, t_bary = rasterize_uv(atlas.texture.face_uv, h, w)
+    t_face, t_bary = atlas.image_texels if (h, w) == atlas.texture.image.shape[:2] else \
+        rasterize_uv(atlas.texture.face_uv, h, w)
     todo = (t_face >= 0) & ~covered
     if not todo.any():
         return
@@ -899,7 +914,7 @@ def straddling_faces(scan_texture: ScanTexture, atlas: TemplateAtlas) -> np.ndar
 def off_island(corner_uv: np.ndarray, atlas: TemplateAtlas) -> np.ndarray:
     """(q,) bool UV triangles (q, 3, 2) covering a texel that is not on the island under their centroid."""
     size = atlas.raster.shape[0]
-    islands = np.where(atlas.raster >= 0, atlas.layout.island[np.maximum(atlas.raster, 0)], -1)
+    islands = atlas.raster_islands
     centre_face, _ = invert_atlas(atlas.texture.face_uv, atlas.raster, corner_uv.mean(axis=1))
     own = np.where(centre_face >= 0, atlas.layout.island[np.maximum(centre_face, 0)], -1)
     out = own < 0  # a face whose centroid is on no island is off the atlas whatever its size

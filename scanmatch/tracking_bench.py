@@ -163,23 +163,25 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
         target = out_dir / start
         if start == "cold":
             _share_reconstructions(out_dir / "warm", target)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), _cpu_seconds()
         report = run_sequence(_sequence_config(manifest, frames, start, overrides or []), target)
-        runs[start] = {"report": report, "wall": time.perf_counter() - t0}
+        runs[start] = {"report": report, "wall": time.perf_counter() - t0, "cpu": _cpu_seconds() - cpu0,
+                       "stage_cpu": _stage_cpu_seconds(target, report)}
         print(f"{start}: {len(frames)} frames in {runs[start]['wall']:.1f} s", flush=True)
 
-    independent_seconds = []
+    independent_seconds, independent_cpu = [], []
     for frame in frames[1:1 + independent]:
         target = out_dir / "independent" / Path(frame["scan"]).stem
         shutil.rmtree(target, ignore_errors=True)
         sets = [f"inputs.scan={frame['scan']}", f"inputs.template={manifest['template']}", *(overrides or [])]
         if manifest.get("template_symmetry"):
             sets.append(f"inputs.template_symmetry={manifest['template_symmetry']}")
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), _cpu_seconds()
         (_, _, error), = run_pipeline("scan_to_template", target, overrides=sets)
         if error:
             raise InputError(f"{frame['name']}: {error}")
         independent_seconds.append(time.perf_counter() - t0)
+        independent_cpu.append(_cpu_seconds() - cpu0)
 
     tracks = {}
     for start in runs:  # read once: an npz entry is read from the zip again at every access
@@ -200,13 +202,40 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
     from .bench import write_rows_csv
 
     write_rows_csv(out_dir / "per_frame.csv", rows)
-    summary = _summary(rows, runs, independent_seconds, bool(symmetry))
+    summary = _summary(rows, runs, independent_seconds, independent_cpu, bool(symmetry))
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0
 
 
-def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], has_symmetry: bool) -> dict:
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and of its finished children (a sequence's second process, a
+    match's forked helper): the work done, which a loaded machine does not inflate like wall time."""
+    import resource
+
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
+def _stage_cpu_seconds(run_dir: Path, report: dict) -> dict[str, float]:
+    """Median CPU seconds per frame of each stage over the frames after the first (each frame's
+    ``report.json``: a stage's ``computed_cpu_seconds`` when it was computed, also in another
+    process; export and template_on_scan their ``cpu_seconds``). The normals stage is not stored:
+    computed in the second process, its figures stay there (its CPU is in the frame's total)."""
+    per_stage: dict[str, list[float]] = {}
+    for row in report["per_frame"][1:]:
+        path = run_dir / "frames" / row["frame"] / "report.json"
+        if "error" in row or not path.is_file():
+            continue
+        for name, stage in json.loads(path.read_text())["stages"].items():
+            cpu = stage.get("computed_cpu_seconds", stage.get("cpu_seconds"))
+            if cpu is not None:
+                per_stage.setdefault(name, []).append(float(cpu))
+    return {name: round(statistics.median(values), 3) for name, values in per_stage.items()}
+
+
+def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], independent_cpu: list[float],
+             has_symmetry: bool) -> dict:
     def mean(key: str, digits: int = 3) -> float | None:
         values = [r[key] for r in rows if r.get(key) is not None]
         return round(float(np.mean(values)), digits) if values else None
@@ -216,8 +245,10 @@ def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], has
         report = run["report"]
         frames = report["per_frame"]
         # Frame 0 is cold in both runs; the cold run reuses the warm run's reconstructions, so
-        # only its match times compare.
-        later = [r["seconds"] for r in frames[1:] if "seconds" in r] if start == "warm" else []
+        # only its match times compare. A frame's wall time is the interval from the frame before to
+        # it (a second process reconstructs ahead: the frame's own seconds leave that out).
+        later = [r.get("interval_seconds", r["seconds"]) for r in frames[1:] if "seconds" in r] \
+            if start == "warm" else []
         summary[start] = {
             "mean_error_x100": mean(f"{start}_error_x100"),
             "worst_frame_error_x100": max((r[f"{start}_error_x100"] or 0) for r in rows),
@@ -228,7 +259,11 @@ def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], has
             if len(rows) > 1 else None,
             "frames_re_solved": report["frames_re_solved"], "frames_flagged": report["frames_flagged"],
             "temporal_consistency": report["temporal_consistency"], "peak_memory_mb": report["peak_memory_mb"],
-            "wall_seconds": round(run["wall"], 1)}
+            "wall_seconds": round(run["wall"], 1), "cpu_seconds": round(run["cpu"], 1),
+            "frames_reconstructed_ahead": report.get("reconstructed_ahead", 0),
+            "median_stage_cpu_seconds": run["stage_cpu"]}
+        if start == "warm":
+            summary[start]["median_cpu_seconds_per_frame"] = report.get("median_cpu_seconds_per_frame")
         if has_symmetry:
             summary[start]["mirrored_frames"] = sum((r.get(f"{start}_mirrored_fraction") or 0) > MISPLACED_FRACTION
                                                     for r in rows)
@@ -236,6 +271,7 @@ def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], has
         median_independent = statistics.median(independent_seconds)
         summary["independent"] = {"frames": len(independent_seconds),
                                   "median_seconds_per_frame": round(median_independent, 3),
+                                  "median_cpu_seconds_per_frame": round(statistics.median(independent_cpu), 3),
                                   "warm_throughput_ratio": round(median_independent
                                                                  / summary["warm"]["median_seconds_per_frame"], 2)}
     return summary

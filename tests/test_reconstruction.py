@@ -185,6 +185,25 @@ def test_clean_voxel_returns_input_representatives_and_merge_map(noisy_sphere):
     assert np.isin(full, survivors).mean() > 0.99
 
 
+def test_clean_downsamples_a_dense_scan_to_max_points_first(noisy_sphere):
+    pts, surface, nan_rows = noisy_sphere
+    res, fig = clean_points(pts, max_points=8000)
+    kept, merged = res["kept_index"], res["merged_into"]
+    assert abs(fig["presampled_points"] - 8000) <= 0.06 * 8000 and len(kept) <= fig["presampled_points"]
+    assert np.all(np.diff(kept) > 0) and np.isfinite(pts[kept]).all()
+    np.testing.assert_array_equal(merged[kept], np.arange(len(kept)))
+    # Every surface point still gets a kept point near it (its voxel's, or reattached); far outliers none.
+    outliers = ~surface & np.isfinite(pts).all(axis=1)
+    assert (merged[surface] >= 0).mean() > 0.995 and (merged[outliers] < 0).mean() > 0.9
+    assert np.all(merged[nan_rows] == -1)
+    near = merged >= 0
+    gap = np.linalg.norm(pts[near] - pts[kept[merged[near]]], axis=1)
+    assert np.median(gap) < fig["spacing"]  # spacing: that of the representatives
+    # Not denser than max_points: nothing changes.
+    np.testing.assert_array_equal(clean_points(pts, max_points=len(pts))[0]["kept_index"],
+                                  clean_points(pts, max_points=0)[0]["kept_index"])
+
+
 def test_clean_reports_the_dropped_clusters():
     """A large part that falls apart from the body (a leg on a sparse view) must show in the figures."""
     rng = np.random.default_rng(9)
