@@ -11,7 +11,7 @@ from scanmatch import io
 from scanmatch.cli import main
 from scanmatch.errors import InputError
 from scanmatch.pointcache import read_pc2
-from scanmatch.sequence import resolve_frames
+from scanmatch.sequence import _frame_force, resolve_frames
 
 FRAMES = 3
 
@@ -37,7 +37,7 @@ def run_sequence(sequence):
 @pytest.fixture(scope="module")
 def finished(run_sequence, tmp_path_factory):
     out = tmp_path_factory.mktemp("tracked")
-    assert run_sequence(out) == 0
+    assert run_sequence(out, "sequence.workers=2") == 0  # the frames reconstructed in a second process
     return out
 
 
@@ -94,6 +94,31 @@ def test_rerun_reuses_every_frame(finished, run_sequence):
     assert run_sequence(finished) == 0
     report = json.loads((finished / "report.json").read_text())
     assert all(row["match_cached"] for row in report["per_frame"])
+
+
+def test_reconstruction_ahead_gives_what_one_process_gives(finished, run_sequence, tmp_path):
+    report = json.loads((finished / "report.json").read_text())
+    assert report["reconstructed_ahead"] == FRAMES
+    assert all(row["reconstructed_ahead_cpu_seconds"] > 0 for row in report["per_frame"])
+    assert report["median_interval_seconds"] > 0 and report["median_cpu_seconds_per_frame"] > 0
+    stages = json.loads((finished / "frames" / "frame_0001" / "report.json").read_text())["stages"]
+    assert stages["remesh"]["cached"] and stages["remesh"]["computed_cpu_seconds"] > 0
+    assert run_sequence(tmp_path, "sequence.workers=1") == 0
+    alone = json.loads((tmp_path / "report.json").read_text())
+    assert alone["reconstructed_ahead"] == 0
+    for t in range(FRAMES):
+        frame = f"frames/frame_{t:04d}"
+        assert (finished / frame / "mesh.ply").read_bytes() == (tmp_path / frame / "mesh.ply").read_bytes()
+        np.testing.assert_array_equal(io.read_map(finished / frame / "scan_to_template.map"),
+                                      io.read_map(tmp_path / frame / "scan_to_template.map"))
+
+
+def test_frame_force_after_reconstruction_ahead():
+    assert _frame_force({"clean"}, reconstructed=True) == {"match"}  # forcing clean forced what follows
+    assert _frame_force({"match"}, reconstructed=True) == {"match"}
+    assert _frame_force({"remesh", "export"}, reconstructed=True) == {"match", "export"}
+    assert _frame_force({"clean"}, reconstructed=False) == {"clean"}
+    assert _frame_force(set(), reconstructed=True) == set()
 
 
 def test_frames_in_natural_order(tmp_path):
