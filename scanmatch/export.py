@@ -203,13 +203,13 @@ def export_textured(out: Path, mesh: Mesh, mesh_map: np.ndarray, atlas, *, point
         # A previous run's OBJ goes first: interrupted from here on, the folder holds no OBJ rather
         # than an old one whose seam cells no longer match a new seam image.
         (out / TEXTURED_OBJ).unlink(missing_ok=True)
-        image = atlas.texture.image
         source = Path(atlas.texture.image_path) if atlas.texture.image_path else None
         if source is not None and source.suffix.lower() == ".png":
             with open(source, "rb") as src, io.atomic_write(out / TEXTURED_IMAGE, "wb") as dst:
                 shutil.copyfileobj(src, dst)  # the template's own file, not re-encoded
         else:
-            io.write_png(out / TEXTURED_IMAGE, image)
+            with io.atomic_write(out / TEXTURED_IMAGE, "wb") as dst:
+                dst.write(atlas.image_png)  # encoded once per template
         materials = [("template", TEXTURED_IMAGE)]
         if scan_texture.seam_image is not None:
             io.write_png(out / TEXTURED_SEAM_IMAGE, scan_texture.seam_image)

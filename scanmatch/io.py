@@ -1154,6 +1154,15 @@ def read_image(path: PathLike) -> np.ndarray:
 
 def write_png(path: PathLike, image: np.ndarray) -> None:
     """Write an (H, W, 3 or 4) uint8 image (or (H, W) grey / bool mask) as PNG, atomically (pillow)."""
+    data = png_bytes(image)
+    with atomic_write(path, "wb") as fh:
+        fh.write(data)
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """An (H, W, 3 or 4) uint8 image (or (H, W) grey / bool mask) encoded as PNG (pillow)."""
+    import io as _io
+
     from PIL import Image
 
     arr = np.asarray(image)
@@ -1161,8 +1170,9 @@ def write_png(path: PathLike, image: np.ndarray) -> None:
         arr = arr.astype(np.uint8) * 255
     if arr.dtype != np.uint8 or arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (3, 4)):
         raise ValueError(f"write_png needs (H, W), (H, W, 3) or (H, W, 4) uint8, got {arr.dtype} {arr.shape}")
-    with atomic_write(path, "wb") as fh:
-        Image.fromarray(arr).save(fh, format="PNG")
+    buffer = _io.BytesIO()
+    Image.fromarray(arr).save(buffer, format="PNG")
+    return buffer.getvalue()
 
 
 def write_textured_obj(path: PathLike, mesh: Mesh, face_uv: np.ndarray, face_material: np.ndarray,

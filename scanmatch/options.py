@@ -230,7 +230,9 @@ class SequenceOptions:
                                   "start would carry on (0 = never)", ge=0)
     workers: int = option(0, "processes: 2 = the next frames are reconstructed (clean to remesh) in a second "
                              "process while this one matches and exports; 1 = all in this one; 0 = 2 when this "
-                             "process may use two CPUs and is not a batch worker", ge=0, le=2)
+                             "process may use two CPUs and is not a batch worker (the process is spawned: a "
+                             "script calling run_sequence needs the if __name__ == '__main__' guard)",
+                      ge=0, le=2)
     pc2: bool = option(True, "write tracks.pc2 (Blender's Mesh Cache modifier) and template_tracked.ply")
     # On by default: what a person looks at first; the video costs about a second per frame.
     video: bool = option(True, "write tracks.mp4: the tracked template next to each frame's scan")

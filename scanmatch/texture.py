@@ -440,17 +440,6 @@ def scan_corner_uvs(scan_faces: np.ndarray, mesh_map: np.ndarray, template_verti
     scan_faces = np.asarray(scan_faces, dtype=np.int64)
     template_vertices = np.asarray(template_vertices, dtype=np.float64)
     tv = np.asarray(mesh_map, dtype=np.int64)[scan_faces]                        # (ms, 3)
-    wedges = layout.vertex_wedges[:, :MAX_WEDGES][tv]                             # (ms, 3, K)
-    k = wedges.shape[2]
-    ia, ib, ic = (g.ravel() for g in np.meshgrid(np.arange(k), np.arange(k), np.arange(k), indexing="ij"))
-    combo = np.stack([wedges[:, 0, ia], wedges[:, 1, ib], wedges[:, 2, ic]], axis=2)  # (ms, K^3, 3)
-    valid = np.all(combo >= 0, axis=2)
-    safe = np.maximum(combo, 0)
-    isl = layout.wedge_island[safe]
-    valid &= (isl[..., 0] == isl[..., 1]) & (isl[..., 0] == isl[..., 2])
-    uv = layout.wedge_uv[safe]                                                    # (ms, K^3, 3, 2)
-    perimeter = np.where(valid, np.linalg.norm(uv - np.roll(uv, -1, axis=2), axis=3).sum(axis=2), np.inf)
-    rows = np.arange(len(scan_faces))
     xyz = template_vertices[tv]                                                   # (ms, 3, 3)
     longest = np.linalg.norm(xyz - np.roll(xyz, -1, axis=1), axis=2).max(axis=1)
     texel = 1.0 / (max(float(np.median(layout.uv_per_length)), 1e-12) * raster.shape[0])  # a texel in 3D
@@ -459,22 +448,42 @@ def scan_corner_uvs(scan_faces: np.ndarray, mesh_map: np.ndarray, template_verti
     expected = np.einsum("qi,fij->fqj", weights, xyz)                             # (ms, 4, 3)
     ok = np.zeros(len(scan_faces), dtype=bool)
     corner_uv = np.full((len(scan_faces), 3, 2), np.nan)
-    # The shortest few triangles in turn (a face whose corners all lie on cuts has several, some degenerate).
-    ranked = np.argsort(perimeter, axis=1)[:, :MAX_CANDIDATES]
-    for choice in ranked.T:
-        todo = np.flatnonzero(~ok & np.isfinite(perimeter[rows, choice]))
-        if not len(todo):
-            break
-        candidate = uv[todo, choice[todo]]                                        # (t, 3, 2)
-        probe_uv = np.einsum("qi,fij->fqj", weights, candidate).reshape(-1, 2)
-        t_face, t_bary = invert_atlas(template_face_uv, raster, probe_uv)
-        named = np.einsum("pi,pij->pj", t_bary,
-                          template_vertices[np.asarray(template_faces)[np.maximum(t_face, 0)]]).reshape(-1, 4, 3)
-        offset = np.linalg.norm(named - expected[todo], axis=2)
-        on_face = (t_face >= 0).reshape(-1, 4)
-        good = np.all(on_face & (offset <= MAX_PROBE_OFFSET * longest[todo, None] + 2 * texel), axis=1)
-        ok[todo[good]] = True
-        corner_uv[todo[good]] = candidate[good]
+    wedges = layout.vertex_wedges[:, :MAX_WEDGES][tv]                             # (ms, 3, K)
+    # Faces whose corners all have one wedge (off every seam: most faces) have one combination; the
+    # K^3 combinations are formed only for the others.
+    single = np.all(wedges[:, :, 1:] < 0, axis=(1, 2)) if wedges.shape[2] > 1 else np.ones(len(tv), bool)
+    for faces_of_kind, k in ((np.flatnonzero(single), 1), (np.flatnonzero(~single), wedges.shape[2])):
+        if not len(faces_of_kind):
+            continue
+        ia, ib, ic = (g.ravel() for g in np.meshgrid(np.arange(k), np.arange(k), np.arange(k), indexing="ij"))
+        w = wedges[faces_of_kind]
+        combo = np.stack([w[:, 0, ia], w[:, 1, ib], w[:, 2, ic]], axis=2)        # (f, k^3, 3)
+        valid = np.all(combo >= 0, axis=2)
+        safe = np.maximum(combo, 0)
+        isl = layout.wedge_island[safe]
+        valid &= (isl[..., 0] == isl[..., 1]) & (isl[..., 0] == isl[..., 2])
+        uv = layout.wedge_uv[safe]                                                # (f, k^3, 3, 2)
+        perimeter = np.where(valid, np.linalg.norm(uv - np.roll(uv, -1, axis=2), axis=3).sum(axis=2), np.inf)
+        rows = np.arange(len(faces_of_kind))
+        # The shortest few triangles in turn (a face whose corners all lie on cuts has several, some degenerate).
+        ranked = np.argsort(perimeter, axis=1)[:, :MAX_CANDIDATES]
+        found = np.zeros(len(faces_of_kind), dtype=bool)
+        for choice in ranked.T:
+            todo = np.flatnonzero(~found & np.isfinite(perimeter[rows, choice]))
+            if not len(todo):
+                break
+            face = faces_of_kind[todo]
+            candidate = uv[todo, choice[todo]]                                    # (t, 3, 2)
+            probe_uv = np.einsum("qi,fij->fqj", weights, candidate).reshape(-1, 2)
+            t_face, t_bary = invert_atlas(template_face_uv, raster, probe_uv)
+            named = np.einsum("pi,pij->pj", t_bary, template_vertices[np.asarray(template_faces)[
+                np.maximum(t_face, 0)]]).reshape(-1, 4, 3)
+            offset = np.linalg.norm(named - expected[face], axis=2)
+            on_face = (t_face >= 0).reshape(-1, 4)
+            good = np.all(on_face & (offset <= MAX_PROBE_OFFSET * longest[face, None] + 2 * texel), axis=1)
+            found[todo[good]] = True
+            corner_uv[face[good]] = candidate[good]
+        ok[faces_of_kind] = found
     corner_uv[~ok] = np.nan
     return corner_uv, ok
 
@@ -529,6 +538,13 @@ class TemplateAtlas:
         """:func:`rasterize_uv` of the template's UVs at its image's size: (h, w) face, (h, w, 3) weights."""
         h, w = self.texture.image.shape[:2]
         return rasterize_uv(self.texture.face_uv, h, w)
+
+    @functools.cached_property
+    def image_png(self) -> bytes:
+        """The template's image encoded as PNG (every textured scan's folder gets a copy)."""
+        from .io import png_bytes
+
+        return png_bytes(self.texture.image)
 
     @functools.cached_property
     def raster_islands(self) -> np.ndarray:

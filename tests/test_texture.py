@@ -91,6 +91,22 @@ def test_rasterize_inverts_and_repeats():
     np.testing.assert_allclose(b[2], b[1], atol=1e-9)
 
 
+def test_atlas_keeps_its_per_template_constants(tmp_path):
+    vertices, faces, face_uv = seamed_cylinder(24, 6)
+    atlas = tx.prepare_template_atlas(vertices, faces, tx.MeshTexture(face_uv, checker(128)))
+    face, bary = tx.rasterize_uv(face_uv, 128, 128)
+    assert atlas.image_texels is atlas.image_texels  # computed once
+    np.testing.assert_array_equal(atlas.image_texels[0], face)
+    np.testing.assert_array_equal(atlas.image_texels[1], bary)
+    islands = atlas.raster_islands
+    assert islands.shape == atlas.raster.shape
+    np.testing.assert_array_equal(islands[atlas.raster < 0], -1)
+    on = atlas.raster >= 0
+    np.testing.assert_array_equal(islands[on], atlas.layout.island[atlas.raster[on]])
+    (tmp_path / "t.png").write_bytes(atlas.image_png)
+    np.testing.assert_array_equal(io.read_image(tmp_path / "t.png"), checker(128))
+
+
 def test_template_without_uvs_gets_a_cached_atlas(tmp_path):
     vertices, faces, _ = seamed_cylinder(16, 8)
     texture = tx.cached_default_texture(vertices, faces, None, 128, cache_dir=tmp_path)
