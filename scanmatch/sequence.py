@@ -186,9 +186,10 @@ def frame_matcher(template: SequenceTemplate, previous: ScanOutputs | None, reso
 
 #: The stages of a frame that do not depend on the frames before it (reconstructed ahead).
 RECONSTRUCTION_STAGES = ("load", "clean", "normals", "reconstruct", "remesh")
-#: Frames reconstructed ahead of the one being matched (two: the second process is not left idle while
-#: this one solves an audited frame cold too).
-FRAMES_AHEAD = 2
+#: Frames reconstructed ahead of the one being matched: the second process is not left idle while this
+#: one solves an audited frame cold too, and one of them is still waiting to start (not yet handed to
+#: the second process, which holds two) when this process would wait: it then takes that one itself.
+FRAMES_AHEAD = 3
 
 
 class _ReconstructionDone(Exception):
@@ -227,8 +228,10 @@ class ReconstructAhead:
     """Frames reconstructed in a second process, :data:`FRAMES_AHEAD` ahead of the one being processed.
 
     The process is spawned (not forked: Open3D's and BLAS's thread pools do not survive a fork) once
-    per run. A frame whose reconstruction failed there is left to the run, which computes it again
-    and reports the error as for any frame.
+    per run. When reconstructing is the slower half (this process would wait for the frame it needs),
+    this process reconstructs the last queued frame the second one has not started: the two then
+    share the reconstructions as well. A frame whose reconstruction failed is left to the run, which
+    computes it again and reports the error as for any frame.
     """
 
     def __init__(self, jobs: list[ScanJob], context: TemplateContext) -> None:
@@ -238,6 +241,7 @@ class ReconstructAhead:
         self.jobs, self.context = jobs, context
         self.pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
         self.futures: dict = {}
+        self.taken: set[int] = set()  # frames this process reconstructed ahead
 
     def _submit_through(self, t: int) -> None:
         for s in range(min(t, len(self.jobs) - 1) + 1):
@@ -254,11 +258,28 @@ class ReconstructAhead:
         future = self.futures.get(t)
         if future is None:
             return False, 0.0
+        if not future.done():
+            self._take_queued(after=t)
         try:
             return True, round(float(future.result()), 3)
         except Exception as exc:  # noqa: BLE001 - this frame's own run gives the error its place
             log.info("frame %s: reconstruction ahead failed (%s); computed in the run", self.jobs[t].scan, exc)
             return False, 0.0
+
+    def _take_queued(self, after: int) -> None:
+        """Reconstruct here the last frame after ``after`` still queued for the second process."""
+        from concurrent.futures import Future
+
+        for s in sorted(self.futures, reverse=True):
+            if s > after and self.futures[s].cancel():  # cancel fails once the second process holds it
+                done: Future = Future()
+                try:
+                    done.set_result(reconstruct_frame(self.jobs[s], self.context))
+                except ScanmatchError as exc:
+                    done.set_exception(exc)
+                self.futures[s] = done
+                self.taken.add(s)
+                return
 
     def close(self) -> None:
         for future in self.futures.values():
@@ -415,6 +436,7 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
             row = _frame_row(dirs[t].name, report, time.perf_counter() - t_frame)
             row["cpu_seconds"] = round(time.process_time() - cpu0, 3)
             row["reconstructed_ahead_cpu_seconds"] = reconstructed.get(t)
+            row["reconstructed_ahead_here"] = bool(ahead and t in ahead.taken)
             row["peak_memory_mb"] = peak_memory_mb()["process"]  # so far: flat when nothing accumulates
             row.update(frame_export(dirs[t], scan, mesh, config))
             tracks.put(t, scan.on_scan.positions, scan.on_scan.visible, scan.on_scan.confidence)
@@ -532,6 +554,7 @@ def _sequence_report(config: PipelineConfig, out: Path, rows: list[dict], consis
         "median_interval_seconds": round(float(np.median(intervals)), 3) if intervals else None,
         "median_cpu_seconds_per_frame": round(float(np.median(cpu)), 3) if cpu else None,
         "reconstructed_ahead": sum(r.get("reconstructed_ahead_cpu_seconds") is not None for r in done),
+        "reconstructed_ahead_here": sum(bool(r.get("reconstructed_ahead_here")) for r in done),
         "frames_repaired": sum("repaired_from" in r for r in rows),
         "temporal_consistency": consistency,
         "peak_memory_mb": peak_memory_mb(),
