@@ -65,7 +65,9 @@ def test_dense_noisy_scan_passes_clean_and_reconstructs(body, dense_noisy_scan):
     points = dense_noisy_scan.points
     # The surface test of old (20-point neighbourhoods) sees a volume in it.
     assert surface_variation(points[~dense_noisy_scan.is_outlier]) > 0.15
-    arrays, figures = _stage_clean({"points": points}, {})
+    # The noise adaptation itself (max_points 0: the default first downsamples a scan this dense,
+    # which widens the spacing past the noise by itself; checked at the end).
+    arrays, figures = _stage_clean({"points": points}, {"max_points": 0})
     assert figures["noise_adapted"] and figures["noise_resolved"]
     assert figures["noise_to_spacing"] > 1.0
     assert figures["voxel_used"] == pytest.approx(3.0 * figures["noise"])
@@ -89,6 +91,11 @@ def test_dense_noisy_scan_passes_clean_and_reconstructs(body, dense_noisy_scan):
     # ... and the mesh covers the body, not a part of it (soles and deep occlusions aside).
     coverage = _distance(out, mesh.vertices) / height
     assert (coverage < 0.01).mean() > 0.9
+    # With the defaults: downsampled first, the kept points lie on a surface and every surface point is
+    # still represented.
+    arrays, figures = _stage_clean({"points": points}, {})
+    assert figures["presampled_points"] < len(points) and figures["surface_variation"] < 0.15
+    assert (arrays["merged_into"][on_surface] >= 0).mean() > 0.99
 
 
 def test_noise_up_to_three_times_the_spacing(body):
@@ -96,7 +103,7 @@ def test_noise_up_to_three_times_the_spacing(body):
     mesh, height = body
     rng = np.random.default_rng(11)
     p = _surface_samples(mesh, 0.001 * height, 0.003 * height, rng)
-    arrays, figures = _stage_clean({"points": p}, {})
+    arrays, figures = _stage_clean({"points": p}, {"max_points": 0})  # the adaptation, not the first downsampling
     assert figures["noise_adapted"]
     # The estimate finds the noise that was added (RMS along the normal).
     assert figures["noise"] == pytest.approx(0.003 * height, rel=0.25)
