@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -311,6 +311,30 @@ def topkids_ground_truth(ref: np.ndarray, sym: np.ndarray, n: int) -> tuple[np.n
     return direct, mirrored
 
 
+def topkids_reference_symmetry(reference: Path, full: Mesh) -> tuple[np.ndarray | None, dict]:
+    """kid00's left/right self-map for the mirror handling: ``kid00_sym.txt`` (1-based, one
+    kid00 vertex per kid00 vertex) when present, else one detected on kid00 as the pipeline
+    does without ``inputs.template_symmetry`` (not used below the pipeline's quality floor).
+
+    Returns:
+        (n,) int64 map or None, and figures saying where it came from.
+    """
+    from .pipeline import MIN_SYMMETRY_QUALITY
+    from .symmetry import cached_symmetry
+
+    path = reference.with_name(f"{reference.stem}_sym.txt")
+    if path.is_file():
+        symmetry = io.read_vts(path, n_target=full.n_vertices)
+        if len(symmetry) != full.n_vertices:
+            raise InputError(f"{path}: {len(symmetry)} rows, expected one per {reference.name} vertex "
+                             f"({full.n_vertices})")
+        return symmetry, {"source": path.name}
+    found = cached_symmetry(full.vertices, full.faces)
+    used = found.quality >= MIN_SYMMETRY_QUALITY
+    return (found.map if used else None), {"source": "detected" if used else "none",
+                                           "quality": round(found.quality, 4)}
+
+
 def vertex_map_scores(geo: np.ndarray, pred: np.ndarray, gt: np.ndarray, gt_mirrored: np.ndarray,
                       area: float) -> dict:
     """Princeton scores of a vertex map against direct and mirrored vertex ground truth.
@@ -350,10 +374,17 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
     forgives symmetric solutions (the better of direct and mirrored ground
     truth per shape: ``symmetric``); the direct error is reported beside it.
     As in shrec16-partial, every kid is first moved by a seeded random rigid
-    motion. Writes ``per_shape.csv``, ``summary.json``, ``summary.txt`` and
+    motion. Each kid is matched as the scan pipeline's match stage does
+    (:func:`scanmatch.mirrors.finish_match`: the solver, then the mirror
+    handling with kid00's left/right map, ``kid00_sym.txt`` when present,
+    else one detected on kid00 as the pipeline does). Writes
+    ``per_shape.csv``, ``summary.json``, ``summary.txt`` and
     ``cumulative.png`` into ``out``.
     """
     from tqdm import tqdm
+
+    from .mirrors import finish_match
+    from .template_cache import prepare_template
 
     if not data:
         raise InputError("--data is required for shrec16-topology (folder with kid00.off, kidXX.off, "
@@ -365,6 +396,9 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
     full = io.read_mesh(reference)
     area = surface_area(full.vertices, full.faces)
     geo = ev.cached_geodesic_matrix(full.vertices, full.faces)
+    symmetry, symmetry_source = topkids_reference_symmetry(reference, full)
+    prepared_full = prepare_template(full, options).shape
+    unassessed = replace(options, assess=False)  # judged once final, as in the pipeline
     rows, errors = [], {"symmetric": [], "direct": [], "pointwise_best": []}
     bar = tqdm(kids, desc="shrec16-topology", unit="kid", file=sys.stderr)
     for i, (kid, path, ref_path, sym_path) in enumerate(bar):
@@ -372,8 +406,12 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
         gt, gt_mirrored = topkids_ground_truth(io.read_ref_pairs(ref_path), io.read_ref_pairs(sym_path),
                                                part.n_vertices)
         R, t = _rigid_motion(seed * 100003 + i)
-        result = match_partial(Mesh(part.vertices @ R.T + t, part.faces, name=part.name), full, options)
-        s = vertex_map_scores(geo, result.map, gt, gt_mirrored, area)
+        t0 = time.perf_counter()
+        result = match_partial(Mesh(part.vertices @ R.T + t, part.faces, name=part.name), full, unassessed,
+                               prepared_full=prepared_full)
+        match, extra, assessment = finish_match(result, symmetry, options)
+        seconds = time.perf_counter() - t0
+        s = vertex_map_scores(geo, match, gt, gt_mirrored, area)
         scored = s["symmetric"][np.isfinite(s["symmetric"])]
         row = {"kid": kid, "vertices": part.n_vertices,
                "direct": round(100 * float(np.nanmean(s["direct"])), 3),
@@ -382,8 +420,11 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
                "mirror_fraction": round(s["mirror_fraction"], 4), "flipped": s["flipped"],
                "under_0.05": round(float(np.mean(scored <= 0.05)), 4),
                "under_0.10": round(float(np.mean(scored <= 0.10)), 4),
-               "seconds": round(result.timings["total"], 2),
-               **_confidence_columns(report_confidence(result.report()))}
+               "seconds": round(seconds, 2),
+               "whole_body_mirrored": bool(extra.get("orientation", {}).get("flipped", False)),
+               "relabelled_fraction": extra.get("orientation", {}).get("joint_relabelling", {})
+               .get("mirrored_fraction", 0.0),
+               **_confidence_columns(assessment.report() if assessment is not None else None)}
         rows.append(row)
         for key in errors:
             errors[key].append(s[key][np.isfinite(s[key])])
@@ -393,7 +434,7 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
     write_rows_csv(out_dir / "per_shape.csv", rows)
     all_errors = {key: np.concatenate(e) for key, e in errors.items()}
     summary = {"reference": reference.name, "kids": len(rows), "skipped": skipped, "options": asdict(options),
-               "pose_seed": seed,
+               "pose_seed": seed, "reference_symmetry": symmetry_source,
                # Means over kids of the per-kid mean (SHREC'16 style), then the symmetric one over all vertices.
                **{f"mean_{key}_x100": round(float(np.mean([r[key] for r in rows])), 2)
                   for key in ("symmetric", "direct", "pointwise_best")},

@@ -198,7 +198,7 @@ _STAGE_ROOTS = {
     "normals": ("reconstruction",),
     "reconstruct": ("reconstruction",),
     "remesh": ("reconstruction",),
-    "match": ("matching",),
+    "match": ("matching", "mirrors"),
 }
 _CODE_VERSIONS: dict[str, str] = {}
 # ``from .x import a, b`` or ``from .x import (a,\n b)``; ``from . import a as b, c``.
@@ -402,22 +402,8 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
                  start_map: np.ndarray | None = None) -> tuple[dict, dict]:
     """The match stage; ``prepared_template``: the template prepared once (a sequence passes it),
     ``start_map``: a (v,) map to warm-start from (tracking) instead of the solver's starts."""
-    from .correspondence import (
-        orientation_scorer,
-        relabel_mirrored_parts,
-        repair_symmetric_swaps,
-        resolve_orientation,
-    )
-    from .matching import (
-        MapJudge,
-        MatchOptions,
-        common_unit,
-        geodesic_solver,
-        match_from_map,
-        match_partial,
-        part_geodesics,
-        refine_from_map,
-    )
+    from .matching import MatchOptions, match_from_map, match_partial
+    from .mirrors import finish_match
     from .template_cache import prepare_template
 
     params = dict(params)
@@ -435,42 +421,10 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         result = match_from_map(mesh, prepared_template, start_map, unassessed)
     figures = result.report()
     figures["start"] = "cold" if start_map is None else "warm"
-    match = result.map
-    score = judge = None
-    if orientation == "auto" and symmetry is not None:
-        # The whole-body mirror test (orientation), then limb swaps (geodesic distortion);
-        # the matcher's geodesic solvers are reused.
-        part_d, sources = part_geodesics(result.partial, 32)
-        full_solver = geodesic_solver(result.full)
-        score = orientation_scorer(mesh.vertices, mesh.faces, template.vertices, template.faces)
-        match, info = resolve_orientation(match, symmetry, score)
-        match, swaps = repair_symmetric_swaps(
-            mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
-            match, symmetry, orientation=score)
-        if swaps["regions_mirrored"] or info["flipped"]:
-            # Mirrored regions leave seams and half-turned limbs: refining from the edited map makes it
-            # one smooth map again (the refinement's orientation term settles the turned limbs).
-            match = refine_from_map(result, match, options)
-            swaps["refined_after_repair"] = True
-        # Then the finished map's parts labelled jointly: undoes swaps the one-region-at-a-time repair
-        # cannot (both arms on each other). Refined again only if that keeps the repair: a refinement
-        # can slide back into the swap, judged by the distortion the confidence uses.
-        match, relabel = relabel_mirrored_parts(mesh.vertices, mesh.faces, template.vertices, template.faces,
-                                                match, symmetry, orientation=score)
-        if relabel["mirrored_fraction"]:
-            refined = refine_from_map(result, match, options)
-            judge = MapJudge(result.partial, result.full, score)  # reused for the final assessment
-            relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
-            match = refined if relabel["refined"] else match
-        swaps["joint_relabelling"] = relabel
-        # Distortions in the common unit (sqrt of the template's area), comparable across scans.
-        unit = common_unit(template)
-        for key in ("distortion_before", "distortion_after"):
-            swaps[key] = round(swaps[key] / unit, 6)
-        figures["orientation"] = {**info, **swaps}
+    match, extra, assessment = finish_match(result, symmetry if orientation == "auto" else None, options)
+    figures.update(extra)
     arrays = {"map": match}
-    if options.assess:
-        assessment = (judge or MapJudge(result.partial, result.full, score))(match)
+    if assessment is not None:
         figures["confidence"] = assessment.report()
         arrays["confidence"] = assessment.vertex_confidence
     return arrays, figures

@@ -144,6 +144,8 @@ def test_shrec16_topology_bench_end_to_end(tmp_path, monkeypatch, capsys):
     data = tmp_path / "topkids"
     data.mkdir()
     _write_kids(data, full, part, truth, mirror)
+    # kid00's own left/right map (kid00_sym.txt, 1-based): the bench's mirror handling uses it.
+    np.savetxt(data / "kid00_sym.txt", np.argmin(cdist(v * [1, -1, 1], v), axis=1) + 1, fmt="%d")
     reference, kids, skipped = topkids_shapes(data)
     assert reference.name == "kid00.off" and [k[0] for k in kids] == ["kid01"] and skipped == ["kid02"]
     out = tmp_path / "out"
@@ -157,6 +159,7 @@ def test_shrec16_topology_bench_end_to_end(tmp_path, monkeypatch, capsys):
     assert float(row["symmetric"]) <= float(row["direct"])  # the mirror covers every vertex here
     summary = json.loads((out / "summary.json").read_text())
     assert summary["kids"] == 1 and summary["skipped"] == ["kid02"]
+    assert summary["reference_symmetry"] == {"source": "kid00_sym.txt"}
     assert summary["mean_symmetric_x100"] == pytest.approx(float(row["symmetric"]), abs=0.01)
     assert "kid01" in capsys.readouterr().out
     assert main(["bench", "shrec16-topology", "--data", str(tmp_path / "cache"), "--out", str(out)]) == 2
