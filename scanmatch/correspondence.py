@@ -333,12 +333,52 @@ def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, 
 #: The orientation score a swap repair may give up (see :func:`repair_symmetric_swaps`).
 ORIENTATION_SLACK = 0.1
 
+#: A pair whose distance on the part is below this fraction of the distance between its images
+#: looks like a topological shortcut (see :func:`shortcut_free_distortions`).
+SHORTCUT_RATIO = 0.5
+
+
+def shortcut_free_distortions(part_distances: np.ndarray, full_a: np.ndarray, match_a: np.ndarray,
+                              full_b: np.ndarray, match_b: np.ndarray,
+                              ratio: float = SHORTCUT_RATIO) -> tuple[float, float]:
+    """:func:`geodesic_distortion` of two maps over the same pairs: those neither shows as a shortcut.
+
+    Touching parts glued together (a hand merged into the hip, knees fused)
+    add surface, so they only ever shorten distances on the part: a pair
+    whose part distance is far below the distance between its images
+    (``d_M < ratio * d_N``) is the signature of such a glue, for any map
+    that keeps the limbs apart on the template. Those pairs say more about
+    the glue than about the map, and they tilt a comparison of two maps
+    towards whichever lays the glued limbs closer together. Pairs that are
+    stretched (holes, cuts) or mildly compressed (the evidence of a limb on
+    its mirror limb, off by about a hip or shoulder width against limbs
+    much longer) are kept. Both maps are measured over the pairs that
+    neither shows as a shortcut, so the comparison is fair.
+
+    Args:
+        part_distances: (s, p) float geodesics on the part from s sources.
+        full_a, full_b: (s, n) float geodesics on the full shape from the sources' images
+            under each map.
+        match_a, match_b: (p,) int the two maps.
+        ratio: the shortcut threshold (0 keeps every pair).
+
+    Returns:
+        The two mean distortions (the inputs' unit); inf when no pair is left.
+    """
+    da, db = full_a[:, match_a], full_b[:, match_b]
+    keep = np.isfinite(part_distances) & np.isfinite(da) & np.isfinite(db)
+    keep &= (part_distances >= ratio * da) & (part_distances >= ratio * db)
+    if not keep.any():
+        return float("inf"), float("inf")
+    return (float(np.abs(part_distances - da)[keep].mean()), float(np.abs(part_distances - db)[keep].mean()))
+
 
 def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray, sources: np.ndarray,
                            full_distance_rows, match: np.ndarray, symmetry: np.ndarray,
                            granularities: tuple[int, ...] = (6, 12, 24, 48, 96),
                            orientation: Callable[[np.ndarray], float] | None = None,
-                           orientation_slack: float = ORIENTATION_SLACK) -> tuple[np.ndarray, dict]:
+                           orientation_slack: float = ORIENTATION_SLACK,
+                           shortcut_ratio: float = SHORTCUT_RATIO) -> tuple[np.ndarray, dict]:
     """Undo limb swaps: mirror a region of the map wherever that lowers geodesic distortion.
 
     A body part laid on its mirror part (left leg on the right leg) keeps
@@ -361,6 +401,11 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
     little, until the map is largely mirrored; on FAUST scans real repairs
     stayed well inside the slack while such a run fell far below it.
 
+    A trial is compared with the current map over the pairs neither shows
+    as a topological shortcut (:func:`shortcut_free_distortions` with
+    ``shortcut_ratio``): a glued hand otherwise draws mirrors of correctly
+    mapped regions that lay it closer to where it is glued.
+
     Args:
         part_vertices: (p, 3) float.
         part_distances: (s, p) float geodesics on the part from ``sources``.
@@ -371,6 +416,7 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
         granularities: region counts tried, in order.
         orientation: optional ``match -> score`` of the same shapes.
         orientation_slack: the largest fall of that score allowed.
+        shortcut_ratio: see :func:`shortcut_free_distortions` (0: every pair counts).
 
     Returns:
         The repaired (p,) map and figures (distortion before/after, regions
@@ -378,15 +424,16 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
     """
     rows: dict[int, np.ndarray] = {}
 
-    def distortion(m: np.ndarray) -> float:
+    def source_rows(m: np.ndarray) -> np.ndarray:
         need = [int(v) for v in np.unique(m[sources]) if int(v) not in rows]
         if need:
             for v, row in zip(need, full_distance_rows(np.asarray(need))):
                 rows[v] = row
-        return geodesic_distortion(part_distances, np.array([rows[int(v)] for v in m[sources]]), m)
+        return np.array([rows[int(v)] for v in m[sources]])
 
     current = match.copy()
-    best = before = distortion(current)
+    current_rows = source_rows(current)
+    before = geodesic_distortion(part_distances, current_rows, current)
     floor = orientation(current) - orientation_slack if orientation is not None else -np.inf
     mirrored = refused = 0
     for count in granularities:
@@ -398,12 +445,15 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
                 continue
             trial = current.copy()
             trial[inside] = symmetry[current[inside]]
-            value = distortion(trial)
-            if value < best * 0.995:
+            trial_rows = source_rows(trial)
+            kept, value = shortcut_free_distortions(part_distances, current_rows, current, trial_rows, trial,
+                                                    shortcut_ratio)
+            if value < kept * 0.995:
                 if orientation is not None and orientation(trial) < floor:
                     refused += 1
                     continue
-                current, best, mirrored = trial, value, mirrored + 1
+                current, current_rows, mirrored = trial, trial_rows, mirrored + 1
+    best = geodesic_distortion(part_distances, current_rows, current)
     return current, {"distortion_before": round(before, 6), "distortion_after": round(best, 6),
                      "regions_mirrored": mirrored, "mirrors_refused": refused}
 

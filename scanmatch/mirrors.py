@@ -9,21 +9,21 @@ the one-region-at-a-time limb-swap repair
 (:func:`~scanmatch.correspondence.repair_symmetric_swaps`) and a
 refinement of the edited map, then the joint relabelling of mirrored parts
 (:func:`~scanmatch.correspondence.relabel_mirrored_parts`) and a
-re-refinement kept only when the map judge prefers it. The scan pipeline's
-match stage and the benchmarks call this one function, so that a benchmark
-measures what users run.
+re-refinement kept only when the map judge prefers it. :func:`finish_match`
+puts it in its place: the least distorted of the solver's candidates first
+(:func:`judged_candidate`), the mirror handling, then the assessment of the
+final map. The scan pipeline's match stage and the benchmarks call
+:func:`finish_match`, so that a benchmark measures what users run.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .correspondence import (
-    orientation_scorer,
     relabel_mirrored_parts,
     repair_symmetric_swaps,
     resolve_orientation,
@@ -32,6 +32,7 @@ from .matching import (
     MapJudge,
     MatchResult,
     common_unit,
+    final_map,
     geodesic_solver,
     part_geodesics,
     refine_from_map,
@@ -53,23 +54,16 @@ class MirrorOutcome:
         map: (p,) int64 full-shape vertex per part vertex.
         figures: the report's ``orientation`` section (whole-body test, swap
             repair, joint relabelling; distortions in units of sqrt(full area)).
-        orientation: the shapes' :func:`~scanmatch.correspondence.orientation_scorer`.
-        judge: the :class:`~scanmatch.matching.MapJudge` when one was built (reuse it to
-            assess the final map), else None.
+        judge: the :class:`~scanmatch.matching.MapJudge` used (reuse it to assess the final map).
     """
 
     map: np.ndarray
     figures: dict = field(default_factory=dict)
-    orientation: Callable[[np.ndarray], float] | None = None
     judge: MapJudge | None = None
-
-    def assessor(self, result: MatchResult) -> MapJudge:
-        """The judge of maps between ``result``'s shapes (the one built here, or a new one)."""
-        return self.judge or MapJudge(result.partial, result.full, self.orientation)
 
 
 def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
-                   options: MatchOptions) -> MirrorOutcome:
+                   options: MatchOptions, judge: MapJudge | None = None) -> MirrorOutcome:
     """Undo whole-body and limb mirrors of ``match`` using the full shape's left/right map.
 
     Pure: arrays and prepared shapes in, map and figures out; no I/O.
@@ -82,6 +76,8 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
         match: (p,) int full vertex per part vertex (the solver's map).
         symmetry: (n,) int the full shape's left/right self-map.
         options: the matcher options of ``result`` (its refinement settings).
+        judge: a :class:`~scanmatch.matching.MapJudge` of ``result``'s shapes when the caller
+            has one (its orientation scorer is used too); built here otherwise.
 
     Returns:
         :class:`MirrorOutcome`.
@@ -91,7 +87,8 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     # the matcher's geodesic solvers are reused.
     part_d, sources = part_geodesics(result.partial, SWAP_REPAIR_SOURCES)
     full_solver = geodesic_solver(result.full)
-    score = orientation_scorer(part_mesh.vertices, part_mesh.faces, full_mesh.vertices, full_mesh.faces)
+    judge = judge or MapJudge(result.partial, result.full)
+    score = judge.orientation
     match, info = resolve_orientation(match, symmetry, score)
     match, swaps = repair_symmetric_swaps(
         part_mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
@@ -106,10 +103,8 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     # can slide back into the swap, judged by the distortion the confidence uses.
     match, relabel = relabel_mirrored_parts(part_mesh.vertices, part_mesh.faces, full_mesh.vertices,
                                             full_mesh.faces, match, symmetry, orientation=score)
-    judge = None
     if relabel["mirrored_fraction"]:
         refined = refine_from_map(result, match, options)
-        judge = MapJudge(result.partial, result.full, score)  # reused for the final assessment
         relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
         match = refined if relabel["refined"] else match
     swaps["joint_relabelling"] = relabel
@@ -117,31 +112,63 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     unit = common_unit(full_mesh)
     for key in ("distortion_before", "distortion_after"):
         swaps[key] = round(swaps[key] / unit, 6)
-    return MirrorOutcome(match, {**info, **swaps}, score, judge)
+    return MirrorOutcome(match, {**info, **swaps}, judge)
+
+
+def judged_candidate(result: MatchResult, judge: MapJudge) -> tuple[np.ndarray, dict]:
+    """Of the solver's candidate maps, the one with the lowest geodesic distortion.
+
+    The solver picks by its descriptor objective, which cannot see a limb
+    laid on the wrong limb, nor tell a map that follows a topological glue
+    (a hand merged into the hip: the descriptors around the glue look like
+    the hip's) from one that does not. The distortion the map judge measures
+    (edge-path distances on both shapes from well-spread sources) sees
+    both: a map torn across the body stretches distances by a limb's length,
+    while a glue shortens the part's distances for every candidate alike, so
+    it tilts the comparison little.
+
+    Args:
+        result: the match; ``result.candidates`` (c, k, r) its refined candidates and
+            ``result.chosen`` the solver's pick (whose map is ``result.map``, (p,)).
+        judge: a :class:`~scanmatch.matching.MapJudge` of ``result``'s shapes.
+
+    Returns:
+        The chosen (p,) map and figures (the solver's pick, the chosen index, every
+        candidate's distortion in units of sqrt(full area)); the solver's map alone
+        when there is one candidate.
+    """
+    candidates = result.candidates
+    if candidates is None or len(candidates) < 2 or result.chosen is None:
+        return result.map, {}
+    maps = [result.map if c == result.chosen else final_map(result.partial, result.full, Q)
+            for c, Q in enumerate(candidates)]
+    distortions = [judge(m).figures["distortion"] for m in maps]
+    best = int(np.argmin(distortions))
+    return maps[best], {"solver_pick": int(result.chosen), "chosen": best,
+                        "distortions": [round(float(d), 5) for d in distortions]}
 
 
 def finish_match(result: MatchResult, symmetry: np.ndarray | None,
                  options: MatchOptions) -> tuple[np.ndarray, dict, MapAssessment | None]:
-    """A solver's map made final: :func:`settle_mirrors` when ``symmetry`` is given, then the
-    assessment of the final map when ``options.assess`` is on.
+    """A solver's result made final: the least distorted candidate (:func:`judged_candidate`),
+    :func:`settle_mirrors` when ``symmetry`` is given, then the assessment of the final map when
+    ``options.assess`` is on.
 
     Args:
-        result: the match (its ``map``, (p,) int, is the start; run it with ``assess`` off:
-            the map is judged here, once it is final).
+        result: the match (run it with ``assess`` off: the map is judged here, once it is final).
         symmetry: (n,) int the full shape's left/right self-map, or None (no mirror handling).
         options: the matcher options of ``result``.
 
     Returns:
-        The final (p,) int64 map, the report's extra sections (``orientation`` when mirrors
-        were handled) and the map's assessment (None with ``assess`` off).
+        The final (p,) int64 map, the report's extra sections (``candidate_choice`` when there
+        were several candidates, ``orientation`` when mirrors were handled) and the map's
+        assessment (None with ``assess`` off).
     """
-    outcome, figures = None, {}
-    match = result.map
+    judge = MapJudge(result.partial, result.full)
+    match, choice = judged_candidate(result, judge)
+    figures = {"candidate_choice": choice} if choice else {}
     if symmetry is not None:
-        outcome = settle_mirrors(result, match, symmetry, options)
+        outcome = settle_mirrors(result, match, symmetry, options, judge)
         match, figures["orientation"] = outcome.map, outcome.figures
-    assessment = None
-    if options.assess:
-        judge = outcome.assessor(result) if outcome else MapJudge(result.partial, result.full)
-        assessment = judge(match)
+    assessment = judge(match) if options.assess else None
     return match, figures, assessment

@@ -96,3 +96,46 @@ def test_joint_relabelling_undoes_swaps_that_only_make_sense_together(body):
     # A right map is left alone.
     kept, info = relabel_mirrored_parts(v, f, v, f, truth, sym, orientation=score)
     assert np.array_equal(kept, truth) and info["mirrored_fraction"] == 0.0
+
+
+def test_shortcut_free_distortions_leave_out_the_glued_pairs():
+    from scanmatch.correspondence import shortcut_free_distortions
+
+    part = np.array([[1.0, 2.0, 0.5]])  # the third pair is 0.5 on the part: a glue across 4
+    full_a = np.array([[1.0, 2.0, 4.0, 0.0]])
+    full_b = np.array([[1.0, 3.0, 4.0, 0.0]])
+    a, b = shortcut_free_distortions(part, full_a, np.array([0, 1, 2]), full_b, np.array([0, 1, 2]), 0.5)
+    assert (a, b) == (0.0, 0.5)  # mean over the first two pairs only
+    # Every pair counts with ratio 0: the glue's 3.5 dominates both.
+    assert shortcut_free_distortions(part, full_a, np.array([0, 1, 2]), full_b, np.array([0, 1, 2]), 0.0) == \
+        pytest.approx((3.5 / 3, 4.5 / 3))
+
+
+def test_a_leg_folded_onto_the_other_is_mirrored_back_when_the_knees_are_glued(body):
+    """The part's distances as if the knees were glued together (a zero-length bridge, as in
+    SHREC'16 topology), and the left leg laid on the right one: the glue makes the fold look
+    isometric around the knees, the pairs it shortens must not decide."""
+    mesh, skeleton, sym = body
+    truth = np.arange(mesh.n_vertices)
+    solver = heat_distance_solver(mesh.vertices, mesh.faces)
+    left, right = np.flatnonzero(skeleton.part_mask("left_knee")), np.flatnonzero(skeleton.part_mask("right_knee"))
+    d = np.linalg.norm(mesh.vertices[left][:, None] - mesh.vertices[right][None], axis=2)
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    a, b = int(left[i]), int(right[j])  # the closest points of the two knees
+    from_a, from_b = solver.compute_distance(a), solver.compute_distance(b)
+    sources = farthest_point_sampling(mesh.vertices, 32)
+    surface = np.array([solver.compute_distance(int(s)) for s in sources])
+    glued = np.minimum(surface, np.minimum(surface[:, [a]] + from_b[None], surface[:, [b]] + from_a[None]))
+    assert (glued < 0.5 * surface).mean() > 0.01  # the glue is a real shortcut
+    leg = skeleton.part_mask("left_hip", "left_knee", "left_ankle", "left_toe")
+    folded = truth.copy()
+    folded[leg] = sym[truth[leg]]
+    score = orientation_scorer(mesh.vertices, mesh.faces, mesh.vertices, mesh.faces)
+
+    def agreement(ratio: float) -> float:
+        repaired, _ = repair_symmetric_swaps(mesh.vertices, glued, sources,
+                                             lambda vs: [solver.compute_distance(int(x)) for x in vs], folded, sym,
+                                             orientation=score, shortcut_ratio=ratio)
+        return max(np.mean(repaired == truth), np.mean(repaired == sym))
+    assert np.mean(folded == truth) < 0.9
+    assert agreement(0.5) > 0.9
