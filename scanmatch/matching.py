@@ -640,7 +640,7 @@ def _adaptive_starts(opts: MatchOptions) -> bool:
     candidate), nor with coarse bases (candidates are solved in batches per
     basis size, not seed by seed), nor for two starts or fewer.
     """
-    return opts.agreement > 0 and opts.pick == "objective" and opts.starts > 2 and not opts.coarse_ks
+    return opts.agreement > 0 and opts.pick in ("objective", "distortion") and opts.starts > 2 and not opts.coarse_ks
 
 
 def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
@@ -678,11 +678,17 @@ def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, probl
     candidate whose map the others agree with (the medoid), because the
     objective alone can prefer a part laid on its mirror image; two
     candidates have no medoid, so there the objective decides.
+    ``pick="distortion"``: the candidate whose map has the lowest geodesic
+    distortion (:class:`MapJudge`), which sees a limb laid on the wrong limb
+    or a map that follows a topological glue; the objective sees neither.
     """
     objectives = objective(Qs, problem.evals, problem.A[:problem.rank], problem.B, opts.mu)
     best = int(np.argmin(objectives))
     if opts.pick == "consensus" and len(Qs) > 2:
         best = _consensus_pick(partial.basis, full.basis, full.positions, Qs, problem.samples)
+    if opts.pick == "distortion" and len(Qs) > 1:
+        judge = MapJudge(partial, full)
+        best = int(np.argmin([judge(final_map(partial, full, Q)).figures["distortion"] for Q in Qs]))
     return objectives, best
 
 

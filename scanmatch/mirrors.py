@@ -10,9 +10,8 @@ the one-region-at-a-time limb-swap repair
 refinement of the edited map, then the joint relabelling of mirrored parts
 (:func:`~scanmatch.correspondence.relabel_mirrored_parts`) and a
 re-refinement kept only when the map judge prefers it. :func:`finish_match`
-puts it in its place: the least distorted of the solver's candidates first
-(:func:`judged_candidate`), the mirror handling, then the assessment of the
-final map. The scan pipeline's match stage and the benchmarks call
+puts it in its place: the mirror handling, then the assessment of the final
+map. The scan pipeline's match stage and the benchmarks call
 :func:`finish_match`, so that a benchmark measures what users run.
 """
 
@@ -32,7 +31,6 @@ from .matching import (
     MapJudge,
     MatchResult,
     common_unit,
-    final_map,
     geodesic_solver,
     part_geodesics,
     refine_from_map,
@@ -115,44 +113,10 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     return MirrorOutcome(match, {**info, **swaps}, judge)
 
 
-def judged_candidate(result: MatchResult, judge: MapJudge) -> tuple[np.ndarray, dict]:
-    """Of the solver's candidate maps, the one with the lowest geodesic distortion.
-
-    The solver picks by its descriptor objective, which cannot see a limb
-    laid on the wrong limb, nor tell a map that follows a topological glue
-    (a hand merged into the hip: the descriptors around the glue look like
-    the hip's) from one that does not. The distortion the map judge measures
-    (edge-path distances on both shapes from well-spread sources) sees
-    both: a map torn across the body stretches distances by a limb's length,
-    while a glue shortens the part's distances for every candidate alike, so
-    it tilts the comparison little.
-
-    Args:
-        result: the match; ``result.candidates`` (c, k, r) its refined candidates and
-            ``result.chosen`` the solver's pick (whose map is ``result.map``, (p,)).
-        judge: a :class:`~scanmatch.matching.MapJudge` of ``result``'s shapes.
-
-    Returns:
-        The chosen (p,) map and figures (the solver's pick, the chosen index, every
-        candidate's distortion in units of sqrt(full area)); the solver's map alone
-        when there is one candidate.
-    """
-    candidates = result.candidates
-    if candidates is None or len(candidates) < 2 or result.chosen is None:
-        return result.map, {}
-    maps = [result.map if c == result.chosen else final_map(result.partial, result.full, Q)
-            for c, Q in enumerate(candidates)]
-    distortions = [judge(m).figures["distortion"] for m in maps]
-    best = int(np.argmin(distortions))
-    return maps[best], {"solver_pick": int(result.chosen), "chosen": best,
-                        "distortions": [round(float(d), 5) for d in distortions]}
-
-
 def finish_match(result: MatchResult, symmetry: np.ndarray | None,
                  options: MatchOptions) -> tuple[np.ndarray, dict, MapAssessment | None]:
-    """A solver's result made final: the least distorted candidate (:func:`judged_candidate`),
-    :func:`settle_mirrors` when ``symmetry`` is given, then the assessment of the final map when
-    ``options.assess`` is on.
+    """A solver's map made final: :func:`settle_mirrors` when ``symmetry`` is given, then the
+    assessment of the final map when ``options.assess`` is on (one map judge for both).
 
     Args:
         result: the match (run it with ``assess`` off: the map is judged here, once it is final).
@@ -160,13 +124,11 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None,
         options: the matcher options of ``result``.
 
     Returns:
-        The final (p,) int64 map, the report's extra sections (``candidate_choice`` when there
-        were several candidates, ``orientation`` when mirrors were handled) and the map's
-        assessment (None with ``assess`` off).
+        The final (p,) int64 map, the report's extra sections (``orientation`` when mirrors
+        were handled) and the map's assessment (None with ``assess`` off).
     """
     judge = MapJudge(result.partial, result.full)
-    match, choice = judged_candidate(result, judge)
-    figures = {"candidate_choice": choice} if choice else {}
+    match, figures = result.map, {}
     if symmetry is not None:
         outcome = settle_mirrors(result, match, symmetry, options, judge)
         match, figures["orientation"] = outcome.map, outcome.figures

@@ -153,8 +153,9 @@ class MatchOptions:
     heat_time: float = option(3.0, "heat-kernel time in units of 1 / (largest full eigenvalue)", gt=0)
     agreement: float = option(0.05, "objective pick: starts beyond two only if the first two maps differ by "
                                     "more (mean distance, units of sqrt(full area); 0 = every start)", ge=0)
-    pick: str = option("objective", "the winning candidate: lowest eq. 14 objective, or consensus (the medoid "
-                                    "map; needs 3+ candidates)", choices=("objective", "consensus"))
+    pick: str = option("objective", "the winning candidate: lowest eq. 14 objective, consensus (the medoid "
+                                    "map; needs 3+ candidates), or distortion (the lowest geodesic distortion "
+                                    "of the map judge)", choices=("objective", "consensus", "distortion"))
     orientation_weight: float = option(2.0, "weight of the orientation-preserving term (0 = off)", ge=0)
     orientation_functions: int = option(8, "descriptor directions the orientation term uses", ge=1)
     seed: int = option(0, "seed of the random starts")

@@ -1,0 +1,40 @@
+"""The match's last steps (scanmatch.mirrors) and the distortion pick, on a small generated shape."""
+
+import numpy as np
+import pytest
+from scipy.spatial.distance import cdist
+
+from data_tools.shapes import ridged_sphere
+from scanmatch.matching import MapJudge, MatchOptions, final_map, match_partial
+from scanmatch.mesh import Mesh, submesh
+from scanmatch.mirrors import finish_match
+
+
+def test_distortion_pick_takes_the_least_distorted_candidate():
+    v, f = ridged_sphere(3)
+    full = Mesh(v, f, name="full")
+    part = submesh(full, v[:, 0] < 0.0, name="half")  # half the shape: candidates that differ
+    options = MatchOptions(k=30, starts=4, refine_rounds=2, agreement=0, seed=5, assess=False, cache=False)
+    by_objective = match_partial(part, full, options)
+    result = match_partial(part, full, MatchOptions(**{**options.__dict__, "pick": "distortion"}))
+    judge = MapJudge(result.partial, result.full)
+    distortions = [judge(final_map(result.partial, result.full, Q)).figures["distortion"] for Q in result.candidates]
+    assert result.chosen == int(np.argmin(distortions)) != by_objective.chosen
+    assert np.array_equal(result.map, final_map(result.partial, result.full, result.candidates[result.chosen]))
+
+
+def test_finish_match_handles_mirrors_only_with_a_symmetry():
+    v, f = ridged_sphere(3)
+    full = Mesh(v, f, name="full")
+    part = submesh(full, v[:, 0] < 0.55, name="part")
+    options = MatchOptions(k=30, starts=2, refine_rounds=3, cache=False)
+    result = match_partial(part, full, MatchOptions(**{**options.__dict__, "assess": False}))
+    plain, figures, assessment = finish_match(result, None, options)
+    assert np.array_equal(plain, result.map) and figures == {}
+    assert assessment.vertex_confidence.shape == (part.n_vertices,)
+    symmetry = np.argmin(cdist(full.vertices * [1, -1, 1], full.vertices), axis=1)  # the shape's y -> -y mirror
+    settled, figures, assessment = finish_match(result, symmetry, options)
+    assert settled.shape == (part.n_vertices,) and {"flipped", "regions_mirrored", "joint_relabelling"} <= \
+        set(figures["orientation"])
+    assert assessment.report()["distortion"] == pytest.approx(
+        MapJudge(result.partial, result.full)(settled).figures["distortion"])
