@@ -334,13 +334,17 @@ def geodesic_distortion(part_distances: np.ndarray, full_distances: np.ndarray, 
 ORIENTATION_SLACK = 0.1
 
 #: A pair whose distance on the part is below this fraction of the distance between its images
-#: looks like a topological shortcut (see :func:`shortcut_free_distortions`).
-SHORTCUT_RATIO = 0.5
+#: looks like a topological shortcut (see :func:`shortcut_free_distortions`). Off (0, every pair
+#: counts) in the swap repair: leaving such pairs out (0.5) helped on the TOPKIDS kids it was
+#: chosen on and on a generated body with glued knees, but on the hold-out kids it let mirrors of
+#: correctly mapped regions through, since a wrong mirror also compresses the pairs between the
+#: mirrored region and its own side, and those were the evidence against it.
+SHORTCUT_RATIO = 0.0
 
 
 def shortcut_free_distortions(part_distances: np.ndarray, full_a: np.ndarray, match_a: np.ndarray,
                               full_b: np.ndarray, match_b: np.ndarray,
-                              ratio: float = SHORTCUT_RATIO) -> tuple[float, float]:
+                              ratio: float) -> tuple[float, float]:
     """:func:`geodesic_distortion` of two maps over the same pairs: those neither shows as a shortcut.
 
     Touching parts glued together (a hand merged into the hip, knees fused)
@@ -403,8 +407,8 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
 
     A trial is compared with the current map over the pairs neither shows
     as a topological shortcut (:func:`shortcut_free_distortions` with
-    ``shortcut_ratio``): a glued hand otherwise draws mirrors of correctly
-    mapped regions that lay it closer to where it is glued.
+    ``shortcut_ratio``); by default every pair counts (see
+    :data:`SHORTCUT_RATIO` for why).
 
     Args:
         part_vertices: (p, 3) float.
