@@ -22,7 +22,7 @@ Modules, one concept each:
 - ``evaluation``: geodesic errors (Princeton protocol), texture fidelity
 - ``texture``: UV atlases, textures through the map (seams baked), scanner colours on the template
 - ``matching``: the end-to-end matcher gluing the above
-- ``mirrors``: the match's last steps: candidate choice by distortion, mirror handling, assessment
+- ``mirrors``: the match's last steps: mirror handling, then the assessment
 - ``parallel``: side jobs in a forked child (the commands' second core)
 - ``config`` / ``pipeline`` / ``export``: the YAML pipeline, its stages, its files
 - ``template_cache``: a template prepared once for every scan matched to it
