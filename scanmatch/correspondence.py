@@ -371,7 +371,8 @@ def shortcut_free_distortions(part_distances: np.ndarray, full_a: np.ndarray, ma
     """
     da, db = full_a[:, match_a], full_b[:, match_b]
     keep = np.isfinite(part_distances) & np.isfinite(da) & np.isfinite(db)
-    keep &= (part_distances >= ratio * da) & (part_distances >= ratio * db)
+    if ratio > 0:  # (heat-method distances can dip just below 0: ratio 0 must keep every pair)
+        keep &= (part_distances >= ratio * da) & (part_distances >= ratio * db)
     if not keep.any():
         return float("inf"), float("inf")
     return (float(np.abs(part_distances - da)[keep].mean()), float(np.abs(part_distances - db)[keep].mean()))
