@@ -122,11 +122,19 @@ OnScanConfig = _section(OnScanOptions)
 SequenceConfig = _section(SequenceOptions)
 
 
+#: The match section's keys that are the pipeline's own (mirror handling), not matcher options.
+PIPELINE_MATCH_KEYS = ("orientation", "shared_frame")
+
+
 class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
     """The matcher's options (with the pipeline's own defaults) and the pipeline's mirror handling."""
 
     orientation: Literal["auto", "off"] = Field(
         "auto", description="resolve left/right flips with the template's symmetry map when available")
+    shared_frame: bool = Field(
+        False, description="scan and template captured in one frame (same up axis, the subject facing the same "
+                           "way): a whole-body turn (front on back) is then undone by the normals; off by default, "
+                           "because a hand-held or turntable scan would be judged against the wrong directions")
 
     @field_validator("orientation", mode="before")
     @classmethod
@@ -135,8 +143,8 @@ class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
         return "off" if value is False else value
 
     def matcher_options(self) -> MatchOptions:
-        """The :class:`MatchOptions` of this section (without the pipeline's own ``orientation``)."""
-        return MatchOptions(**self.model_dump(exclude={"orientation"}))
+        """The :class:`MatchOptions` of this section (without the pipeline's own mirror handling)."""
+        return MatchOptions(**self.model_dump(exclude=set(PIPELINE_MATCH_KEYS)))
 
 
 ExportConfig = _section(ExportOptions)

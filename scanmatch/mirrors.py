@@ -35,7 +35,9 @@ from .matching import (
     part_geodesics,
     refine_from_map,
 )
+from .mesh import vertex_normals
 from .options import MatchOptions
+from .turns import normal_agreement, resolve_turn_in_frame
 
 if TYPE_CHECKING:
     from .confidence import MapAssessment
@@ -61,7 +63,8 @@ class MirrorOutcome:
 
 
 def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
-                   options: MatchOptions, judge: MapJudge | None = None) -> MirrorOutcome:
+                   options: MatchOptions, judge: MapJudge | None = None,
+                   shared_frame: bool = False) -> MirrorOutcome:
     """Undo whole-body and limb mirrors of ``match`` using the full shape's left/right map.
 
     Pure: arrays and prepared shapes in, map and figures out; no I/O.
@@ -76,6 +79,8 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
         options: the matcher options of ``result`` (its refinement settings).
         judge: a :class:`~scanmatch.matching.MapJudge` of ``result``'s shapes when the caller
             has one (its orientation scorer is used too); built here otherwise.
+        shared_frame: the two shapes were captured in one frame (same up axis and facing):
+            a whole-body turn is then undone by the normals (:mod:`scanmatch.turns`).
 
     Returns:
         :class:`MirrorOutcome`.
@@ -106,6 +111,14 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
         relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
         match = refined if relabel["refined"] else match
     swaps["joint_relabelling"] = relabel
+    if shared_frame:
+        # A whole-body turn keeps the handedness and the distances: only the shared frame's
+        # normals tell it (the refined mirror replaces the map if they agree clearly better).
+        part_normals = vertex_normals(part_mesh.vertices, part_mesh.faces)
+        full_normals = vertex_normals(full_mesh.vertices, full_mesh.faces)
+        match, swaps["frame_turn"] = resolve_turn_in_frame(
+            match, symmetry, lambda m: refine_from_map(result, m, options),
+            lambda m: normal_agreement(part_normals, full_normals, m), orientation=score)
     # Distortions in the common unit (sqrt of the template's area), comparable across scans.
     unit = common_unit(full_mesh)
     for key in ("distortion_before", "distortion_after"):
@@ -113,8 +126,8 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     return MirrorOutcome(match, {**info, **swaps}, judge)
 
 
-def finish_match(result: MatchResult, symmetry: np.ndarray | None,
-                 options: MatchOptions) -> tuple[np.ndarray, dict, MapAssessment | None]:
+def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: MatchOptions,
+                 shared_frame: bool = False) -> tuple[np.ndarray, dict, MapAssessment | None]:
     """A solver's map made final: :func:`settle_mirrors` when ``symmetry`` is given, then the
     assessment of the final map when ``options.assess`` is on (one map judge for both).
 
@@ -122,6 +135,7 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None,
         result: the match (run it with ``assess`` off: the map is judged here, once it is final).
         symmetry: (n,) int the full shape's left/right self-map, or None (no mirror handling).
         options: the matcher options of ``result``.
+        shared_frame: see :func:`settle_mirrors`.
 
     Returns:
         The final (p,) int64 map, the report's extra sections (``orientation`` when mirrors
@@ -130,7 +144,7 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None,
     judge = MapJudge(result.partial, result.full)
     match, figures = result.map, {}
     if symmetry is not None:
-        outcome = settle_mirrors(result, match, symmetry, options, judge)
+        outcome = settle_mirrors(result, match, symmetry, options, judge, shared_frame)
         match, figures["orientation"] = outcome.map, outcome.figures
     assessment = judge(match) if options.assess else None
     return match, figures, assessment

@@ -420,6 +420,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
 
     params = dict(params)
     orientation = params.pop("orientation")
+    shared_frame = params.pop("shared_frame", False)
     options = MatchOptions(**params)
     mesh = Mesh(up["vertices"], up["faces"], name="mesh.ply")
     # The template's side is prepared once per process and on disk (every scan of a batch shares it).
@@ -433,7 +434,8 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
         result = match_from_map(mesh, prepared_template, start_map, unassessed)
     figures = result.report()
     figures["start"] = "cold" if start_map is None else "warm"
-    match, extra, assessment = finish_match(result, symmetry if orientation == "auto" else None, options)
+    match, extra, assessment = finish_match(result, symmetry if orientation == "auto" else None, options,
+                                            shared_frame=shared_frame)
     figures.update(extra)
     arrays = {"map": match}
     if assessment is not None:

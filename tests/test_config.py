@@ -8,7 +8,7 @@ import pytest
 
 from scanmatch import options as opt
 from scanmatch.cli import build_parser, main
-from scanmatch.config import PipelineConfig, load_pipeline, shipped_pipelines, validate_config
+from scanmatch.config import PIPELINE_MATCH_KEYS, PipelineConfig, load_pipeline, shipped_pipelines, validate_config
 from scanmatch.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,7 +24,8 @@ def _pipeline_defaults(section: str) -> dict:
 @pytest.mark.parametrize("section", SECTIONS)
 def test_schema_defaults_are_the_options_defaults(section):
     schema = getattr(PipelineConfig(), section).model_dump()
-    schema.pop("orientation", None)  # the pipeline's own mirror-handling key
+    for key in PIPELINE_MATCH_KEYS:  # the pipeline's own mirror-handling keys
+        schema.pop(key, None)
     assert schema == _pipeline_defaults(section)
 
 
@@ -44,7 +45,8 @@ def test_shipped_pipeline_keeps_the_declared_defaults():
         cfg = load_pipeline(name)
         for section in SECTIONS:
             values = getattr(cfg, section).model_dump()
-            values.pop("orientation", None)
+            for key in PIPELINE_MATCH_KEYS:
+                values.pop(key, None)
             assert values == _pipeline_defaults(section), (name, section)
 
 

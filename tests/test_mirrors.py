@@ -15,7 +15,7 @@ def test_distortion_pick_takes_the_least_distorted_candidate():
     full = Mesh(v, f, name="full")
     part = submesh(full, v[:, 0] < 0.0, name="half")  # half the shape: candidates that differ
     options = MatchOptions(k=30, starts=4, refine_rounds=2, agreement=0, seed=5, assess=False, cache=False)
-    by_objective = match_partial(part, full, options)
+    by_objective = match_partial(part, full, MatchOptions(**{**options.__dict__, "pick": "objective"}))
     result = match_partial(part, full, MatchOptions(**{**options.__dict__, "pick": "distortion"}))
     judge = MapJudge(result.partial, result.full)
     distortions = [judge(final_map(result.partial, result.full, Q)).figures["distortion"] for Q in result.candidates]
@@ -38,3 +38,18 @@ def test_finish_match_handles_mirrors_only_with_a_symmetry():
         set(figures["orientation"])
     assert assessment.report()["distortion"] == pytest.approx(
         MapJudge(result.partial, result.full)(settled).figures["distortion"])
+
+
+def test_a_shared_frame_judges_the_whole_body_turn_by_the_normals():
+    v, f = ridged_sphere(3)
+    full = Mesh(v, f, name="full")
+    part = submesh(full, v[:, 0] < 0.55, name="part")  # in the full shape's frame
+    options = MatchOptions(k=30, starts=2, refine_rounds=3, cache=False)
+    result = match_partial(part, full, MatchOptions(**{**options.__dict__, "assess": False}))
+    symmetry = np.argmin(cdist(full.vertices * [1, -1, 1], full.vertices), axis=1)
+    plain, figures, _ = finish_match(result, symmetry, options)
+    assert "frame_turn" not in figures["orientation"]  # off unless the frame is declared shared
+    settled, figures, _ = finish_match(result, symmetry, options, shared_frame=True)
+    turn = figures["orientation"]["frame_turn"]
+    assert turn["normal_agreement"] > turn["mirror_normal_agreement"]  # a right map's mirror agrees worse
+    assert not turn["turned_back"] and np.array_equal(settled, plain)
