@@ -68,10 +68,11 @@ class CleanOptions:
     reattach_factor: float = option(4.0, "filtered points this close to a kept point (spacings) inherit its match",
                                     ge=0)
     min_points: int = option(1000, "fewest points left after cleaning", ge=3)
-    max_points: int = option(60_000, "denser scans are first voxel-downsampled to about this many points, "
-                                     "before the outlier tests (0 = keep every point): the reconstruction "
-                                     "resolves no more (Poisson depth 8: about two points per octree cell on a "
-                                     "body), more only cost time", ge=0)
+    max_points: int = option(0, "denser scans are first voxel-downsampled to about this many points, before "
+                                "the outlier tests (0 = keep every point): it cuts the cleaning and normals time of "
+                                "dense scans (60000 for 150k-point frames), but off by default because on FAUST "
+                                "scans it turned one good map wrong and let wrong ones pass unflagged "
+                                "(docs/benchmarks.md, session 10)", ge=0)
 
 
 @dataclass

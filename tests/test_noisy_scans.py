@@ -65,8 +65,8 @@ def test_dense_noisy_scan_passes_clean_and_reconstructs(body, dense_noisy_scan):
     points = dense_noisy_scan.points
     # The surface test of old (20-point neighbourhoods) sees a volume in it.
     assert surface_variation(points[~dense_noisy_scan.is_outlier]) > 0.15
-    # The noise adaptation itself (max_points 0: the default first downsamples a scan this dense,
-    # which widens the spacing past the noise by itself; checked at the end).
+    # The noise adaptation itself (max_points 0; downsampling first would widen the spacing past the
+    # noise by itself: checked at the end).
     arrays, figures = _stage_clean({"points": points}, {"max_points": 0})
     assert figures["noise_adapted"] and figures["noise_resolved"]
     assert figures["noise_to_spacing"] > 1.0
@@ -91,9 +91,9 @@ def test_dense_noisy_scan_passes_clean_and_reconstructs(body, dense_noisy_scan):
     # ... and the mesh covers the body, not a part of it (soles and deep occlusions aside).
     coverage = _distance(out, mesh.vertices) / height
     assert (coverage < 0.01).mean() > 0.9
-    # With the defaults: downsampled first, the kept points lie on a surface and every surface point is
+    # Downsampled first (max_points), the kept points lie on a surface and every surface point is
     # still represented.
-    arrays, figures = _stage_clean({"points": points}, {})
+    arrays, figures = _stage_clean({"points": points}, {"max_points": 60_000})
     assert figures["presampled_points"] < len(points) and figures["surface_variation"] < 0.15
     assert (arrays["merged_into"][on_surface] >= 0).mean() > 0.99
 
