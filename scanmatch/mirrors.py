@@ -141,7 +141,8 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
         The final (p,) int64 map, the report's extra sections (``orientation`` when mirrors
         were handled) and the map's assessment (None with ``assess`` off).
     """
-    judge = MapJudge(result.partial, result.full)
+    # The distortion pick's judge when the solver built one: its distances are the same.
+    judge = result.judge or MapJudge(result.partial, result.full)
     match, figures = result.map, {}
     if symmetry is not None:
         outcome = settle_mirrors(result, match, symmetry, options, judge, shared_frame)
