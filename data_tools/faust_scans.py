@@ -101,8 +101,6 @@ def common_metric(vertices: np.ndarray, faces: np.ndarray, template) -> np.ndarr
 
 def make_pair(data: Path, template_id: int, scan_id: int, out: Path, seed: int = 0) -> dict[str, Path]:
     """Write template.ply, template_symmetry.map, scan.ply and scan.gt.txt into ``out``."""
-    from data_tools.virtual_scan import virtual_scan, write_scan
-
     a, b = f"tr_reg_{template_id:03d}", f"tr_reg_{scan_id:03d}"
     for name in (a, b):
         if not (data / "off" / f"{name}.off").exists():
@@ -113,12 +111,34 @@ def make_pair(data: Path, template_id: int, scan_id: int, out: Path, seed: int =
     vts_a = io.read_vts(data / "corres" / f"{a}.vts", n_target=template.n_vertices)
     vts_b = io.read_vts(data / "corres" / f"{b}.vts", n_target=body.n_vertices)
     sym_a = io.read_vts(data / "corres" / f"{a}.sym.vts", n_target=template.n_vertices)
+    body_to_template = _vertex_correspondence(body.vertices, vts_b, vts_a)
+    return write_pair(out, template, symmetry_from_vts(template.vertices, vts_a, sym_a),
+                      body, body_to_template, seed=seed)
+
+
+def write_pair(out: Path, template, template_symmetry: np.ndarray, body, body_to_template: np.ndarray,
+               seed: int = 0, **scan_options) -> dict[str, Path]:
+    """Scan ``body`` virtually and write a pair folder that ``scanmatch bench faust-scans`` scores.
+
+    Args:
+        out: the pair folder (created).
+        template: the template :class:`scanmatch.mesh.Mesh`.
+        template_symmetry: (n_template,) int left/right self-map of the template.
+        body: the scanned :class:`scanmatch.mesh.Mesh`, in the template's units.
+        body_to_template: (n_body,) int template vertex of every body vertex
+            (the ground truth).
+        seed, scan_options: passed to :func:`data_tools.virtual_scan.virtual_scan`.
+
+    Returns:
+        Paths of template.ply, template_symmetry.map, scan.ply and scan.gt.txt.
+    """
+    from data_tools.virtual_scan import virtual_scan, write_scan
+
     out.mkdir(parents=True, exist_ok=True)
     io.write_mesh(out / "template.ply", template)
-    io.write_map(out / "template_symmetry.map", symmetry_from_vts(template.vertices, vts_a, sym_a))
-    scan = virtual_scan(body.vertices, body.faces, seed=seed)
-    # Ground truth on the template: the hit's nearest body vertex, through the .vts rows.
-    body_to_template = _vertex_correspondence(body.vertices, vts_b, vts_a)
+    io.write_map(out / "template_symmetry.map", template_symmetry)
+    scan = virtual_scan(body.vertices, body.faces, seed=seed, **scan_options)
+    # Ground truth on the template: the hit's nearest body vertex, mapped through body_to_template.
     inlier = scan.face >= 0
     corner = np.argmax(np.nan_to_num(scan.bary, nan=-1.0), axis=1)
     body_vertex = body.faces[np.maximum(scan.face, 0), corner]

@@ -47,6 +47,7 @@ __all__ = [
     "posed_joints",
     "named_pose",
     "symmetry_map",
+    "variant_correspondence",
     "skinning_weights",
     "body_sdf",
 ]
@@ -923,4 +924,28 @@ def symmetry_map(mesh: Mesh) -> np.ndarray:
     """
     v = mesh.vertices
     _, idx = cKDTree(v).query(v * np.array([-1.0, 1.0, 1.0]))
+    return idx.astype(np.int64)
+
+
+def variant_correspondence(source: Mesh, source_seed: int, target: Mesh, target_seed: int) -> np.ndarray:
+    """Vertex correspondence between the rest meshes of two body-shape variants.
+
+    Variants share the skeleton up to the height scale and differ in girth
+    per region, so a point of the source body, scaled to the target's height
+    and pushed along the target's distance gradient onto the target's
+    implicit surface, lands where the same anatomy is (approximately: girth
+    changes move points radially from the bone, which this projection
+    follows; the error is a small fraction of a limb's radius).
+
+    Args:
+        source, target: rest meshes from :func:`rest_body` of ``source_seed``
+            and ``target_seed`` (metres).
+
+    Returns:
+        (n_source,) int64 index of the target vertex nearest to each
+        source vertex's image.
+    """
+    scale = _shape_factors(int(target_seed))[0] / _shape_factors(int(source_seed))[0]
+    image = _project_to_surface(source.vertices * scale, True, int(target_seed))
+    _, idx = cKDTree(target.vertices).query(image)
     return idx.astype(np.int64)

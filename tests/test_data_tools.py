@@ -454,3 +454,33 @@ def test_faust_common_metric_restores_the_templates_area():
     assert np.isclose(surface_area(restored, f), surface_area(v, f), rtol=1e-12)
     assert np.allclose(restored.mean(axis=0), shrunk.mean(axis=0))  # scaled in place
     assert np.allclose(restored - restored.mean(axis=0), (v - v.mean(axis=0)), atol=1e-12)
+
+
+def test_variant_correspondence_keeps_the_anatomy():
+    from data_tools.humanoid import variant_correspondence
+
+    canonical, canonical_skeleton = rest_body(2000, seed=0)
+    other, other_skeleton = rest_body(2000, seed=1)
+    assert np.array_equal(variant_correspondence(canonical, 0, canonical, 0), np.arange(canonical.n_vertices))
+    forward = variant_correspondence(other, 1, canonical, 0)
+    # The same part of the body (dominant joint, so left stays left) on both shapes.
+    assert np.mean(canonical_skeleton.labels[forward] == other_skeleton.labels) > 0.9
+    back = variant_correspondence(canonical, 0, other, 1)
+    round_trip = np.linalg.norm(other.vertices[back[forward]] - other.vertices, axis=1)
+    assert np.median(round_trip) < 0.01  # m: within a vertex spacing of where it started
+
+
+def test_pose_scans_pair_folder(tmp_path):
+    from data_tools.pose_scans import make_pair
+    from scanmatch.io import read_map
+
+    paths = make_pair(tmp_path / "b1_a_to_t", 1, "rest", "t_pose", target_vertices=2000)
+    template = read_mesh(paths["template"])
+    face, bary = read_scan_gt(paths["gt"])
+    assert len(read_map(paths["symmetry"], n_target=template.n_vertices)) == template.n_vertices
+    # In the T-pose template the arms are horizontal; points on the scan's
+    # left arm (the subject's left is +x) land on the template's left arm.
+    points = read_mesh(paths["scan"]).vertices
+    on_left_hand = (face >= 0) & (points[:, 0] > 0.45)
+    hit = template.faces[face[on_left_hand], np.argmax(bary[on_left_hand], axis=1)]
+    assert on_left_hand.sum() > 50 and np.all(template.vertices[hit, 0] > 0.45)
