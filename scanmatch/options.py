@@ -70,9 +70,9 @@ class CleanOptions:
     min_points: int = option(1000, "fewest points left after cleaning", ge=3)
     max_points: int = option(0, "denser scans are first voxel-downsampled to about this many points, before "
                                 "the outlier tests (0 = keep every point): it cuts the cleaning and normals time of "
-                                "dense scans (60000 for 150k-point frames), but off by default because on FAUST "
-                                "scans it turned one good map wrong and let wrong ones pass unflagged "
-                                "(docs/benchmarks.md, session 10)", ge=0)
+                                "dense scans (60000 for 150k-point frames); the sequence pipeline sets 60000, single "
+                                "scans keep 0 because on FAUST scans it turned one good cold map wrong and let wrong "
+                                "ones pass unflagged (docs/design.md, thinning sequence frames)", ge=0)
 
 
 @dataclass
@@ -221,6 +221,9 @@ class OnScanOptions:
                                            "lengths of the scan's surface", gt=0)
     rounds: int = option(3, "reweighting rounds of the robust fit (matches no smooth motion explains count less)",
                          ge=0)
+    closest_rounds: int = option(2, "then refits to the placed template's closest points (each scan vertex to the "
+                                    "nearest placed template vertex): fills the template regions a many-to-one map "
+                                    "leaves without matches although the scan covers them (0 = never)", ge=0)
 
 
 @dataclass

@@ -14,7 +14,12 @@ smoothness term), and correspondences whose displacement no smooth field
 explains (a hand matched onto the thigh it touches, a stray clump) are
 down-weighted and the field refitted (iteratively reweighted least squares).
 The displaced template is then snapped onto the scan's surface (closest
-point: face, barycentric coordinates, position).
+point: face, barycentric coordinates, position). A many-to-one map lands on
+no template vertex in whole regions where it is stretched or slid (a limb far
+from the template's pose), though the scan covers them; so the field is then
+fitted again to the placed template's own closest points (each scan vertex
+to the nearest placed template vertex, a few rounds of non-rigid ICP), which
+leave no such holes where the scan is.
 
 A template vertex is *visible* when inlier correspondences land within a
 few scan edge lengths of it on the template (the scan covers that part of
@@ -128,7 +133,7 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
                      scan_confidence: np.ndarray | None = None, *,
                      smoothness: float = _ON_SCAN.smoothness, coverage_radius: float = _ON_SCAN.coverage_radius,
                      surface_tolerance: float = _ON_SCAN.surface_tolerance,
-                     rounds: int = _ON_SCAN.rounds) -> TemplateOnScan:
+                     rounds: int = _ON_SCAN.rounds, closest_rounds: int = _ON_SCAN.closest_rounds) -> TemplateOnScan:
     """Place every template vertex on the scan's surface (see the module docstring).
 
     Args:
@@ -144,29 +149,71 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
         surface_tolerance: ... nor those whose displaced position is farther than this many scan
             edge lengths from the scan's surface (past a boundary of the scan).
         rounds: reweighting rounds of the robust fit (0: plain least squares).
+        closest_rounds: after the fit to ``scan_map``, fits to the closest-point correspondences
+            of the placed template (each scan vertex to the nearest placed template vertex); 0:
+            the fit to ``scan_map`` alone.
 
     Returns:
-        :class:`TemplateOnScan`.
+        :class:`TemplateOnScan` (its ``inlier_fraction``: that of the fit to ``scan_map``).
     """
+    from scipy.spatial import cKDTree
+
     scan_vertices = np.asarray(scan_vertices, dtype=np.float64)
     template_vertices = np.asarray(template_vertices, dtype=np.float64)
-    scan_map = np.asarray(scan_map, dtype=np.int64)
-    n_template, n_scan = len(template_vertices), len(scan_vertices)
+    n_scan = len(scan_vertices)
     prior = np.ones(n_scan) if scan_confidence is None else \
         np.clip(np.nan_to_num(np.asarray(scan_confidence, dtype=np.float64)), 0.0, 1.0)
     # A correspondence of confidence 0 still says where the scan is; it only counts less.
     prior = 0.2 + 0.8 * prior
     edge = mean_edge_length(scan_vertices, scan_faces)
-
     stiffness, _ = cotangent_laplacian(template_vertices, template_faces)
-    # The data term carries about one correspondence per template vertex: scaling by the scan's
-    # density makes ``smoothness`` mean the same for any pair of resolutions.
-    smooth = smoothness * (n_scan / n_template) * stiffness
-    incidence = sp.csr_matrix((np.ones(n_scan), (scan_map, np.arange(n_scan))), shape=(n_template, n_scan))
-    displacement = scan_vertices - template_vertices[scan_map]
+    graph = edge_length_graph(template_vertices, template_faces)
+
+    def place(matched: np.ndarray, targets: np.ndarray, weights: np.ndarray) -> TemplateOnScan:
+        # The data term carries about one correspondence per template vertex: scaling by their count
+        # makes ``smoothness`` mean the same for any pair of resolutions.
+        smooth = smoothness * (len(matched) / len(template_vertices)) * stiffness
+        return _place(scan_vertices, scan_faces, matched, targets, weights, template_vertices, graph, smooth, edge,
+                      coverage_radius, surface_tolerance, rounds)
+
+    scan_map = np.asarray(scan_map, dtype=np.int64)
+    result = place(scan_map, scan_vertices, prior)
+    inlier_fraction = result.inlier_fraction
+    # A many-to-one map leaves template regions no scan vertex lands on, most where the map is
+    # stretched or slid (a limb far from the template's pose), although the scan covers them and the
+    # fitted template lies on the scan there. The placed template's own closest points fill them (ICP):
+    # a template vertex placed nearest to some scan vertex moves to its closest point on the scan's
+    # surface; where the scan does not reach, no scan vertex claims a template vertex, so those stay
+    # unsupported. These targets only move a vertex across the surface, so the position along it
+    # stays that of the fit to the map.
+    for _ in range(closest_rounds):
+        moved = result.positions.astype(np.float64)
+        _, nearest = cKDTree(moved).query(scan_vertices)
+        claimed = np.unique(nearest)
+        on_surface, _, _ = closest_points(scan_vertices, scan_faces, moved[claimed])
+        claim_weight = np.bincount(nearest, weights=prior, minlength=len(moved)) / \
+            np.maximum(np.bincount(nearest, minlength=len(moved)), 1)
+        result = place(claimed, on_surface, claim_weight[claimed])
+    result.inlier_fraction = inlier_fraction
+    return result
+
+
+def _place(scan_vertices: np.ndarray, scan_faces: np.ndarray, matched: np.ndarray, targets: np.ndarray,
+           prior: np.ndarray, template_vertices: np.ndarray, graph: sp.spmatrix, smooth: sp.spmatrix, edge: float,
+           coverage_radius: float, surface_tolerance: float, rounds: int) -> TemplateOnScan:
+    """One robust fit of the displacement field to p correspondences "template vertex ``matched``
+    (p,) goes to ``targets`` (p, 3)", weighted by ``prior`` (p,), and the template placed with it
+    (see :func:`template_on_scan`; ``graph``: the template's edge graph, ``smooth``: the scaled
+    smoothness matrix, ``edge``: the scan's mean edge length)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    n_template, n = len(template_vertices), len(matched)
+    scan_map = matched
+    incidence = sp.csr_matrix((np.ones(n), (scan_map, np.arange(n))), shape=(n_template, n))
+    displacement = targets - template_vertices[scan_map]
 
     weights = prior.copy()
-    robust = np.ones(n_scan)
+    robust = np.ones(n)
     field = np.zeros_like(template_vertices)
     for _ in range(rounds + 1):
         # Each round fits the smooth field to what the last one left (iterated Tikhonov): a smooth
@@ -182,18 +229,16 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
     inlier = robust >= 0.5
 
     # The carried confidence: the same smooth fit of (prior x robust weight) values.
-    carried = _fit_field(incidence, smooth, np.ones(n_scan), (prior * robust)[:, None], scan_map)[:, 0]
+    carried = _fit_field(incidence, smooth, np.ones(n), (prior * robust)[:, None], scan_map)[:, 0]
     moved = template_vertices + field
     on_surface, face, bary = closest_points(scan_vertices, scan_faces, moved)
     off_surface = np.linalg.norm(on_surface - moved, axis=1)
 
     supported = np.zeros(n_template, dtype=bool)
     supported[scan_map[inlier]] = True
-    from scipy.sparse.csgraph import dijkstra
-
     if supported.any():
-        reach = dijkstra(edge_length_graph(template_vertices, template_faces), directed=False,
-                         indices=np.flatnonzero(supported), min_only=True, limit=coverage_radius * edge)
+        reach = dijkstra(graph, directed=False, indices=np.flatnonzero(supported), min_only=True,
+                         limit=coverage_radius * edge)
     else:
         reach = np.full(n_template, np.inf)
     visible = np.isfinite(reach) & (off_surface <= surface_tolerance * edge)
@@ -203,7 +248,7 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
     return TemplateOnScan(
         positions=positions, visible=visible, face=np.where(visible, face, -1),
         barycentric=np.where(visible[:, None], bary, np.nan).astype(np.float32), confidence=confidence,
-        inlier_fraction=float(inlier.mean()) if n_scan else 0.0)
+        inlier_fraction=float(inlier.mean()) if n else 0.0)
 
 
 def nearest_inverse(scan_vertices: np.ndarray, scan_map: np.ndarray, template_vertices: np.ndarray) -> np.ndarray:

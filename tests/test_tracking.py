@@ -50,7 +50,8 @@ def test_template_lands_on_the_scan_where_the_scan_covers_it(half_scan):
     error = np.linalg.norm(result.positions - truth, axis=1)
     assert np.median(error[visible]) < 0.2 * half_scan["edge"]
     # The robust fit rejects the corrupted matches: it beats plain least squares and the plain inverse.
-    plain = template_on_scan(scan.vertices, scan.faces, half_scan["map"], T.vertices, T.faces, rounds=0)
+    plain = template_on_scan(scan.vertices, scan.faces, half_scan["map"], T.vertices, T.faces, rounds=0,
+                             closest_rounds=0)
     naive = nearest_inverse(scan.vertices, half_scan["map"], T.vertices)
     robust_error = error[visible].mean()
     assert robust_error < np.linalg.norm(plain.positions - truth, axis=1)[visible].mean()
@@ -62,6 +63,34 @@ def test_template_lands_on_the_scan_where_the_scan_covers_it(half_scan):
     np.testing.assert_allclose(rebuilt, result.positions[visible], atol=1e-5)
     assert (result.face[~visible] == -1).all() and np.isnan(result.barycentric[~visible]).all()
     assert (result.confidence[~visible] == 0).all() and (result.confidence[visible] > 0).all()
+
+
+def test_a_region_the_map_misses_is_placed_by_the_closest_point_rounds(half_scan):
+    """A many-to-one map that lands on no vertex of a covered patch (its scan vertices sent to the
+    patch's rim, as a map slid along a limb does): the fit to the map alone leaves the patch
+    invisible, the closest-point rounds find it covered and place it on the scan."""
+    from scipy.spatial import cKDTree
+
+    T, scan, truth, edge = half_scan["template"], half_scan["scan"], half_scan["truth"], half_scan["edge"]
+    _, true_map = cKDTree(T.vertices).query((scan.vertices - np.array([0.5, -0.2, 0.1])) @ _rotation(30.0))
+    top = np.argmax(T.vertices[:, 2])
+    patch = np.linalg.norm(T.vertices - T.vertices[top], axis=1) < 6 * edge
+    outside = np.flatnonzero(~patch)
+    slid = true_map.copy()
+    inside = patch[true_map]
+    slid[inside] = outside[cKDTree(T.vertices[outside]).query(T.vertices[true_map[inside]])[1]]
+    alone = template_on_scan(scan.vertices, scan.faces, slid, T.vertices, T.faces, closest_rounds=0)
+    rounds = template_on_scan(scan.vertices, scan.faces, slid, T.vertices, T.faces)
+    assert alone.visible[patch].mean() < 0.5
+    assert rounds.visible[patch].mean() > 0.95
+    # Placed no worse than the fit to the map alone had put them (the rounds move vertices onto the
+    # surface; along it they stay where that fit put them), within an edge length of the truth.
+    patch_error = np.median(np.linalg.norm(rounds.positions - truth, axis=1)[patch])
+    assert patch_error <= np.median(np.linalg.norm(alone.positions - truth, axis=1)[patch]) + 0.05 * edge
+    assert patch_error < edge
+    # Where the scan does not reach (the lower part of the sphere), nothing became visible.
+    assert (rounds.visible & ~half_scan["covered"]).sum() <= (alone.visible & ~half_scan["covered"]).sum() + \
+        0.01 * T.n_vertices
 
 
 def test_closest_points_on_a_triangle():
