@@ -114,6 +114,28 @@ def _sequence_config(manifest: dict, frames: list[dict], start: str, overrides: 
     return config
 
 
+#: The cold run is scored on its tracks only: its pictures and textured exports (which differ from the
+#: warm run's only through the map) are skipped, which keeps a 60-frame suite within a session.
+COLD_SKIPS = ("export.textured=false", "export.colored_ply=false", "export.contact_sheet=false",
+              "export.scan_colors=false", "sequence.video=false", "sequence.viewer=false", "sequence.pc2=false")
+#: The sections of a frame's work: an independent run does the same work as a sequence frame.
+FRAME_SECTIONS = ("clean", "normals", "reconstruct", "remesh", "match", "on_scan", "export")
+
+
+def _independent_config(manifest: dict, frame: dict, overrides: list[str]):
+    """``scan_to_template`` for one frame with the sequence pipeline's per-frame settings (its
+    ``clean.max_points`` among them): the throughput ratio then compares the sequence's start and
+    sharing, not two sets of defaults."""
+    from .config import load_pipeline
+
+    sets = [f"inputs.scan={frame['scan']}", f"inputs.template={manifest['template']}", *overrides]
+    if manifest.get("template_symmetry"):
+        sets.append(f"inputs.template_symmetry={manifest['template_symmetry']}")
+    config = load_pipeline("scan_to_template", sets)
+    sequence = _sequence_config(manifest, [frame], "cold", overrides)
+    return config.model_copy(update={name: getattr(sequence, name) for name in FRAME_SECTIONS})
+
+
 def _share_reconstructions(source: Path, target: Path) -> None:
     """Copy the finished stages before the match of every frame folder of ``source`` to ``target``:
     a second run then differs from the first in its match only."""
@@ -164,7 +186,8 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
         if start == "cold":
             _share_reconstructions(out_dir / "warm", target)
         t0, cpu0 = time.perf_counter(), _cpu_seconds()
-        report = run_sequence(_sequence_config(manifest, frames, start, overrides or []), target)
+        sets = [*(overrides or []), *(COLD_SKIPS if start == "cold" else [])]
+        report = run_sequence(_sequence_config(manifest, frames, start, sets), target)
         runs[start] = {"report": report, "wall": time.perf_counter() - t0, "cpu": _cpu_seconds() - cpu0,
                        "stage_cpu": _stage_cpu_seconds(target, report)}
         print(f"{start}: {len(frames)} frames in {runs[start]['wall']:.1f} s", flush=True)
@@ -173,11 +196,8 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
     for frame in frames[1:1 + independent]:
         target = out_dir / "independent" / Path(frame["scan"]).stem
         shutil.rmtree(target, ignore_errors=True)
-        sets = [f"inputs.scan={frame['scan']}", f"inputs.template={manifest['template']}", *(overrides or [])]
-        if manifest.get("template_symmetry"):
-            sets.append(f"inputs.template_symmetry={manifest['template_symmetry']}")
         t0, cpu0 = time.perf_counter(), _cpu_seconds()
-        (_, _, error), = run_pipeline("scan_to_template", target, overrides=sets)
+        (_, _, error), = run_pipeline(_independent_config(manifest, frame, overrides or []), target)
         if error:
             raise InputError(f"{frame['name']}: {error}")
         independent_seconds.append(time.perf_counter() - t0)

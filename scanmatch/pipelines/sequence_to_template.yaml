@@ -12,6 +12,9 @@ inputs:
   template: null          # the full template mesh (same units as the scans)
   template_symmetry: null # optional left/right self-map of the template (one index per line)
 
+clean:
+  max_points: 60000       # dense frames thinned first (warm-started frames only: docs/design.md, "Thinning sequence frames")
+
 remesh:
   target_vertices: 8000
 
