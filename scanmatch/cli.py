@@ -212,6 +212,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.print_config:
         import yaml
 
+        if "frames" in config.inputs.model_fields_set:  # a sequence pipeline: its frames' own defaults
+            from .sequence import sequence_config
+
+            config = sequence_config(config)
         print(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False), end="")
         return 0
     out = Path(args.out or config.run.out or "out/run")

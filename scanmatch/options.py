@@ -70,8 +70,8 @@ class CleanOptions:
     min_points: int = option(1000, "fewest points left after cleaning", ge=3)
     max_points: int = option(0, "denser scans are first voxel-downsampled to about this many points, before "
                                 "the outlier tests (0 = keep every point): it cuts the cleaning and normals time of "
-                                "dense scans (60000 for 150k-point frames); the sequence pipeline sets 60000, single "
-                                "scans keep 0 because on FAUST scans it turned one good cold map wrong and let wrong "
+                                "dense scans; a sequence's frames default to 60000 (SEQUENCE_CLEAN_DEFAULTS), single "
+                                "scans to 0 because on FAUST scans it turned one good cold map wrong and let wrong "
                                 "ones pass unflagged (docs/design.md, thinning sequence frames)", ge=0)
 
 
@@ -221,9 +221,10 @@ class OnScanOptions:
                                            "lengths of the scan's surface", gt=0)
     rounds: int = option(3, "reweighting rounds of the robust fit (matches no smooth motion explains count less)",
                          ge=0)
-    closest_rounds: int = option(2, "then refits to the placed template's closest points (each scan vertex to the "
-                                    "nearest placed template vertex): fills the template regions a many-to-one map "
-                                    "leaves without matches although the scan covers them (0 = never)", ge=0)
+    closest_rounds: int = option(2, "then refits to the placed template's closest points on the scan (of the "
+                                    "template vertices placed nearest to a scan vertex): fills the template regions "
+                                    "a many-to-one map leaves without matches although the scan covers them "
+                                    "(0 = never)", ge=0)
 
 
 @dataclass
@@ -273,6 +274,16 @@ PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
     "pick": "consensus",
     "refine_orientation": True,
 }
+
+
+#: A sequence's frames (``inputs.frames``) differ from single scans in their cleaning: a dense frame
+#: is thinned first, which cuts its reconstruction time by about half. Safe where the map starts from
+#: the previous frame's (a warm frame picks no basin, and a wrong one shows as a gap from the map
+#: carried over, not only in the flag); single scans keep every point, because on FAUST a thinned
+#: scan's cold solve turned a good map wrong and wrong maps lost their flag (docs/design.md,
+#: "Thinning sequence frames"). Applied by :func:`scanmatch.sequence.sequence_config` to the keys a
+#: pipeline does not set itself.
+SEQUENCE_CLEAN_DEFAULTS: dict[str, Any] = {"max_points": 60_000}
 
 
 #: Where a batch's scans run (the pipeline's ``run.executor``).

@@ -116,6 +116,17 @@ class SequenceTemplate:
     prepared: PreparedShape
 
 
+def sequence_config(config: PipelineConfig) -> PipelineConfig:
+    """``config`` with the sequence's own cleaning defaults (:data:`~scanmatch.options.SEQUENCE_CLEAN_DEFAULTS`)
+    for the ``clean`` keys it does not set itself (in its file or with ``--set``)."""
+    from .options import SEQUENCE_CLEAN_DEFAULTS
+
+    unset = {key: value for key, value in SEQUENCE_CLEAN_DEFAULTS.items() if key not in config.clean.model_fields_set}
+    if not unset:
+        return config
+    return config.model_copy(update={"clean": config.clean.model_copy(update=unset)})
+
+
 def match_options(config: PipelineConfig) -> MatchOptions:
     """The matcher options of a pipeline configuration (its ``match`` section without the
     pipeline's own keys)."""
@@ -404,6 +415,7 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")
+    config = sequence_config(config)
     frames = resolve_frames(config.inputs.frames)
     unknown = (force or set()) - set(STAGES)
     if unknown:

@@ -4,9 +4,10 @@ The data is a folder made by ``python -m data_tools.sequence`` (raw scans of
 each frame, the scans' ground truth, each frame's true mesh in the
 template's vertex order, ``sequence.json``). The suite runs the sequence
 warm-started and cold (every frame solved alone, the reconstructions
-shared so that only the match differs), a few frames as independent
-``scan_to_template`` runs for the throughput comparison, and scores every
-frame's template-on-scan against the truth:
+shared so that only the match differs; its pictures and textured exports
+skipped), a few frames as independent ``scan_to_template`` runs with the
+sequence pipeline's per-frame settings for the throughput comparison, and
+scores every frame's template-on-scan against the truth:
 
 - error: for visible template vertices of a fixed well-spread sample, the
   geodesic distance on the frame's true mesh between the true position of
@@ -131,8 +132,10 @@ def _independent_config(manifest: dict, frame: dict, overrides: list[str]):
     sets = [f"inputs.scan={frame['scan']}", f"inputs.template={manifest['template']}", *overrides]
     if manifest.get("template_symmetry"):
         sets.append(f"inputs.template_symmetry={manifest['template_symmetry']}")
+    from .sequence import sequence_config
+
     config = load_pipeline("scan_to_template", sets)
-    sequence = _sequence_config(manifest, [frame], "cold", overrides)
+    sequence = sequence_config(_sequence_config(manifest, [frame], "cold", overrides))
     return config.model_copy(update={name: getattr(sequence, name) for name in FRAME_SECTIONS})
 
 

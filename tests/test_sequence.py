@@ -11,7 +11,7 @@ from scanmatch import io
 from scanmatch.cli import main
 from scanmatch.errors import InputError
 from scanmatch.pointcache import read_pc2
-from scanmatch.sequence import _frame_force, resolve_frames
+from scanmatch.sequence import _frame_force, resolve_frames, sequence_config
 
 FRAMES = 3
 
@@ -119,6 +119,21 @@ def test_frame_force_after_reconstruction_ahead():
     assert _frame_force({"remesh", "export"}, reconstructed=True) == {"match", "export"}
     assert _frame_force({"clean"}, reconstructed=False) == {"clean"}
     assert _frame_force(set(), reconstructed=True) == set()
+
+
+def test_sequence_frames_are_thinned_unless_the_pipeline_says_otherwise(capsys):
+    from scanmatch.config import load_pipeline
+    from scanmatch.options import SEQUENCE_CLEAN_DEFAULTS
+
+    thinned = SEQUENCE_CLEAN_DEFAULTS["max_points"]
+    assert thinned > 0
+    assert sequence_config(load_pipeline("sequence_to_template")).clean.max_points == thinned
+    assert sequence_config(load_pipeline("sequence_to_template", ["clean.max_points=0"])).clean.max_points == 0
+    kept = sequence_config(load_pipeline("sequence_to_template", ["clean.min_points=500"])).clean
+    assert (kept.max_points, kept.min_points) == (thinned, 500)
+    assert load_pipeline("scan_to_template").clean.max_points == 0  # single scans keep every point
+    assert main(["run", "sequence_to_template", "--print-config"]) == 0
+    assert f"max_points: {thinned}" in capsys.readouterr().out
 
 
 def test_frames_in_natural_order(tmp_path):

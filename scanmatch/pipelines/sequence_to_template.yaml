@@ -3,17 +3,16 @@
 #           --set inputs.frames='frames/*.ply' --set inputs.template=TEMPLATE.ply --out DIR
 # Frames: a glob (natural order: frame2 before frame10), a list, or @list.txt (in its order).
 # Each frame goes through the scan pipeline (the same sections as scan_to_template);
-# frame t starts from frame t-1. Every key and its default is defined once, in
-# scanmatch/options.py; to see them all:  scanmatch run sequence_to_template --print-config
+# frame t starts from frame t-1. Unlike single scans, dense frames are thinned before
+# cleaning (clean.max_points 60000 unless set here: options.SEQUENCE_CLEAN_DEFAULTS).
+# Every key and its default is defined once, in scanmatch/options.py; to see them all:
+#   scanmatch run sequence_to_template --print-config
 name: sequence_to_template
 
 inputs:
   frames: null            # the frames, in order
   template: null          # the full template mesh (same units as the scans)
   template_symmetry: null # optional left/right self-map of the template (one index per line)
-
-clean:
-  max_points: 60000       # dense frames thinned first (warm-started frames only: docs/design.md, "Thinning sequence frames")
 
 remesh:
   target_vertices: 8000
