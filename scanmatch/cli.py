@@ -198,7 +198,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "tracking":
         from .tracking_bench import run_tracking
 
-        return run_tracking(args.data, args.out, limit=args.limit, independent=args.independent, overrides=args.set)
+        return run_tracking(args.data, args.out, limit=args.limit, independent=args.independent, overrides=args.set,
+                            cold_every=args.cold_every)
     raise AssertionError(args.suite)
 
 
@@ -404,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
                                   "and shrec16-topology output folders, comma-separated)")
     b.add_argument("--independent", type=int, default=3,
                    help="tracking: frames also run as independent scans, for the throughput comparison")
+    b.add_argument("--cold-every", type=int, default=1,
+                   help="tracking: the cold run solves every n-th frame only (warm and cold compared on those)")
     b.add_argument("--out", required=True, help="output folder")
     b.add_argument("--sets", nargs="+", default=["cuts", "holes"], choices=["cuts", "holes"])
     b.add_argument("--limit", type=int, default=None,

@@ -153,7 +153,8 @@ def _share_reconstructions(source: Path, target: Path) -> None:
 
 def score_tracks(manifest: dict, frames: list[dict], tracks: dict) -> list[dict[str, dict]]:
     """Per frame, :func:`frame_scores` of each named track (``tracks``: name -> ``tracks.npz`` contents)
-    against the frames' truth meshes (in the template's vertex order) and scan coverage."""
+    against the frames' truth meshes (in the template's vertex order) and scan coverage. A track
+    with a ``rows`` entry ({frame index: its row}) holds those frames only and is scored on them."""
     from .correspondence import farthest_point_sampling
 
     template = io.read_mesh(manifest["template"])
@@ -167,21 +168,28 @@ def score_tracks(manifest: dict, frames: list[dict], tracks: dict) -> list[dict[
             raise InputError(f"{frame['truth_mesh']}: {truth.n_vertices} vertices, the template has "
                              f"{template.n_vertices} (truth meshes are in the template's vertex order)")
         face, bary = io.read_scan_gt(frame["ground_truth"])
-        scored.append(frame_scores({name: (tr["positions"][t], tr["visible"][t]) for name, tr in tracks.items()},
+        rows = {name: tr["rows"].get(t) if "rows" in tr else t for name, tr in tracks.items()}
+        scored.append(frame_scores({name: (tr["positions"][rows[name]], tr["visible"][rows[name]])
+                                    for name, tr in tracks.items() if rows[name] is not None},
                                    truth, covered_vertices(truth, face, bary), sample, symmetry))
     return scored
 
 def run_tracking(data: str | None, out: str, limit: int | None = None, independent: int = 3,
-                 overrides: list[str] | None = None) -> int:
+                 overrides: list[str] | None = None, cold_every: int = 1) -> int:
     """The tracking suite (see the module docstring); ``limit``: the first frames only,
-    ``independent``: frames also run as independent scans (throughput)."""
+    ``independent``: frames also run as independent scans (throughput), ``cold_every``: the cold
+    run solves every n-th frame only (its frames are independent of each other, so a regular subset
+    compares warm and cold on those frames at a fraction of the cost)."""
     from .pipeline import run_pipeline
     from .sequence import run_sequence
 
     if not data:
         raise InputError("--data is required for tracking (a folder made by python -m data_tools.sequence)")
     manifest = load_sequence_manifest(Path(data))
+    if cold_every < 1:
+        raise InputError(f"--cold-every {cold_every}: expected 1 or more")
     frames = manifest["frames"][:limit]
+    solved = {"warm": list(range(len(frames))), "cold": list(range(0, len(frames), cold_every))}
     out_dir = Path(out)
     runs = {}
     for start in ("warm", "cold"):
@@ -190,7 +198,7 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
             _share_reconstructions(out_dir / "warm", target)
         t0, cpu0 = time.perf_counter(), _cpu_seconds()
         sets = [*(overrides or []), *(COLD_SKIPS if start == "cold" else [])]
-        report = run_sequence(_sequence_config(manifest, frames, start, sets), target)
+        report = run_sequence(_sequence_config(manifest, [frames[t] for t in solved[start]], start, sets), target)
         runs[start] = {"report": report, "wall": time.perf_counter() - t0, "cpu": _cpu_seconds() - cpu0,
                        "stage_cpu": _stage_cpu_seconds(target, report)}
         print(f"{start}: {len(frames)} frames in {runs[start]['wall']:.1f} s", flush=True)
@@ -209,12 +217,13 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
     tracks = {}
     for start in runs:  # read once: an npz entry is read from the zip again at every access
         with np.load(out_dir / start / "tracks.npz") as stored:
-            tracks[start] = {"positions": stored["positions"], "visible": stored["visible"]}
+            tracks[start] = {"positions": stored["positions"], "visible": stored["visible"],
+                             "rows": {t: row for row, t in enumerate(solved[start])}}
     rows = []
     for t, (frame, scores) in enumerate(zip(frames, score_tracks(manifest, frames, tracks))):
         row = {"frame": frame["name"]}
         for start, score in scores.items():
-            frame_row = runs[start]["report"]["per_frame"][t]
+            frame_row = runs[start]["report"]["per_frame"][tracks[start]["rows"][t]]
             row.update({f"{start}_{key}": value for key, value in score.items()})
             row[f"{start}_seconds"] = frame_row.get("seconds")
             row[f"{start}_match_seconds"] = frame_row.get("match_seconds")
@@ -229,6 +238,11 @@ def run_tracking(data: str | None, out: str, limit: int | None = None, independe
     io.write_json(out_dir / "summary.json", summary)
     print(json.dumps(summary, indent=1))
     return 0
+
+
+def _median(values: list) -> float | None:
+    known = [v for v in values if v is not None]
+    return round(statistics.median(known), 3) if known else None
 
 
 def _cpu_seconds() -> float:
@@ -264,6 +278,12 @@ def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], ind
         return round(float(np.mean(values)), digits) if values else None
 
     summary: dict = {"frames": len(rows)}
+    cold_rows = [r for r in rows if r.get("cold_error_x100") is not None]
+    if len(cold_rows) < len(rows) and cold_rows:  # a cold subset: warm on the same frames, side by side
+        summary["warm_on_cold_frames"] = {
+            "frames": len(cold_rows),
+            "mean_error_x100": round(float(np.mean([r["warm_error_x100"] for r in cold_rows])), 3),
+            "visible_recall": round(float(np.mean([r["warm_recall"] for r in cold_rows])), 4)}
     for start, run in runs.items():
         report = run["report"]
         frames = report["per_frame"]
@@ -274,12 +294,12 @@ def _summary(rows: list[dict], runs: dict, independent_seconds: list[float], ind
             if start == "warm" else []
         summary[start] = {
             "mean_error_x100": mean(f"{start}_error_x100"),
-            "worst_frame_error_x100": max((r[f"{start}_error_x100"] or 0) for r in rows),
-            "misplaced_frames": sum((r[f"{start}_misplaced_fraction"] or 0) > MISPLACED_FRACTION for r in rows),
+            "frames": sum(r.get(f"{start}_error_x100") is not None for r in rows),
+            "worst_frame_error_x100": max((r.get(f"{start}_error_x100") or 0) for r in rows),
+            "misplaced_frames": sum((r.get(f"{start}_misplaced_fraction") or 0) > MISPLACED_FRACTION for r in rows),
             "visible_precision": mean(f"{start}_precision", 4), "visible_recall": mean(f"{start}_recall", 4),
             "median_seconds_per_frame": round(statistics.median(later), 3) if later else None,
-            "median_match_seconds": round(statistics.median(r[f"{start}_match_seconds"] for r in rows[1:]), 3)
-            if len(rows) > 1 else None,
+            "median_match_seconds": _median([r.get(f"{start}_match_seconds") for r in rows[1:]]),
             "frames_re_solved": report["frames_re_solved"], "frames_flagged": report["frames_flagged"],
             "temporal_consistency": report["temporal_consistency"], "peak_memory_mb": report["peak_memory_mb"],
             "wall_seconds": round(run["wall"], 1), "cpu_seconds": round(run["cpu"], 1),

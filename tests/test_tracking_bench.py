@@ -36,3 +36,20 @@ def test_throughput_uses_the_interval_between_frames(tmp_path):
     assert summary["independent"]["warm_throughput_ratio"] == 3.0
     assert summary["independent"]["median_cpu_seconds_per_frame"] == 19.0
     assert summary["warm"]["median_cpu_seconds_per_frame"] == 3.0
+
+
+def test_a_cold_subset_is_compared_with_warm_on_its_frames(tmp_path):
+    report = _run(tmp_path, [9.0, 2.0, 4.0, 6.0], [1.0, 1.0, 1.0, 1.0])
+    rows = [{"frame": r["frame"], "warm_error_x100": float(t), "warm_misplaced_fraction": 0.0, "warm_precision": 1.0,
+             "warm_recall": 0.9, "warm_match_seconds": 1.0} for t, r in enumerate(report["per_frame"])]
+    for t in (0, 2):  # the cold run solved every second frame
+        rows[t].update({"cold_error_x100": 10.0 + t, "cold_misplaced_fraction": 0.5 * t, "cold_precision": 1.0,
+                        "cold_recall": 0.8, "cold_match_seconds": 3.0})
+    cold_report = {**report, "per_frame": [report["per_frame"][0], report["per_frame"][2]]}
+    runs = {"warm": {"report": report, "wall": 21.0, "cpu": 12.0, "stage_cpu": {}},
+            "cold": {"report": cold_report, "wall": 10.0, "cpu": 6.0, "stage_cpu": {}}}
+    summary = _summary(rows, runs, [], [], False)
+    assert summary["warm_on_cold_frames"] == {"frames": 2, "mean_error_x100": 1.0, "visible_recall": 0.9}
+    assert summary["cold"]["frames"] == 2 and summary["cold"]["mean_error_x100"] == 11.0
+    assert summary["cold"]["misplaced_frames"] == 1 and summary["cold"]["worst_frame_error_x100"] == 12.0
+    assert summary["warm"]["frames"] == 4 and summary["warm"]["mean_error_x100"] == 1.5
