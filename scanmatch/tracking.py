@@ -17,9 +17,10 @@ The displaced template is then snapped onto the scan's surface (closest
 point: face, barycentric coordinates, position). A many-to-one map lands on
 no template vertex in whole regions where it is stretched or slid (a limb far
 from the template's pose), though the scan covers them; so the field is then
-fitted again to the placed template's own closest points (each scan vertex
-to the nearest placed template vertex, a few rounds of non-rigid ICP), which
-leave no such holes where the scan is.
+fitted again to the placed template's own closest points on the scan (the
+template vertices placed nearest to some scan vertex; a few rounds of
+non-rigid ICP, point to surface), which leave no such holes where the scan
+is.
 
 A template vertex is *visible* when inlier correspondences land within a
 few scan edge lengths of it on the template (the scan covers that part of
@@ -149,9 +150,9 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
         surface_tolerance: ... nor those whose displaced position is farther than this many scan
             edge lengths from the scan's surface (past a boundary of the scan).
         rounds: reweighting rounds of the robust fit (0: plain least squares).
-        closest_rounds: after the fit to ``scan_map``, fits to the closest-point correspondences
-            of the placed template (each scan vertex to the nearest placed template vertex); 0:
-            the fit to ``scan_map`` alone.
+        closest_rounds: after the fit to ``scan_map``, this many fits to the placed template's
+            closest points on the scan (of the template vertices placed nearest to some scan
+            vertex); 0: the fit to ``scan_map`` alone.
 
     Returns:
         :class:`TemplateOnScan` (its ``inlier_fraction``: that of the fit to ``scan_map``).
