@@ -52,7 +52,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
-from .mesh import surface_area, vertex_normals
+from .mesh import surface_area, vertex_areas, vertex_normals
 
 N_AZIMUTH = 8
 N_ELEVATION = 2
@@ -158,6 +158,22 @@ def _unit_normals(vertices: np.ndarray, faces: np.ndarray | None,
     return np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
 
 
+def _check_point_weights(point_weights: np.ndarray | None, n: int) -> np.ndarray | None:
+    if point_weights is None:
+        return None
+    w = np.asarray(point_weights, dtype=np.float64)
+    if w.shape != (n,) or not np.isfinite(w).all() or (w < 0).any():
+        raise InputError(f"point_weights must be ({n},) finite and >= 0, got shape {w.shape}")
+    return w
+
+
+def _check_centers(centers: np.ndarray, n: int) -> np.ndarray:
+    c = np.asarray(centers)
+    if c.ndim != 1 or not np.issubdtype(c.dtype, np.integer) or (c.size and (c.min() < 0 or c.max() >= n)):
+        raise InputError(f"centers must be a 1-D array of vertex indices in [0, {n}), got {c.dtype} {c.shape}")
+    return c.astype(np.int64)
+
+
 # ------------------------------------------------------------------ radius
 
 def shot_radius(vertices: np.ndarray, faces: np.ndarray, relative: float | None = None, *,
@@ -211,24 +227,27 @@ def shot_radius(vertices: np.ndarray, faces: np.ndarray, relative: float | None 
 
 # ------------------------------------------------------------ neighbourhoods
 
-def _pair_chunks(vertices: np.ndarray, radius: float,
+def _pair_chunks(vertices: np.ndarray, radius: float, centers: np.ndarray | None = None,
                  chunk_pairs: int = _CHUNK_PAIRS) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
-    """Yield ``(start, stop, i, j, d)``: all pairs with ``0 < |v_i - v_j| <= radius``.
+    """Yield ``(start, stop, i, j, d)``: all pairs with ``0 < |c_i - v_j| <= radius``.
 
-    ``i`` is local to the chunk of points ``[start, stop)``, ``j`` global.
-    Coincident points (``d == 0``, the point itself included) are dropped, as
-    in PCL. ``sparse_distance_matrix`` between two trees is the fastest
-    flat-pair query scipy offers (~3x faster than ``query_ball_point`` lists).
+    The centres ``c`` are ``vertices[centers]`` (default: every vertex);
+    ``i`` is local to the chunk of centres ``[start, stop)``, ``j`` a global
+    vertex. Coincident points (``d == 0``, the point itself included) are
+    dropped, as in PCL. ``sparse_distance_matrix`` between two trees is the
+    fastest flat-pair query scipy offers (~3x faster than
+    ``query_ball_point`` lists).
     """
-    n = len(vertices)
     tree = cKDTree(vertices)
+    points = vertices if centers is None else vertices[centers]
+    n = len(points)
     # Chunk size from the neighbour count of an evenly spaced sample.
-    sample = vertices[:: max(1, n // 256)]
+    sample = points[:: max(1, n // 256)]
     mean_count = max(1.0, float(tree.query_ball_point(sample, radius, return_length=True).mean()))
     chunk = int(np.clip(chunk_pairs / mean_count, 64, 1 << 15))
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
-        sub = tree if (start == 0 and stop == n) else cKDTree(vertices[start:stop])
+        sub = tree if (centers is None and start == 0 and stop == n) else cKDTree(points[start:stop])
         s = sub.sparse_distance_matrix(tree, radius, output_type="ndarray")
         keep = s["v"] > 0
         yield (start, stop, s["i"][keep].astype(np.int64), s["j"][keep].astype(np.int64),
@@ -242,16 +261,21 @@ def _rows_of(a: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 
 def _lrf(diff: np.ndarray, d: np.ndarray, i: np.ndarray, m: int, radius: float,
-         min_neighbors: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+         min_neighbors: int, pair_weight: np.ndarray | None = None,
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """SHOT LRF of ``m`` points from their pairs.
 
     ``diff`` (p, 3) = neighbour - centre, ``d`` (p,) its length, ``i`` (p,)
     the centre (0..m-1). Returns frames (m, 3, 3) (rows x, y, z), eigenvalues
     (m, 3) decreasing, valid (m,) and, for reuse by the histogram, the
-    pairs' local x and z coordinates (p,).
+    pairs' local x and z coordinates (p,). ``pair_weight`` (p,): the
+    neighbour's surface share (None: every neighbour counts 1).
     """
     w = radius - d  # closer neighbours weigh more; 0 at the sphere
+    if pair_weight is not None:
+        w = w * pair_weight
     count = np.bincount(i, minlength=m)
+    votes = count if pair_weight is None else np.bincount(i, weights=pair_weight, minlength=m)
     wsum = np.bincount(i, weights=w, minlength=m)
     valid = (count >= min_neighbors) & (wsum > 0)
     wd = diff * w[:, None]
@@ -274,9 +298,12 @@ def _lrf(diff: np.ndarray, d: np.ndarray, i: np.ndarray, m: int, radius: float,
     local = []
     for axis in (x, z):
         proj = np.einsum("pk,pk->p", diff, _rows_of(axis, i))
-        score = 2 * np.bincount(i, weights=proj >= 0, minlength=m) - count
+        above = proj >= 0 if pair_weight is None else (proj >= 0) * pair_weight
+        score = 2 * np.bincount(i, weights=above, minlength=m) - votes
         tie = np.bincount(i, weights=w * proj, minlength=m)
-        flip = (score < 0) | ((score == 0) & (tie < 0))
+        # A relative tolerance: area weights make an exact balance come out as round-off.
+        balanced = np.abs(score) <= 1e-9 * votes
+        flip = ((score < 0) & ~balanced) | (balanced & (tie < 0))
         axis[flip] *= -1.0
         proj *= np.where(flip, -1.0, 1.0)[i]
         local.append(proj)
@@ -286,7 +313,8 @@ def _lrf(diff: np.ndarray, d: np.ndarray, i: np.ndarray, m: int, radius: float,
 
 
 def _histograms(lx: np.ndarray, ly: np.ndarray, lz: np.ndarray, d: np.ndarray,
-                cos: np.ndarray, i: np.ndarray, m: int, radius: float) -> np.ndarray:
+                cos: np.ndarray, i: np.ndarray, m: int, radius: float,
+                pair_weight: np.ndarray | None = None) -> np.ndarray:
     """Un-normalised SHOT histograms, (m, 352), of pairs with centre ``i`` (p,).
 
     ``lx, ly, lz`` (p,) are the neighbour's coordinates in the centre's LRF,
@@ -359,24 +387,29 @@ def _histograms(lx: np.ndarray, ly: np.ndarray, lz: np.ndarray, d: np.ndarray,
     np.multiply(atr, has_rn, out=wts[2 * p:3 * p])
     np.multiply(ate, has_en, out=wts[3 * p:4 * p])
     wts[4 * p:] = ata
+    if pair_weight is not None:
+        wts.reshape(5, p)[:] *= pair_weight
     # astype: bincount of zero pairs returns int64.
     hist = np.bincount(idx, weights=wts, minlength=m * SHOT_DIM).astype(np.float64, copy=False)
     return hist.reshape(m, SHOT_DIM)
 
 
 def _shot_block(vertices: np.ndarray, normals: np.ndarray, normal_ok: np.ndarray,
-                start: int, stop: int, i: np.ndarray, j: np.ndarray, d: np.ndarray,
-                radius: float, min_neighbors: int) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised descriptors (m, 352) and validity (m,) of points ``start..stop-1``."""
-    m = stop - start
-    diff = _rows_of(vertices, j) - _rows_of(vertices, start + i)
-    frames, _, valid, lx, lz = _lrf(diff, d, i, m, radius, min_neighbors)
+                centre: np.ndarray, i: np.ndarray, j: np.ndarray, d: np.ndarray,
+                radius: float, min_neighbors: int,
+                point_weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised descriptors (m, 352) and validity (m,) of the m vertices ``centre`` (m,) int."""
+    m = len(centre)
+    diff = _rows_of(vertices, j) - _rows_of(vertices, centre[i])
+    pw = None if point_weights is None else point_weights[j]
+    frames, _, valid, lx, lz = _lrf(diff, d, i, m, radius, min_neighbors, pw)
     use = valid[i] & normal_ok[j]  # neighbours without a normal cannot vote
     if not use.all():
         diff, d, i, j, lx, lz = diff[use], d[use], i[use], j[use], lx[use], lz[use]
+        pw = None if pw is None else pw[use]
     ly = np.einsum("pk,pk->p", diff, _rows_of(frames[:, 1], i))
     cos = np.einsum("pk,pk->p", _rows_of(normals, j), _rows_of(frames[:, 2], i))
-    hist = _histograms(lx, ly, lz, d, cos, i, m, radius)
+    hist = _histograms(lx, ly, lz, d, cos, i, m, radius, pw)
     norm = np.linalg.norm(hist, axis=1)
     valid &= norm > 0
     hist[valid] /= norm[valid, None]
@@ -421,7 +454,9 @@ def shot_lrf(vertices: np.ndarray, radius: float, min_neighbors: int = 5) -> Loc
 
 def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
          normals: np.ndarray | None = None, min_neighbors: int = 5, *,
-         return_valid: bool = False, out: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+         return_valid: bool = False, out: np.ndarray | None = None,
+         point_weights: np.ndarray | None = None,
+         centers: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """SHOT descriptor of every vertex, with all mesh vertices as support.
 
     Args:
@@ -437,6 +472,13 @@ def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
         return_valid: also return the validity mask.
         out: optional (n, 352) float64 C-contiguous array to write the
             descriptors into (e.g. memory shared with another process).
+        point_weights: optional (n,) float >= 0, each vertex's share of the
+            surface (e.g. its lumped area): its votes in the LRF and the
+            histograms are scaled by it, so the descriptor estimates the
+            surface integral whatever the sampling. None: every vertex
+            counts 1 (PCL).
+        centers: optional (c,) int vertices whose descriptors are computed
+            (all vertices stay support points); the rows are then (c, 352).
 
     Returns:
         (n, 352) float64 descriptors (``out`` when given), each valid row with unit L2 norm;
@@ -449,13 +491,15 @@ def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
         ValueError: non-positive/non-finite radius, min_neighbors < 2.
     """
     desc, valid = multiscale_shot(vertices, faces, [radius], normals, min_neighbors,
-                                  return_valid=True, out=out)
+                                  return_valid=True, out=out, point_weights=point_weights,
+                                  centers=centers)
     return (desc, valid) if return_valid else desc
 
 
 def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Sequence[float],
                     normals: np.ndarray | None = None, min_neighbors: int = 5, *,
                     return_valid: bool = False, out: np.ndarray | None = None,
+                    point_weights: np.ndarray | None = None, centers: np.ndarray | None = None,
                     ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """SHOT at several radii, concatenated: (n, 352 * len(radii)).
 
@@ -465,7 +509,8 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
     when degenerate at that radius.
 
     Args:
-        vertices, faces, normals, min_neighbors: as in ``shot``.
+        vertices, faces, normals, min_neighbors, point_weights, centers: as in ``shot``
+            (with ``centers``, n below is its length).
         radii: one or more radii > 0.
         return_valid: also return the (n,) bool mask of rows valid at every
             radius.
@@ -482,7 +527,9 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
     k = _check_min_neighbors(min_neighbors)
     nrm = _unit_normals(v, faces, normals)
     normal_ok = np.any(nrm != 0, axis=1)
-    n = len(v)
+    pw = _check_point_weights(point_weights, len(v))
+    rows = np.arange(len(v)) if centers is None else _check_centers(centers, len(v))
+    n = len(rows)
     shape = (n, SHOT_DIM * len(rs))
     if out is None:
         out = np.empty(shape)  # every row is written below (degenerate ones as zeros)
@@ -491,42 +538,60 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
                          f"got {out.dtype} {out.shape}")
     valid = np.ones(n, dtype=bool)
     rmax = max(rs)
-    for start, stop, i, j, d in _pair_chunks(v, rmax):
+    for start, stop, i, j, d in _pair_chunks(v, rmax, None if centers is None else rows):
         for s, r in enumerate(rs):
             if r < rmax:
                 keep = d <= r
                 bi, bj, bd = i[keep], j[keep], d[keep]
             else:
                 bi, bj, bd = i, j, d
-            hist, ok = _shot_block(v, nrm, normal_ok, start, stop, bi, bj, bd, r, k)
+            hist, ok = _shot_block(v, nrm, normal_ok, rows[start:stop], bi, bj, bd, r, k, pw)
             out[start:stop, s * SHOT_DIM:(s + 1) * SHOT_DIM] = hist
             valid[start:stop] &= ok
     return (out, valid) if return_valid else out
 
 
-#: Meshes with more vertices get SHOT on a decimated copy of this many vertices (see :func:`sampled_shot`).
-SHOT_SAMPLE_POINTS = 20_000
+#: Mean vertex spacing, as a fraction of the SHOT radius, below which a mesh gets SHOT on a decimated
+#: copy (see :func:`sampled_shot`): the radius over 4 sqrt(2), a support of about 100 vertices
+#: (a 20,000-vertex full shape at the default radius of 0.04 sqrt(area)).
+SHOT_SAMPLE_SPACINGS = 4.0 * np.sqrt(2.0)
 
 
-def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, max_points: int = SHOT_SAMPLE_POINTS,
+def shot_sample_count(vertices: np.ndarray, faces: np.ndarray, radius: float,
+                      spacings: float = SHOT_SAMPLE_SPACINGS) -> int:
+    """The vertex count at which a mesh's mean spacing ``sqrt(area / n)`` is ``radius / spacings``.
+
+    It depends on the surface's area, not on its triangulation, so a part
+    and the full shape it was cut from (or any two meshes of one surface)
+    get copies of the same density.
+    """
+    area = surface_area(vertices, faces)
+    return max(1, int(round(area * (spacings / radius) ** 2)))
+
+
+def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, spacings: float = SHOT_SAMPLE_SPACINGS,
                  *, out: np.ndarray | None = None) -> np.ndarray:
-    """SHOT whose cost stops growing with the mesh: computed on a copy of at most ``max_points`` vertices.
+    """SHOT whose cost stops growing with the mesh's density: computed on a copy of a fixed spacing.
 
     The radius is a fixed fraction of the shape, so on a dense mesh every
     support holds more neighbours and plain :func:`shot` grows with the
-    square of the density. Beyond ``max_points`` vertices the mesh is
-    decimated (quadric edge collapse, Open3D) to about ``max_points``
-    vertices, SHOT is computed there, and every vertex takes the descriptor
-    of its nearest decimated vertex. A decimated mesh, not a random sample
-    of the vertices: SHOT's histograms count neighbours, and a random
-    sample's clumps and gaps make them much noisier than the evenly spread
-    vertices of a mesh of the same size. The descriptors vary on the scale
-    of the radius, far above the decimated spacing, so the nearest-vertex
-    carry loses little. Smaller meshes get plain :func:`shot`.
+    square of the density. A mesh with more vertices than
+    :func:`shot_sample_count` (spacing ``radius / spacings``) is decimated
+    (quadric edge collapse, Open3D) to that count, SHOT is computed there,
+    and every vertex takes the descriptor of its nearest decimated vertex.
+    The count comes from the area, so both shapes of a match are sampled
+    alike whatever their own vertex counts (a part decimated to the full
+    shape's vertex count would be several times denser than it, and SHOT
+    counts neighbours). On the copy every neighbour votes with its vertex
+    area (``point_weights``): decimation keeps more vertices where the
+    surface bends, and unweighted votes would measure that sampling instead
+    of the surface. A decimated mesh, not a random sample of the vertices:
+    a random sample's clumps and gaps make the histograms much noisier.
+    Smaller meshes get plain :func:`shot` (every vertex counts 1).
 
     Args:
         vertices: (n, 3) float; faces: (m, 3) int; radius: support radius (units of ``vertices``).
-        max_points: the decimated vertex count.
+        spacings: the copy's mean vertex spacing is ``radius / spacings``.
         out: optional (n, 352) float64 C-contiguous array to write into.
 
     Returns:
@@ -537,14 +602,21 @@ def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, max_poi
     v = _check_vertices(vertices)
     n = len(v)
     f = _check_faces(faces, n)
-    if n <= max_points:
-        return shot(v, f, radius, out=out)
+    r = _check_radius(radius)
+    if not np.isfinite(spacings) or spacings <= 0:
+        raise ValueError(f"spacings must be finite and > 0, got {spacings!r}")
+    count = shot_sample_count(v, f, r, spacings)
+    if n <= count:
+        return shot(v, f, r, out=out)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
-    coarse = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * max_points)
-    coarse_v, coarse_f = np.asarray(coarse.vertices), np.asarray(coarse.triangles).astype(np.int64)
+    coarse = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * count)
+    coarse_f = np.asarray(coarse.triangles).astype(np.int64)
     used = np.unique(coarse_f)  # decimation can leave unreferenced vertices behind
-    desc = shot(coarse_v, coarse_f, radius)[used]
-    _, nearest = cKDTree(coarse_v[used]).query(v)
+    renumber = np.zeros(len(coarse.vertices), dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    coarse_v, coarse_f = np.asarray(coarse.vertices)[used], renumber[coarse_f]
+    desc = shot(coarse_v, coarse_f, r, point_weights=vertex_areas(coarse_v, coarse_f))
+    _, nearest = cKDTree(coarse_v).query(v)
     if out is None:
         return desc[nearest]
     if out.shape != (n, SHOT_DIM) or out.dtype != np.float64 or not out.flags.c_contiguous:

@@ -11,9 +11,18 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from data_tools.shapes import ridged_sphere
-from scanmatch.descriptors import SHOT_DIM, multiscale_shot, shot, shot_lrf, shot_radius
+from scanmatch.descriptors import (
+    SHOT_DIM,
+    SHOT_SAMPLE_SPACINGS,
+    multiscale_shot,
+    sampled_shot,
+    shot,
+    shot_lrf,
+    shot_radius,
+    shot_sample_count,
+)
 from scanmatch.errors import InputError
-from scanmatch.mesh import surface_area, vertex_normals
+from scanmatch.mesh import subdivide, surface_area, vertex_normals
 
 # ------------------------------------------------------------------ meshes
 
@@ -351,3 +360,74 @@ def test_bad_parameters_raise_value_error(bumpy, call):
     v, f = bumpy
     with pytest.raises(ValueError):
         call(v, f)
+
+
+# ------------------------------------------------- weights, centres, dense meshes
+
+def test_point_weights_split_a_point_into_two_halves(bumpy):
+    """A neighbour listed twice at half weight each votes exactly as it did once: weighted
+    votes measure the surface, not how often it is sampled. Unweighted votes do not."""
+    v, f = bumpy
+    radius = shot_radius(v, f)
+    normals = vertex_normals(v, f)
+    twice = np.arange(0, len(v), 3)  # every third vertex duplicated in place
+    v2 = np.vstack([v, v[twice]])
+    n2 = np.vstack([normals, normals[twice]])
+    weights = np.ones(len(v2))
+    weights[twice] = 0.5
+    weights[len(v):] = 0.5
+    ref = shot(v, None, radius, normals=normals)
+    got = shot(v2, None, radius, normals=n2, point_weights=weights)[:len(v)]
+    # The duplicates' own rows see their twin at distance 0 (dropped), so compare the originals.
+    np.testing.assert_allclose(got, ref, atol=1e-10)
+    unweighted = shot(v2, None, radius, normals=n2)[:len(v)]
+    assert np.abs(unweighted - ref).max() > 1e-3
+    # Constant weights are no weights at all (the descriptor is normalised).
+    np.testing.assert_allclose(shot(v, f, radius, point_weights=np.full(len(v), 7.0)), shot(v, f, radius),
+                               atol=1e-12)
+
+
+def test_centers_are_rows_of_the_full_field(bumpy):
+    v, f = bumpy
+    radius = shot_radius(v, f)
+    centers = np.array([5, 0, 17, 2000, 17])
+    np.testing.assert_allclose(shot(v, f, radius, centers=centers), shot(v, f, radius)[centers], atol=1e-12)
+    with pytest.raises(InputError):
+        shot(v, f, radius, centers=np.array([len(v)]))
+
+
+def test_sample_count_follows_the_area_not_the_vertices(bumpy):
+    """The decimated copy's density is set by the radius: a mesh subdivided (same surface, 4x the
+    vertices) gets the same count, and a part of a shape gets its share of the shape's count."""
+    v, f = bumpy
+    radius = shot_radius(v, f)
+    whole = shot_sample_count(v, f, radius)
+    assert shot_sample_count(*subdivide(v, f, 1), radius) == whole
+    keep = v[f].mean(axis=1)[:, 2] > 0  # the upper half of the faces
+    half = f[keep]
+    share = surface_area(v, half) / surface_area(v, f)
+    assert abs(shot_sample_count(v, half, radius) / whole - share) < 0.01
+    assert whole == round(surface_area(v, f) * (SHOT_SAMPLE_SPACINGS / radius) ** 2)
+
+
+def test_sampled_shot_small_mesh_is_plain_and_dense_part_agrees_with_dense_whole(bumpy):
+    """Below its sample count a mesh gets plain SHOT. A 16x subdivided shape and a part cut from it
+    (different vertex counts, decimated separately) get, away from the cut, descriptors that agree
+    at the shared vertices; a wrong carry or a copy of the wrong density would scatter them."""
+    v, f = bumpy
+    radius = shot_radius(v, f)
+    assert len(v) <= shot_sample_count(v, f, radius)
+    np.testing.assert_array_equal(sampled_shot(v, f, radius), shot(v, f, radius))
+    fine_v, fine_f = subdivide(v, f, 2)
+    keep = fine_v[fine_f].mean(axis=1)[:, 2] > -0.2
+    used = np.unique(fine_f[keep])
+    renumber = np.full(len(fine_v), -1)
+    renumber[used] = np.arange(len(used))
+    part_v, part_f = fine_v[used], renumber[fine_f[keep]]
+    assert len(fine_v) > shot_sample_count(fine_v, fine_f, radius)
+    assert len(part_v) > shot_sample_count(part_v, part_f, radius)
+    whole, part = sampled_shot(fine_v, fine_f, radius), sampled_shot(part_v, part_f, radius)
+    inner = used[fine_v[used][:, 2] > -0.2 + 1.5 * radius]
+    cosine = np.einsum("ij,ij->i", whole[inner], part[renumber[inner]])
+    assert np.median(cosine) > 0.85
+    assert np.median(np.einsum("ij,ij->i", whole[inner], np.roll(part[renumber[inner]], 500, axis=0))) < 0.6
