@@ -167,13 +167,6 @@ def _check_point_weights(point_weights: np.ndarray | None, n: int) -> np.ndarray
     return w
 
 
-def _check_centers(centers: np.ndarray, n: int) -> np.ndarray:
-    c = np.asarray(centers)
-    if c.ndim != 1 or not np.issubdtype(c.dtype, np.integer) or (c.size and (c.min() < 0 or c.max() >= n)):
-        raise InputError(f"centers must be a 1-D array of vertex indices in [0, {n}), got {c.dtype} {c.shape}")
-    return c.astype(np.int64)
-
-
 # ------------------------------------------------------------------ radius
 
 def shot_radius(vertices: np.ndarray, faces: np.ndarray, relative: float | None = None, *,
@@ -227,27 +220,24 @@ def shot_radius(vertices: np.ndarray, faces: np.ndarray, relative: float | None 
 
 # ------------------------------------------------------------ neighbourhoods
 
-def _pair_chunks(vertices: np.ndarray, radius: float, centers: np.ndarray | None = None,
+def _pair_chunks(vertices: np.ndarray, radius: float,
                  chunk_pairs: int = _CHUNK_PAIRS) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
-    """Yield ``(start, stop, i, j, d)``: all pairs with ``0 < |c_i - v_j| <= radius``.
+    """Yield ``(start, stop, i, j, d)``: all pairs with ``0 < |v_i - v_j| <= radius``.
 
-    The centres ``c`` are ``vertices[centers]`` (default: every vertex);
-    ``i`` is local to the chunk of centres ``[start, stop)``, ``j`` a global
-    vertex. Coincident points (``d == 0``, the point itself included) are
-    dropped, as in PCL. ``sparse_distance_matrix`` between two trees is the
-    fastest flat-pair query scipy offers (~3x faster than
-    ``query_ball_point`` lists).
+    ``i`` is local to the chunk of points ``[start, stop)``, ``j`` global.
+    Coincident points (``d == 0``, the point itself included) are dropped, as
+    in PCL. ``sparse_distance_matrix`` between two trees is the fastest
+    flat-pair query scipy offers (~3x faster than ``query_ball_point`` lists).
     """
+    n = len(vertices)
     tree = cKDTree(vertices)
-    points = vertices if centers is None else vertices[centers]
-    n = len(points)
     # Chunk size from the neighbour count of an evenly spaced sample.
-    sample = points[:: max(1, n // 256)]
+    sample = vertices[:: max(1, n // 256)]
     mean_count = max(1.0, float(tree.query_ball_point(sample, radius, return_length=True).mean()))
     chunk = int(np.clip(chunk_pairs / mean_count, 64, 1 << 15))
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
-        sub = tree if (centers is None and start == 0 and stop == n) else cKDTree(points[start:stop])
+        sub = tree if (start == 0 and stop == n) else cKDTree(vertices[start:stop])
         s = sub.sparse_distance_matrix(tree, radius, output_type="ndarray")
         keep = s["v"] > 0
         yield (start, stop, s["i"][keep].astype(np.int64), s["j"][keep].astype(np.int64),
@@ -395,12 +385,12 @@ def _histograms(lx: np.ndarray, ly: np.ndarray, lz: np.ndarray, d: np.ndarray,
 
 
 def _shot_block(vertices: np.ndarray, normals: np.ndarray, normal_ok: np.ndarray,
-                centre: np.ndarray, i: np.ndarray, j: np.ndarray, d: np.ndarray,
+                start: int, stop: int, i: np.ndarray, j: np.ndarray, d: np.ndarray,
                 radius: float, min_neighbors: int,
                 point_weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised descriptors (m, 352) and validity (m,) of the m vertices ``centre`` (m,) int."""
-    m = len(centre)
-    diff = _rows_of(vertices, j) - _rows_of(vertices, centre[i])
+    """Normalised descriptors (m, 352) and validity (m,) of points ``start..stop-1``."""
+    m = stop - start
+    diff = _rows_of(vertices, j) - _rows_of(vertices, start + i)
     pw = None if point_weights is None else point_weights[j]
     frames, _, valid, lx, lz = _lrf(diff, d, i, m, radius, min_neighbors, pw)
     use = valid[i] & normal_ok[j]  # neighbours without a normal cannot vote
@@ -455,8 +445,7 @@ def shot_lrf(vertices: np.ndarray, radius: float, min_neighbors: int = 5) -> Loc
 def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
          normals: np.ndarray | None = None, min_neighbors: int = 5, *,
          return_valid: bool = False, out: np.ndarray | None = None,
-         point_weights: np.ndarray | None = None,
-         centers: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+         point_weights: np.ndarray | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """SHOT descriptor of every vertex, with all mesh vertices as support.
 
     Args:
@@ -477,8 +466,6 @@ def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
             histograms are scaled by it, so the descriptor estimates the
             surface integral whatever the sampling. None: every vertex
             counts 1 (PCL).
-        centers: optional (c,) int vertices whose descriptors are computed
-            (all vertices stay support points); the rows are then (c, 352).
 
     Returns:
         (n, 352) float64 descriptors (``out`` when given), each valid row with unit L2 norm;
@@ -491,15 +478,14 @@ def shot(vertices: np.ndarray, faces: np.ndarray | None, radius: float,
         ValueError: non-positive/non-finite radius, min_neighbors < 2.
     """
     desc, valid = multiscale_shot(vertices, faces, [radius], normals, min_neighbors,
-                                  return_valid=True, out=out, point_weights=point_weights,
-                                  centers=centers)
+                                  return_valid=True, out=out, point_weights=point_weights)
     return (desc, valid) if return_valid else desc
 
 
 def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Sequence[float],
                     normals: np.ndarray | None = None, min_neighbors: int = 5, *,
                     return_valid: bool = False, out: np.ndarray | None = None,
-                    point_weights: np.ndarray | None = None, centers: np.ndarray | None = None,
+                    point_weights: np.ndarray | None = None,
                     ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """SHOT at several radii, concatenated: (n, 352 * len(radii)).
 
@@ -509,8 +495,7 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
     when degenerate at that radius.
 
     Args:
-        vertices, faces, normals, min_neighbors, point_weights, centers: as in ``shot``
-            (with ``centers``, n below is its length).
+        vertices, faces, normals, min_neighbors, point_weights: as in ``shot``.
         radii: one or more radii > 0.
         return_valid: also return the (n,) bool mask of rows valid at every
             radius.
@@ -527,9 +512,8 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
     k = _check_min_neighbors(min_neighbors)
     nrm = _unit_normals(v, faces, normals)
     normal_ok = np.any(nrm != 0, axis=1)
-    pw = _check_point_weights(point_weights, len(v))
-    rows = np.arange(len(v)) if centers is None else _check_centers(centers, len(v))
-    n = len(rows)
+    n = len(v)
+    pw = _check_point_weights(point_weights, n)
     shape = (n, SHOT_DIM * len(rs))
     if out is None:
         out = np.empty(shape)  # every row is written below (degenerate ones as zeros)
@@ -538,14 +522,14 @@ def multiscale_shot(vertices: np.ndarray, faces: np.ndarray | None, radii: Seque
                          f"got {out.dtype} {out.shape}")
     valid = np.ones(n, dtype=bool)
     rmax = max(rs)
-    for start, stop, i, j, d in _pair_chunks(v, rmax, None if centers is None else rows):
+    for start, stop, i, j, d in _pair_chunks(v, rmax):
         for s, r in enumerate(rs):
             if r < rmax:
                 keep = d <= r
                 bi, bj, bd = i[keep], j[keep], d[keep]
             else:
                 bi, bj, bd = i, j, d
-            hist, ok = _shot_block(v, nrm, normal_ok, rows[start:stop], bi, bj, bd, r, k, pw)
+            hist, ok = _shot_block(v, nrm, normal_ok, start, stop, bi, bj, bd, r, k, pw)
             out[start:stop, s * SHOT_DIM:(s + 1) * SHOT_DIM] = hist
             valid[start:stop] &= ok
     return (out, valid) if return_valid else out

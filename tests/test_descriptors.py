@@ -387,15 +387,6 @@ def test_point_weights_split_a_point_into_two_halves(bumpy):
                                atol=1e-12)
 
 
-def test_centers_are_rows_of_the_full_field(bumpy):
-    v, f = bumpy
-    radius = shot_radius(v, f)
-    centers = np.array([5, 0, 17, 2000, 17])
-    np.testing.assert_allclose(shot(v, f, radius, centers=centers), shot(v, f, radius)[centers], atol=1e-12)
-    with pytest.raises(InputError):
-        shot(v, f, radius, centers=np.array([len(v)]))
-
-
 def test_sample_count_follows_the_area_not_the_vertices(bumpy):
     """The decimated copy's density is set by the radius: a mesh subdivided (same surface, 4x the
     vertices) gets the same count, and a part of a shape gets its share of the shape's count."""
