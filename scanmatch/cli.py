@@ -163,7 +163,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "scaling" and args.methods:
         from .comparison import parse_methods, runtime_curve
 
-        runtime_curve(args.data, args.out, parse_methods(args.methods), _match_options(args))
+        runtime_curve(args.data, args.out, parse_methods(args.methods), _match_options(args), args.shapes)
         return 0
     if args.suite == "shrec16-partial" and args.methods:
         from .comparison import compare_methods, parse_methods, shrec16_scored_pairs
@@ -408,6 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--methods", help="shrec16-partial, part-to-part: compare these methods (comma-separated, "
                                      "e.g. fspm,pfm,jad,fmap) on the same pairs, scored alike; scaling: "
                                      "their runtime against the vertex count (Figure 13)")
+    b.add_argument("--shapes", nargs="+", default=None, metavar="SET/SHAPE",
+                   help="scaling --methods: these SHREC'16 parts (e.g. holes/holes_dog_shape_1; default "
+                        "cuts/cuts_david_shape_1)")
     b.add_argument("--stride", type=int, default=1,
                    help="every STRIDE-th shape of each set only (a spread-out subset for slow methods)")
     b.add_argument("--pose-seed", type=int, default=0,

@@ -13,9 +13,10 @@ which forgives it), the flipped shapes and the time per pair.
 from __future__ import annotations
 
 import dataclasses
+import re
 import statistics
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -290,17 +291,24 @@ RUNTIME_LEVELS = (0, 1, 2)
 RUNTIME_MAX_LEVEL = {"pfm": 1}
 
 
-def runtime_curve(data: str | None, out: str, methods: list[str], options: MatchOptions) -> dict:
+#: The SHREC'16 shapes of the runtime curve by default (paths under the data folder, without ``.off``).
+RUNTIME_SHAPES = ("cuts/cuts_david_shape_1",)
+
+
+def runtime_curve(data: str | None, out: str, methods: list[str], options: MatchOptions,
+                  shapes: Sequence[str] | None = None) -> dict:
     """Figure 13: each method's time per match against the vertex count, with the accuracy kept.
 
-    The SHREC'16 pair cuts_david_shape_1 -> david, loop-midpoint subdivided
-    0, 1 and 2 times (10k to 160k vertices: only the vertex count changes,
-    and the original vertices keep their indices). Every match is a fresh
-    :func:`~scanmatch.matching.match_partial` without the eigenbasis cache,
-    timed per stage. Its error is measured on the original part vertices,
-    each matched full vertex taken to its nearest original one, so every
-    level is scored on the same ground truth. Writes ``runtime.json`` and
-    ``runtime.png`` into ``out``.
+    Each SHREC'16 pair of ``shapes`` (default :data:`RUNTIME_SHAPES`; e.g.
+    ``holes/holes_dog_shape_1``) against its null shape, loop-midpoint
+    subdivided 0, 1 and 2 times (10k to 160k vertices: only the vertex
+    count changes, and the original vertices keep their indices). Every
+    match is a fresh :func:`~scanmatch.matching.match_partial` without the
+    eigenbasis cache, timed per stage. Its error is measured on the original
+    part vertices, each matched full vertex taken to its nearest original
+    one, so every level is scored on the same ground truth (the ground truth
+    itself, carried to the nearest fine vertex, scores as it does at 10k).
+    Writes ``runtime.json`` and ``runtime.png`` into ``out``.
     """
     from scipy.spatial import cKDTree
 
@@ -308,39 +316,51 @@ def runtime_curve(data: str | None, out: str, methods: list[str], options: Match
     from .mesh import subdivide
 
     folder = Path(data) if data else None
-    if folder is None or not (folder / "null" / "david.off").is_file():
-        raise InputError("--data is required for scaling (the SHREC'16 partial folder, holding null/david.off)")
-    part_path = folder / "cuts" / "cuts_david_shape_1.off"
-    part, full = io.read_mesh(part_path), io.read_mesh(folder / "null" / "david.off")
-    score = barycentric_scorer(ev.cached_geodesic_matrix(full.vertices, full.faces), full,
-                               io.read_baryc_gt(part_path.with_suffix(".baryc_gt")),
-                               io.read_baryc_gt(part_path.with_suffix(".baryc_gt_sym")))
-    R, t = _rigid_motion(0)
+    if folder is None or not (folder / "null").is_dir():
+        raise InputError("--data is required for scaling (the SHREC'16 partial folder, holding null/)")
     rows = []
-    for level in RUNTIME_LEVELS:
-        fine_part = Mesh(*subdivide(part.vertices @ R.T + t, part.faces, level), name=f"part-x{4 ** level}")
-        fine_full = Mesh(*subdivide(full.vertices, full.faces, level), name=f"david-x{4 ** level}")
+    summary: dict = {"pairs": []}
+    for shape in shapes or RUNTIME_SHAPES:
+        part_path = folder / f"{shape}.off"
+        match = re.match(r"(cuts|holes)_(\w+?)_shape_\d+$", part_path.stem)
+        if not part_path.is_file() or not match:
+            raise InputError(f"{part_path}: not a SHREC'16 partial shape (e.g. cuts/cuts_david_shape_1)")
+        null_path = folder / "null" / f"{match.group(2)}.off"
+        part, full = io.read_mesh(part_path), io.read_mesh(null_path)
+        score = barycentric_scorer(ev.cached_geodesic_matrix(full.vertices, full.faces), full,
+                                   io.read_baryc_gt(part_path.with_suffix(".baryc_gt")),
+                                   io.read_baryc_gt(part_path.with_suffix(".baryc_gt_sym")))
+        pair = f"{part_path.stem} -> {null_path.stem}"
+        summary["pairs"].append(pair)
+        R, t = _rigid_motion(0)
         original = cKDTree(full.vertices)
+        for level in RUNTIME_LEVELS:
+            fine_part = Mesh(*subdivide(part.vertices @ R.T + t, part.faces, level), name=f"part-x{4 ** level}")
+            fine_full = Mesh(*subdivide(full.vertices, full.faces, level), name=f"{null_path.stem}-x{4 ** level}")
+            for method in methods:
+                if level > RUNTIME_MAX_LEVEL.get(method, max(RUNTIME_LEVELS)):
+                    continue
+                result = match_partial(fine_part, fine_full, dataclasses.replace(options, method=method, cache=False))
+                _, on_original = original.query(fine_full.vertices[result.map[:part.n_vertices]])
+                direct, forgiven, _ = score(on_original)
+                row = {"pair": pair, "method": method, "vertices_full": fine_full.n_vertices,
+                       "vertices_partial": fine_part.n_vertices,
+                       "error_direct_x100": round(100 * float(np.nanmean(direct)), 2),
+                       "error_x100": round(100 * float(np.nanmean(forgiven)), 2),
+                       **{f"{key}_s": round(value, 3) for key, value in result.timings.items()}}
+                rows.append(row)
+                print(f"{part_path.stem} {method:9s} {row['vertices_full']:7d} vertices: total {row['total_s']:.2f} s, "
+                      f"descriptors {row.get('descriptors_s', 0):.2f} s, solver+refine "
+                      f"{row.get('solver_s', 0) + row.get('refine_s', 0):.2f} s, map {row.get('map_s', 0):.2f} s, "
+                      f"error {row['error_x100']:.2f} (direct {row['error_direct_x100']:.2f})", flush=True)
         for method in methods:
-            if level > RUNTIME_MAX_LEVEL.get(method, max(RUNTIME_LEVELS)):
-                continue
-            result = match_partial(fine_part, fine_full, dataclasses.replace(options, method=method, cache=False))
-            _, on_original = original.query(fine_full.vertices[result.map[:part.n_vertices]])
-            direct, forgiven, _ = score(on_original)
-            row = {"method": method, "vertices_full": fine_full.n_vertices, "vertices_partial": fine_part.n_vertices,
-                   "error_direct_x100": round(100 * float(np.nanmean(direct)), 2),
-                   "error_x100": round(100 * float(np.nanmean(forgiven)), 2),
-                   **{f"{key}_s": round(value, 3) for key, value in result.timings.items()}}
-            rows.append(row)
-            print(f"{method:9s} {row['vertices_full']:7d} vertices: total {row['total_s']:.2f} s, descriptors "
-                  f"{row.get('descriptors_s', 0):.2f} s, solver+refine "
-                  f"{row.get('solver_s', 0) + row.get('refine_s', 0):.2f} s, map {row.get('map_s', 0):.2f} s, "
-                  f"error {row['error_x100']:.2f} (direct {row['error_direct_x100']:.2f})", flush=True)
-    summary = {"pair": "cuts_david_shape_1 -> david", "rows": rows}
-    for method in methods:
-        mine = [r for r in rows if r["method"] == method]
-        if len(mine) > 1:
-            summary[f"{method}_total_ratio"] = round(mine[-1]["total_s"] / mine[0]["total_s"], 2)
+            mine = [r for r in rows if r["method"] == method and r["pair"] == pair]
+            if len(mine) > 1:
+                ratio = round(mine[-1]["total_s"] / mine[0]["total_s"], 2)
+                summary.setdefault("total_ratios", {}).setdefault(pair, {})[method] = ratio
+                summary.setdefault(f"{method}_total_ratio", ratio)  # the first pair's
+    summary["pair"] = summary["pairs"][0] if len(summary["pairs"]) == 1 else ", ".join(summary["pairs"])
+    summary["rows"] = rows
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     io.write_json(out_dir / "runtime.json", summary)
@@ -356,14 +376,18 @@ def _plot_runtime(rows: list[dict], methods: list[str], path: Path) -> None:
     fig = Figure(figsize=(5.0, 4.0), dpi=150)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    for method in methods:
-        mine = [r for r in rows if r["method"] == method]
-        ax.plot([r["vertices_full"] for r in mine], [r["total_s"] for r in mine], marker="o", label=f"{method} total")
-        ax.plot([r["vertices_full"] for r in mine], [r.get("solver_s", 0) + r.get("refine_s", 0) for r in mine],
-                marker="x", linestyle="--", label=f"{method} solver + refinement")
+    pairs = list(dict.fromkeys(r["pair"] for r in rows))
+    for pair in pairs:
+        for method in methods:
+            mine = [r for r in rows if r["method"] == method and r["pair"] == pair]
+            name = method if len(pairs) == 1 else f"{pair.split(' ')[0]} {method}"
+            ax.plot([r["vertices_full"] for r in mine], [r["total_s"] for r in mine], marker="o",
+                    label=f"{name} total")
+            ax.plot([r["vertices_full"] for r in mine], [r.get("solver_s", 0) + r.get("refine_s", 0) for r in mine],
+                    marker="x", linestyle="--", label=f"{name} solver + refinement")
     ax.set_xlabel("vertices (full shape)")
     ax.set_ylabel("seconds per match")
-    ax.set_title("Runtime against vertex count (SHREC'16 david)")
+    ax.set_title("Runtime against vertex count (SHREC'16)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize="small")
     fig.tight_layout()
