@@ -564,9 +564,7 @@ def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, spacing
     (quadric edge collapse, Open3D) to that count, SHOT is computed there,
     and every vertex takes the descriptor of its nearest decimated vertex.
     The count comes from the area, so both shapes of a match are sampled
-    alike whatever their own vertex counts (a part decimated to the full
-    shape's vertex count would be several times denser than it, and SHOT
-    counts neighbours). On the copy every neighbour votes with its vertex
+    alike whatever their own vertex counts. On the copy every neighbour votes with its vertex
     area (``point_weights``): decimation keeps more vertices where the
     surface bends, and unweighted votes would measure that sampling instead
     of the surface. A decimated mesh, not a random sample of the vertices:
