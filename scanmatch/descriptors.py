@@ -562,7 +562,8 @@ def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, spacing
     square of the density. A mesh with more vertices than
     :func:`shot_sample_count` (spacing ``radius / spacings``) is decimated
     (quadric edge collapse, Open3D) to that count, SHOT is computed there,
-    and every vertex takes the descriptor of its nearest decimated vertex.
+    and every vertex takes the inverse-distance blend of its 4 nearest
+    decimated vertices' descriptors (renormalised).
     The count comes from the area, so both shapes of a match are sampled
     alike whatever their own vertex counts. On the copy every neighbour votes with its vertex
     area (``point_weights``): decimation keeps more vertices where the
@@ -598,11 +599,32 @@ def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, spacing
     renumber[used] = np.arange(len(used))
     coarse_v, coarse_f = np.asarray(coarse.vertices)[used], renumber[coarse_f]
     desc = shot(coarse_v, coarse_f, r, point_weights=vertex_areas(coarse_v, coarse_f))
-    _, nearest = cKDTree(coarse_v).query(v)
+    carried = _interpolated(desc, coarse_v, v)
     if out is None:
-        return desc[nearest]
+        return carried
     if out.shape != (n, SHOT_DIM) or out.dtype != np.float64 or not out.flags.c_contiguous:
         raise ValueError(f"out must be a C-contiguous float64 array of shape {(n, SHOT_DIM)}, "
                          f"got {out.dtype} {out.shape}")
-    np.take(desc, nearest, axis=0, out=out)
+    out[:] = carried
     return out
+
+
+#: Copy vertices each vertex's descriptor is interpolated from (see :func:`_interpolated`).
+CARRY_NEIGHBOURS = 4
+
+
+def _interpolated(desc: np.ndarray, points: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(t, q) rows of ``desc`` (s, q) at ``points`` (s, 3) carried to ``targets`` (t, 3): inverse-distance
+    weights over the nearest :data:`CARRY_NEIGHBOURS` points, rows renormalised (zero stays zero).
+
+    A blend rather than the nearest row: the nearest row is constant over each copy vertex's cell
+    and jumps between cells, while the field it samples varies continuously.
+    """
+    k = min(CARRY_NEIGHBOURS, len(points))
+    dist, idx = cKDTree(points).query(targets, k=k)
+    dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
+    w = 1.0 / np.maximum(dist, 1e-12 * max(float(dist.max()), 1e-300))
+    w /= w.sum(axis=1, keepdims=True)
+    blend = np.einsum("tk,tkq->tq", w, desc[idx])
+    norm = np.linalg.norm(blend, axis=1, keepdims=True)
+    return np.divide(blend, norm, out=np.zeros_like(blend), where=norm > 0)

@@ -422,3 +422,17 @@ def test_sampled_shot_small_mesh_is_plain_and_dense_part_agrees_with_dense_whole
     cosine = np.einsum("ij,ij->i", whole[inner], part[renumber[inner]])
     assert np.median(cosine) > 0.85
     assert np.median(np.einsum("ij,ij->i", whole[inner], np.roll(part[renumber[inner]], 500, axis=0))) < 0.6
+
+
+def test_carry_interpolates_between_copy_vertices():
+    """On a copy vertex the carried row is that vertex's; halfway between two (the other
+    neighbours far off) it is their normalised mean."""
+    from scanmatch.descriptors import _interpolated
+
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 50.0, 0], [0, 0, 50.0], [50.0, 50, 50]])
+    desc = np.zeros((5, 3))
+    desc[0, 0] = desc[1, 1] = desc[2, 2] = desc[3, 2] = 1.0
+    got = _interpolated(desc, points, np.array([[0.0, 0, 0], [0.5, 0, 0]]))
+    np.testing.assert_allclose(got[0], desc[0], atol=1e-9)
+    np.testing.assert_allclose(got[1][:2], [np.sqrt(0.5), np.sqrt(0.5)], atol=0.02)
+    assert np.linalg.norm(got[1]) == pytest.approx(1.0)
