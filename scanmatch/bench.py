@@ -27,7 +27,7 @@ from .errors import InputError
 from .matching import MatchOptions, match_partial
 from .mesh import Mesh, random_rigid_motion, subdivide, surface_area
 
-TIMING_KEYS = ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "total")
+TIMING_KEYS = ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "zoom", "total")
 
 
 def write_rows_csv(path: Path, rows: list[dict]) -> None:

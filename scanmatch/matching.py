@@ -72,15 +72,16 @@ class MatchResult:
     """Output of :func:`match_partial`.
 
     Attributes:
-        map: (p,) int64, for each partial vertex the matched full vertex.
-        Q: (k, r) float final basis transform.
+        map: (p,) int64, for each partial vertex the matched full vertex
+            (with ``zoom_k``: the winner's map after :func:`slanted_zoomout`).
+        Q: (k, r) float final basis transform (the winner's, before any ZoomOut).
         k, rank: basis size and reduced rank.
         iterations: MADMM iterations of the descriptor solve (all starts).
         refine_iterations: MADMM iterations over all refinement rounds.
         objective: eq. 14 objective (descriptor data term) of the chosen
             candidate's final Q (the selection criterion of ``pick="objective"``).
         timings: plain dict of seconds per stage (laplacian, eigen,
-            descriptors, prepare, orientation, solver, refine, map, total).
+            descriptors, prepare, orientation, solver, refine, map, zoom, total).
         candidates, candidate_objectives: every candidate's final Q, in the
             order seeds at k, then seeds at each coarse size, and its
             objective (for diagnosing the pick); ``chosen`` indexes the winner.
@@ -158,6 +159,9 @@ class PreparedShape:
     # As the full shape of a match: its orientation term's (q, m) directions and (m, k, k) operators by m,
     # built on first use (a template's serve every scan matched to it: see scanmatch.template_cache).
     orientation_operators: dict = field(default_factory=dict)
+    # As the full shape of a match with zoom_k: its larger eigenbasis for the final map's ZoomOut, built on
+    # first use (a separate solve: the first k eigenvectors of a larger one differ by round-off and sign).
+    zoom_basis: Eigenbasis | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -613,6 +617,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         Q = found.Qs[best]
         with timed(timings, "map"):  # the distortion pick has mapped every candidate already
             match = final_map(partial, full, Q) if judge is None else judge.maps[best]
+        if zoom_size(partial, full, opts, problem.rank) > opts.k:
+            match = zoomed_map(partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
@@ -629,10 +635,91 @@ DENSE_MAP_PAIRS = 4e8
 def final_map(partial: PreparedShape, full: PreparedShape, Q: np.ndarray) -> np.ndarray:
     """(p,) int64 the point map of the transform Q (k, r): every pair compared, or on meshes
     beyond :data:`DENSE_MAP_PAIRS` :func:`~scanmatch.correspondence.spectral_map_dense`."""
-    phi, psi = partial.basis.evecs, full.basis.evecs
+    return _point_map(partial.basis.evecs, full.basis.evecs, Q, full.positions)
+
+
+def _point_map(phi: np.ndarray, psi: np.ndarray, Q: np.ndarray, full_positions: np.ndarray) -> np.ndarray:
+    """:func:`final_map` of eigenvector arrays phi (p, >= r), psi (n, k) and Q (k, r)."""
     if len(phi) * len(psi) <= DENSE_MAP_PAIRS:
         return corr.spectral_map(phi, psi, Q)[0]
-    return corr.spectral_map_dense(phi, psi, Q, full.positions, _reference_rows(len(psi)))[0]
+    return corr.spectral_map_dense(phi, psi, Q, full_positions, _reference_rows(len(psi)))[0]
+
+
+#: Full-shape eigenfunctions added per step of the final map's ZoomOut.
+ZOOM_STEP = 10
+
+
+def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, rank: int) -> int:
+    """The full-shape basis size the final map's ZoomOut ends at (<= opts.k: no ZoomOut).
+
+    Along the slanted diagonal, kf full functions go with ``rank / k * kf``
+    part ones, so the part's k functions allow ``k^2 / rank`` full ones:
+    beyond that the part's side could not follow and the map would only get
+    noisier (a part of nearly the full area gains nothing). Capped by
+    ``opts.zoom_k`` and by the full mesh's size.
+    """
+    if opts.zoom_k <= opts.k:
+        return 0
+    limit = round(partial.basis.k * opts.k / max(rank, 1))
+    return int(min(opts.zoom_k, limit, full.mesh.n_vertices - 2))
+
+
+def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
+               match: np.ndarray, timings: dict[str, float]) -> np.ndarray:
+    """The winner's (p,) map refined by :func:`slanted_zoomout` up to :func:`zoom_size` full-shape
+    eigenfunctions (the larger basis computed, or read from the cache, once per full shape).
+
+    ``timings`` receives the larger basis' laplacian / eigen seconds and the ZoomOut's as ``zoom``.
+    """
+    size = zoom_size(partial, full, opts, problem.rank)
+    if full.zoom_basis is None or full.zoom_basis.k < size:
+        # One size per full shape (the cache is keyed by it), whatever each part's rank needs of it.
+        k_basis = min(opts.zoom_k, full.mesh.n_vertices - 2)
+        full.zoom_basis = _shape_basis(full.positions, full.mesh.faces, dataclasses.replace(opts, k=k_basis),
+                                       timings)
+    with timed(timings, "zoom"):
+        return slanted_zoomout(partial.basis.evecs, full.zoom_basis.evecs[:, :size], match, problem.samples,
+                               problem.rank / opts.k, opts.k, full.positions)
+
+
+def slanted_zoomout(phi: np.ndarray, psi: np.ndarray, match: np.ndarray, samples: np.ndarray, ratio: float,
+                    k_start: int, full_positions: np.ndarray, step: int = ZOOM_STEP) -> np.ndarray:
+    """ZoomOut (Melzi et al. 2019) of a part-to-full point map along the slanted diagonal.
+
+    The map's own resolution is that of the solver's r-dimensional
+    embedding (r = 6-8 for a part an eighth of the body): its matches snap
+    to where that coarse embedding is nearest. Each step fits the
+    functional map C (kp, kf) that carries the first kf full eigenfunctions
+    to the first ``kp = ratio * kf`` part ones (the slanted diagonal's
+    slope) on the current matches, then maps again in that larger
+    embedding, adding ``step`` full functions each time: the map becomes
+    sharper while every step stays smooth enough to correct its own
+    noise. The intermediate steps use the well-spread ``samples`` only
+    (least squares), so they cost the same on any part; the last one maps
+    every part vertex.
+
+    Args:
+        phi: (p, kp_max) float part eigenvectors; psi: (n, K) float full eigenvectors, K the last size.
+        match: (p,) int the starting map; samples: (s,) int part vertices of the intermediate steps.
+        ratio: part functions per full function (rank / k of the solve).
+        k_start: the first full basis size (the solve's k).
+        full_positions: (n, 3) float, for the dense search of very large meshes (:func:`final_map`).
+
+    Returns:
+        (p,) int64 the refined map.
+    """
+    sizes = list(range(k_start, psi.shape[1] + 1, step))
+    if sizes[-1] != psi.shape[1]:
+        sizes.append(psi.shape[1])
+    reference = _reference_rows(len(psi))
+    sample_match = np.asarray(match, dtype=np.int64)[samples]
+    for i, kf in enumerate(sizes):
+        kp = int(np.clip(round(ratio * kf), 1, phi.shape[1]))
+        C = np.linalg.lstsq(phi[samples, :kp], psi[sample_match, :kf], rcond=None)[0]   # (kp, kf)
+        if i == len(sizes) - 1:
+            return _point_map(phi[:, :kp], psi[:, :kf], C.T, full_positions)
+        sample_match = reference[corr.nearest_rows(phi[samples, :kp], psi[reference, :kf] @ C.T)[0]]
+    raise AssertionError("unreachable: sizes is never empty")
 
 
 @dataclass

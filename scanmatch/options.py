@@ -155,6 +155,10 @@ class MatchOptions:
                                            "the mesh", ge=1)
     refine_keep: float = option(0.9, "anchors kept per round: the best-matched fraction", gt=0, le=1)
     refine_orientation: bool = option(False, "the orientation term in the refinement rounds too")
+    zoom_k: int = option(200, "final map: ZoomOut along the slanted diagonal from the winner's map up to this many "
+                              "full-shape eigenfunctions (rank / k part functions for each, at most k), so a small "
+                              "part's map is not limited to its r-dimensional embedding (0 = off: the winner's map "
+                              "at k)", ge=0, le=500)
     heat_time: float = option(3.0, "heat-kernel time in units of 1 / (largest full eigenvalue)", gt=0)
     agreement: float = option(0.05, "objective and distortion picks: starts beyond two only if the first two maps "
                                     "differ by more (mean distance, units of sqrt(full area); 0 = every start)",
@@ -260,7 +264,8 @@ COMMAND_DEFAULTS: dict[str, Any] = {"workers": 0}
 #: the winner is the candidate the others agree with, because the objective
 #: alone picks mirrored maps too often on bodies; and the orientation term
 #: stays on in refinement so that the rounds cannot undo the left/right
-#: choice of the descriptor solve.
+#: choice of the descriptor solve. The final map's ZoomOut stays off: the
+#: pipeline's figures (FAUST scans) were measured without it.
 PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
     **COMMAND_DEFAULTS,
     "max_iter": 300,
@@ -269,6 +274,7 @@ PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
     "starts": 3,  # x 2 basis sizes: six candidates for the medoid (measured so; match's six are for its own pick)
     "pick": "consensus",
     "refine_orientation": True,
+    "zoom_k": 0,
 }
 
 

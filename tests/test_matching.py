@@ -56,7 +56,7 @@ def test_partial_match_is_accurate(bumpy, bumpy_part):
     # Reports and benchmarks read the stages from a plain dict of seconds.
     assert type(res.timings) is dict and all(type(v) is float and v > 0 for v in res.timings.values())
     assert set(res.timings) == {"laplacian", "eigen", "descriptors", "prepare", "orientation", "solver", "refine",
-                                "map", "confidence", "total"}
+                                "map", "zoom", "confidence", "total"}
     assert res.assessment is not None and res.report()["confidence"]["flagged"] == res.assessment.flagged
 
 
@@ -243,7 +243,7 @@ def test_one_start_from_a_spectral_problem(bumpy, bumpy_part):
 def test_distortion_pick_takes_the_least_distorted_map(bumpy, bumpy_part):
     from scanmatch.matching import MapJudge, final_map
 
-    opts = MatchOptions(**{**FAST, "starts": 3, "agreement": 0})
+    opts = MatchOptions(**{**FAST, "starts": 3, "agreement": 0, "zoom_k": 0})  # the winner's own map
     res = match_partial(bumpy_part, bumpy, opts)
     judge = MapJudge(res.partial, res.full)
     distortions = [judge.distortion(final_map(res.partial, res.full, Q)) for Q in res.candidates]
@@ -267,3 +267,48 @@ def test_further_starts_when_both_first_maps_are_distorted(bumpy, bumpy_part):
     serial = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=0, workers=1))
     np.testing.assert_array_equal(strict.map, serial.map)
     np.testing.assert_array_equal(strict.candidates[:2], relaxed.candidates)
+
+
+def test_slanted_zoomout_sharpens_a_small_parts_map(bumpy):
+    """The best map a rank-r transform at k can give a small part is coarse; ZoomOut along the
+    slanted diagonal to more full-shape functions brings it close to the truth."""
+    from scanmatch import correspondence as corr
+    from scanmatch.laplacian import eigenbasis, laplacian
+    from scanmatch.matching import slanted_zoomout
+
+    part = submesh(bumpy, bumpy.vertices[:, 0] < -0.4)
+    truth = _part_truth(bumpy, part)
+    k = 30
+    phi = eigenbasis(*laplacian(part.vertices, part.faces), k)
+    psi = eigenbasis(*laplacian(bumpy.vertices, bumpy.faces), 120)
+    r = int(round(surface_area(part.vertices, part.faces) / surface_area(bumpy.vertices, bumpy.faces) * k))
+    samples = corr.farthest_point_sampling(part.vertices, part.n_vertices // 10)
+    # The transform that fits the true map best at rank r, and its point map: the solver's best case.
+    Q = corr.procrustes_stiefel(psi.evecs[truth[samples], :k], phi.evecs[samples, :r], np.ones(len(samples)))
+    coarse = corr.spectral_map(phi.evecs, psi.evecs[:, :k], Q)[0]
+    sharp = slanted_zoomout(phi.evecs, psi.evecs, coarse, samples, r / k, k, bumpy.vertices)
+    before, after = (_mean_euclidean_error(bumpy, m, truth) for m in (coarse, sharp))
+    assert sharp.shape == (part.n_vertices,) and sharp.dtype == np.int64
+    assert after < 0.6 * before
+    # The true map is (nearly) a fixed point.
+    assert _mean_euclidean_error(bumpy, slanted_zoomout(phi.evecs, psi.evecs, truth, samples, r / k, k,
+                                                        bumpy.vertices), truth) < 0.5 * before
+
+
+def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
+    from types import SimpleNamespace
+
+    from scanmatch.matching import zoom_size
+
+    part, full = SimpleNamespace(basis=SimpleNamespace(k=50)), SimpleNamespace(mesh=bumpy)
+    opts = MatchOptions(k=50, zoom_k=200)
+    assert zoom_size(part, full, opts, rank=8) == 200        # a small part: up to zoom_k
+    assert zoom_size(part, full, opts, rank=25) == 100       # k^2 / r: all the part's k functions in use
+    assert zoom_size(part, full, opts, rank=45) == 56
+    assert zoom_size(part, full, MatchOptions(k=50, zoom_k=0), rank=8) == 0
+    small = SimpleNamespace(mesh=submesh(bumpy, bumpy.vertices[:, 0] < -0.9))
+    assert zoom_size(part, small, opts, rank=8) == small.mesh.n_vertices - 2
+    # The pipeline keeps the winner's own map (its figures were measured so).
+    from scanmatch.options import PIPELINE_MATCH_DEFAULTS
+
+    assert PIPELINE_MATCH_DEFAULTS["zoom_k"] == 0
