@@ -73,12 +73,46 @@ def _gt_positions(full: Mesh, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
     return np.einsum("pj,pjk->pk", bary, tri)
 
 
+#: ``--half`` of bench shrec16-partial: the shapes with odd or even numbers in every class.
+SHREC16_HALVES = ("odd", "even")
+
+
+def shrec16_subset(pairs: list[tuple[str, str, Path, Path]], limit: int | None = None, stride: int = 1,
+                   half: str | None = None) -> list[tuple[int, tuple[str, str, Path, Path]]]:
+    """The pairs a subset run matches, each with its index in ``pairs`` (which seeds its rigid motion,
+    so a subset run moves every shape as the run of all of them does).
+
+    Args:
+        pairs: :func:`shrec16_pairs`.
+        limit: at most this many per set; stride: every stride-th of each set;
+        half: ``"odd"`` or ``"even"`` shape numbers only (a tuning half and its hold-out), or None.
+    """
+    if stride < 1:
+        raise InputError(f"--stride must be >= 1, got {stride}")
+    if half is not None and half not in SHREC16_HALVES:
+        raise InputError(f"--half must be one of {', '.join(SHREC16_HALVES)}, got {half!r}")
+    chosen, position, taken = [], {}, {}
+    for i, pair in enumerate(pairs):
+        set_name = pair[0]
+        number = int(re.search(r"_(\d+)$", pair[2].stem).group(1))
+        if half is not None and number % 2 != (half == "odd"):
+            continue
+        at = position[set_name] = position.get(set_name, -1) + 1
+        if at % stride or (limit and taken.get(set_name, 0) >= limit):
+            continue
+        taken[set_name] = taken.get(set_name, 0) + 1
+        chosen.append((i, pair))
+    return chosen
+
+
 def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets: list[str] | None = None,
-                        limit: int | None = None, seed: int = 0) -> int:
+                        limit: int | None = None, seed: int = 0, stride: int = 1, half: str | None = None) -> int:
     """Match every partial shape to its null shape and score it (Princeton protocol).
 
     Every partial shape is moved by a seeded random rigid motion first, so
     shapes stored in their null pose cannot profit from extrinsic alignment.
+    ``limit``, ``stride`` and ``half`` select a subset (:func:`shrec16_subset`);
+    each shape is moved as in the run of every shape of ``sets``.
     Writes ``per_shape.csv``, ``summary.json``, ``summary.txt`` and
     ``cumulative.png`` into ``out``.
     """
@@ -87,18 +121,13 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
     if not data:
         raise InputError("--data is required for shrec16-partial (folder with cuts/, holes/, null/)")
     data_dir, out_dir = Path(data), Path(out)
-    pairs = shrec16_pairs(data_dir, sets or ["cuts", "holes"])
-    if limit:
-        by_set: dict[str, list] = {}
-        for p in pairs:
-            by_set.setdefault(p[0], []).append(p)
-        pairs = [p for group in by_set.values() for p in group[:limit]]
+    pairs = shrec16_subset(shrec16_pairs(data_dir, sets or ["cuts", "holes"]), limit, stride, half)
     out_dir.mkdir(parents=True, exist_ok=True)
     nulls: dict[str, tuple[Mesh, np.ndarray, float]] = {}
     rows = []
     errors_by_group: dict[str, list[np.ndarray]] = {}
     bar = tqdm(pairs, desc="shrec16-partial", unit="pair", file=sys.stderr)
-    for i, (set_name, cls, partial_path, null_path) in enumerate(bar):
+    for i, (set_name, cls, partial_path, null_path) in bar:
         if cls not in nulls:
             full = io.read_mesh(null_path)
             bar.set_postfix_str(f"geodesics {cls}")

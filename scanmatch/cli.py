@@ -165,6 +165,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         runtime_curve(args.data, args.out, parse_methods(args.methods), _match_options(args))
         return 0
+    if args.half and (args.suite != "shrec16-partial" or args.methods):
+        from .errors import InputError
+
+        raise InputError("--half is for shrec16-partial without --methods")
     if args.suite == "shrec16-partial" and args.methods:
         from .comparison import compare_methods, parse_methods, shrec16_scored_pairs
 
@@ -179,7 +183,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return 0
     if args.suite == "shrec16-partial":
         return bench.run_shrec16_partial(args.data, args.out, _match_options(args),
-                                         sets=args.sets, limit=args.limit, seed=args.pose_seed)
+                                         sets=args.sets, limit=args.limit, seed=args.pose_seed,
+                                         stride=args.stride, half=args.half)
     if args.suite == "shrec16-topology":
         return bench.run_shrec16_topology(args.data, args.out, _match_options(args), limit=args.limit,
                                           seed=args.pose_seed)
@@ -410,6 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "their runtime against the vertex count (Figure 13)")
     b.add_argument("--stride", type=int, default=1,
                    help="every STRIDE-th shape of each set only (a spread-out subset for slow methods)")
+    b.add_argument("--half", choices=["odd", "even"], default=None,
+                   help="shrec16-partial: only the shapes with odd (or even) numbers in every class, to tune on "
+                        "one half and check on the other (each shape moved as in the full run)")
     b.add_argument("--pose-seed", type=int, default=0,
                    help="seed of the rigid motion applied to partial shapes (shrec16-partial, shrec16-topology)")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")

@@ -617,7 +617,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         Q = found.Qs[best]
         with timed(timings, "map"):  # the distortion pick has mapped every candidate already
             match = final_map(partial, full, Q) if judge is None else judge.maps[best]
-        if zoom_size(partial, full, opts, problem.rank) > opts.k:
+        zoomed = zoom_size(partial, full, opts, problem.rank)
+        if zoomed > opts.k:
             match = zoomed_map(partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
@@ -625,7 +626,8 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                        timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best,
                        problem=problem,
                        candidate_distortions=None if judge is None else judge.distortions(found.Qs),
-                       judge=None if judge is None else judge.judge)
+                       judge=None if judge is None else judge.judge,
+                       details={"zoom_k": zoomed if zoomed > opts.k else 0})
 
 
 #: Part x full vertex pairs beyond which the final map searches coarse, then locally.
@@ -647,6 +649,9 @@ def _point_map(phi: np.ndarray, psi: np.ndarray, Q: np.ndarray, full_positions: 
 
 #: Full-shape eigenfunctions added per step of the final map's ZoomOut.
 ZOOM_STEP = 10
+#: Full shapes with more vertices get no ZoomOut: their larger eigenbasis (zoom_k functions, n x 2 zoom_k
+#: Lanczos vectors) would cost more time and memory than the rest of the match.
+ZOOM_MAX_VERTICES = 40_000
 
 
 def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, rank: int) -> int:
@@ -656,9 +661,9 @@ def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, r
     part ones, so the part's k functions allow ``k^2 / rank`` full ones:
     beyond that the part's side could not follow and the map would only get
     noisier (a part of nearly the full area gains nothing). Capped by
-    ``opts.zoom_k`` and by the full mesh's size.
+    ``opts.zoom_k`` and by the full mesh's size; 0 beyond :data:`ZOOM_MAX_VERTICES`.
     """
-    if opts.zoom_k <= opts.k:
+    if opts.zoom_k <= opts.k or full.mesh.n_vertices > ZOOM_MAX_VERTICES:
         return 0
     limit = round(partial.basis.k * opts.k / max(rank, 1))
     return int(min(opts.zoom_k, limit, full.mesh.n_vertices - 2))

@@ -217,3 +217,25 @@ def test_real_faust_inter_subject_shapes_exist(shared_data):
         for shape in (template_id, scan_id):
             assert (folder / "off" / f"tr_reg_{shape:03d}.off").is_file()
             assert (folder / "corres" / f"tr_reg_{shape:03d}.vts").is_file()
+
+
+def test_shrec16_subsets_keep_each_shapes_index():
+    """A half, stride or limit run moves every shape as the run of all of them (its index seeds the motion)."""
+    from pathlib import Path
+
+    from scanmatch.bench import shrec16_subset
+    from scanmatch.errors import InputError
+
+    pairs = [(s, c, Path(f"{s}_{c}_shape_{n}.off"), Path(f"{c}.off"))
+             for s in ("cuts", "holes") for c in ("cat", "dog") for n in (1, 2, 3, 4)]
+    odd = shrec16_subset(pairs, half="odd")
+    assert [i for i, _ in odd] == [0, 2, 4, 6, 8, 10, 12, 14]
+    assert all(pairs[i] == p for i, p in odd)
+    even = shrec16_subset(pairs, half="even")
+    assert sorted(i for i, _ in odd + even) == list(range(len(pairs)))
+    assert [i for i, _ in shrec16_subset(pairs, stride=3)] == [0, 3, 6, 8, 11, 14]
+    assert [i for i, _ in shrec16_subset(pairs, limit=2, half="even")] == [1, 3, 9, 11]
+    with pytest.raises(InputError, match="half"):
+        shrec16_subset(pairs, half="third")
+    with pytest.raises(InputError, match="stride"):
+        shrec16_subset(pairs, stride=0)

@@ -58,6 +58,7 @@ def test_partial_match_is_accurate(bumpy, bumpy_part):
     assert set(res.timings) == {"laplacian", "eigen", "descriptors", "prepare", "orientation", "solver", "refine",
                                 "map", "zoom", "confidence", "total"}
     assert res.assessment is not None and res.report()["confidence"]["flagged"] == res.assessment.flagged
+    assert res.report()["details"]["zoom_k"] > res.k  # the winner's map was refined by ZoomOut
 
 
 def test_map_invariant_to_rigid_motion_and_common_scale(bumpy, bumpy_part):
@@ -269,36 +270,38 @@ def test_further_starts_when_both_first_maps_are_distorted(bumpy, bumpy_part):
     np.testing.assert_array_equal(strict.candidates[:2], relaxed.candidates)
 
 
-def test_slanted_zoomout_sharpens_a_small_parts_map(bumpy):
-    """The best map a rank-r transform at k can give a small part is coarse; ZoomOut along the
-    slanted diagonal to more full-shape functions brings it close to the truth."""
+def test_slanted_zoomout_sharpens_a_blocky_map():
+    """A map that snaps every part vertex to the nearest of 100 spread full vertices (as a coarse
+    embedding does) comes out of ZoomOut along the slanted diagonal within an edge of the truth."""
+    from scipy.spatial import cKDTree
+
+    from data_tools.shapes import bumpy_sphere
     from scanmatch import correspondence as corr
     from scanmatch.laplacian import eigenbasis, laplacian
     from scanmatch.matching import slanted_zoomout
 
-    part = submesh(bumpy, bumpy.vertices[:, 0] < -0.4)
-    truth = _part_truth(bumpy, part)
+    full = Mesh(*bumpy_sphere(4))  # no symmetries: its eigenfunctions are not degenerate
+    part = submesh(full, full.vertices[:, 0] < -0.4)
+    truth = _part_truth(full, part)
     k = 30
     phi = eigenbasis(*laplacian(part.vertices, part.faces), k)
-    psi = eigenbasis(*laplacian(bumpy.vertices, bumpy.faces), 120)
-    r = int(round(surface_area(part.vertices, part.faces) / surface_area(bumpy.vertices, bumpy.faces) * k))
+    psi = eigenbasis(*laplacian(full.vertices, full.faces), 100)
+    r = int(round(surface_area(part.vertices, part.faces) / surface_area(full.vertices, full.faces) * k))
     samples = corr.farthest_point_sampling(part.vertices, part.n_vertices // 10)
-    # The transform that fits the true map best at rank r, and its point map: the solver's best case.
-    Q = corr.procrustes_stiefel(psi.evecs[truth[samples], :k], phi.evecs[samples, :r], np.ones(len(samples)))
-    coarse = corr.spectral_map(phi.evecs, psi.evecs[:, :k], Q)[0]
-    sharp = slanted_zoomout(phi.evecs, psi.evecs, coarse, samples, r / k, k, bumpy.vertices)
-    before, after = (_mean_euclidean_error(bumpy, m, truth) for m in (coarse, sharp))
+    centres = corr.farthest_point_sampling(full.vertices, 100)
+    blocky = centres[cKDTree(full.vertices[centres]).query(full.vertices[truth])[1]]
+    sharp = slanted_zoomout(phi.evecs, psi.evecs, blocky, samples, r / k, k, full.vertices)
     assert sharp.shape == (part.n_vertices,) and sharp.dtype == np.int64
-    assert after < 0.6 * before
-    # The true map is (nearly) a fixed point.
-    assert _mean_euclidean_error(bumpy, slanted_zoomout(phi.evecs, psi.evecs, truth, samples, r / k, k,
-                                                        bumpy.vertices), truth) < 0.5 * before
+    edge = np.linalg.norm(full.vertices[full.faces[:, 0]] - full.vertices[full.faces[:, 1]], axis=1).mean()
+    edge /= np.sqrt(surface_area(full.vertices, full.faces))
+    before, after = (_mean_euclidean_error(full, m, truth) for m in (blocky, sharp))
+    assert before > edge and after < 0.3 * before and after < 0.5 * edge
 
 
 def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     from types import SimpleNamespace
 
-    from scanmatch.matching import zoom_size
+    from scanmatch.matching import ZOOM_MAX_VERTICES, zoom_size
 
     part, full = SimpleNamespace(basis=SimpleNamespace(k=50)), SimpleNamespace(mesh=bumpy)
     opts = MatchOptions(k=50, zoom_k=200)
@@ -308,6 +311,8 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     assert zoom_size(part, full, MatchOptions(k=50, zoom_k=0), rank=8) == 0
     small = SimpleNamespace(mesh=submesh(bumpy, bumpy.vertices[:, 0] < -0.9))
     assert zoom_size(part, small, opts, rank=8) == small.mesh.n_vertices - 2
+    dense = SimpleNamespace(mesh=SimpleNamespace(n_vertices=ZOOM_MAX_VERTICES + 1))
+    assert zoom_size(part, dense, opts, rank=8) == 0
     # The pipeline keeps the winner's own map (its figures were measured so).
     from scanmatch.options import PIPELINE_MATCH_DEFAULTS
 
