@@ -56,8 +56,9 @@ def test_partial_match_is_accurate(bumpy, bumpy_part):
     # Reports and benchmarks read the stages from a plain dict of seconds.
     assert type(res.timings) is dict and all(type(v) is float and v > 0 for v in res.timings.values())
     assert set(res.timings) == {"laplacian", "eigen", "descriptors", "prepare", "orientation", "solver", "refine",
-                                "map", "confidence", "total"}
+                                "map", "zoom", "confidence", "total"}
     assert res.assessment is not None and res.report()["confidence"]["flagged"] == res.assessment.flagged
+    assert res.report()["details"]["zoom_k"] > res.k  # the winner's map was refined by ZoomOut
 
 
 def test_map_invariant_to_rigid_motion_and_common_scale(bumpy, bumpy_part):
@@ -243,7 +244,7 @@ def test_one_start_from_a_spectral_problem(bumpy, bumpy_part):
 def test_distortion_pick_takes_the_least_distorted_map(bumpy, bumpy_part):
     from scanmatch.matching import MapJudge, final_map
 
-    opts = MatchOptions(**{**FAST, "starts": 3, "agreement": 0})
+    opts = MatchOptions(**{**FAST, "starts": 3, "agreement": 0, "zoom_k": 0})  # the winner's own map
     res = match_partial(bumpy_part, bumpy, opts)
     judge = MapJudge(res.partial, res.full)
     distortions = [judge.distortion(final_map(res.partial, res.full, Q)) for Q in res.candidates]
@@ -267,3 +268,52 @@ def test_further_starts_when_both_first_maps_are_distorted(bumpy, bumpy_part):
     serial = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=0, workers=1))
     np.testing.assert_array_equal(strict.map, serial.map)
     np.testing.assert_array_equal(strict.candidates[:2], relaxed.candidates)
+
+
+def test_slanted_zoomout_sharpens_a_blocky_map():
+    """A map that snaps every part vertex to the nearest of 100 spread full vertices (as a coarse
+    embedding does) comes out of ZoomOut along the slanted diagonal within an edge of the truth."""
+    from scipy.spatial import cKDTree
+
+    from data_tools.shapes import bumpy_sphere
+    from scanmatch import correspondence as corr
+    from scanmatch.laplacian import eigenbasis, laplacian
+    from scanmatch.matching import slanted_zoomout
+
+    full = Mesh(*bumpy_sphere(4))  # no symmetries: its eigenfunctions are not degenerate
+    part = submesh(full, full.vertices[:, 0] < -0.4)
+    truth = _part_truth(full, part)
+    k = 30
+    phi = eigenbasis(*laplacian(part.vertices, part.faces), k)
+    psi = eigenbasis(*laplacian(full.vertices, full.faces), 100)
+    r = int(round(surface_area(part.vertices, part.faces) / surface_area(full.vertices, full.faces) * k))
+    samples = corr.farthest_point_sampling(part.vertices, part.n_vertices // 10)
+    centres = corr.farthest_point_sampling(full.vertices, 100)
+    blocky = centres[cKDTree(full.vertices[centres]).query(full.vertices[truth])[1]]
+    sharp = slanted_zoomout(phi.evecs, psi.evecs, blocky, samples, r / k, k, full.vertices)
+    assert sharp.shape == (part.n_vertices,) and sharp.dtype == np.int64
+    edge = np.linalg.norm(full.vertices[full.faces[:, 0]] - full.vertices[full.faces[:, 1]], axis=1).mean()
+    edge /= np.sqrt(surface_area(full.vertices, full.faces))
+    before, after = (_mean_euclidean_error(full, m, truth) for m in (blocky, sharp))
+    assert before > edge and after < 0.3 * before and after < 0.5 * edge
+
+
+def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
+    from types import SimpleNamespace
+
+    from scanmatch.matching import ZOOM_MAX_VERTICES, zoom_size
+
+    part, full = SimpleNamespace(basis=SimpleNamespace(k=50)), SimpleNamespace(mesh=bumpy)
+    opts = MatchOptions(k=50, zoom_k=200)
+    assert zoom_size(part, full, opts, rank=8) == 200        # a small part: up to zoom_k
+    assert zoom_size(part, full, opts, rank=25) == 100       # k^2 / r: all the part's k functions in use
+    assert zoom_size(part, full, opts, rank=45) == 56
+    assert zoom_size(part, full, MatchOptions(k=50, zoom_k=0), rank=8) == 0
+    small = SimpleNamespace(mesh=submesh(bumpy, bumpy.vertices[:, 0] < -0.9))
+    assert zoom_size(part, small, opts, rank=8) == small.mesh.n_vertices - 2
+    dense = SimpleNamespace(mesh=SimpleNamespace(n_vertices=ZOOM_MAX_VERTICES + 1))
+    assert zoom_size(part, dense, opts, rank=8) == 0
+    # The pipeline keeps the winner's own map (its figures were measured so).
+    from scanmatch.options import PIPELINE_MATCH_DEFAULTS
+
+    assert PIPELINE_MATCH_DEFAULTS["zoom_k"] == 0
