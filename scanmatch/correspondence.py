@@ -472,7 +472,9 @@ def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, fu
                            full_faces: np.ndarray, match: np.ndarray, symmetry: np.ndarray, parts: int = 18,
                            samples_per_part: int = 6,
                            orientation: Callable[[np.ndarray], float] | None = None,
-                           orientation_slack: float = ORIENTATION_SLACK) -> tuple[np.ndarray, dict]:
+                           orientation_slack: float = ORIENTATION_SLACK,
+                           second_look: Callable[[np.ndarray, np.ndarray], bool] | None = None,
+                           ) -> tuple[np.ndarray, dict]:
     """Choose, for all parts of the map at once, whether each lies on its own side or its mirror side.
 
     :func:`repair_symmetric_swaps` mirrors one region at a time, judged by
@@ -501,11 +503,17 @@ def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, fu
             a relabelling that lowers it by more than ``orientation_slack``
             below the starting map's is refused.
         orientation_slack: see ``orientation``.
+        second_look: optional ``(match, relabelled) -> keep the relabelling?``, asked
+            when the orientation test would refuse it. The test triangles span a few
+            vertex spacings, where a solver's raw map of a thin limb is often not
+            smooth, so their orientation is noise there; a caller that can refine both
+            maps can judge them again once they are smooth.
 
     Returns:
         The relabelled (p,) map and figures: the mean inconsistency before
         and after (in units of sqrt(full area)), the fraction of part
-        vertices mirrored, whether a relabelling was refused.
+        vertices mirrored, whether a relabelling was refused, and whether
+        ``second_look`` kept one the orientation test refused.
     """
     from scipy.sparse.csgraph import dijkstra
 
@@ -568,8 +576,10 @@ def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, fu
         if complement_score > score:
             relabelled, flipped, score = complement, kept, complement_score
         if score < start - orientation_slack:
-            figures["relabelling_refused"] = True
-            return match, figures
+            if second_look is None or not second_look(match, relabelled):
+                figures["relabelling_refused"] = True
+                return match, figures
+            figures["kept_on_second_look"] = True
     figures["inconsistency_after"] = round(float(cost[best]) / pairs, 6)
     figures["mirrored_fraction"] = round(float(flipped.mean()), 4)
     return relabelled, figures

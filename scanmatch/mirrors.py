@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .correspondence import (
+    ORIENTATION_SLACK,
     relabel_mirrored_parts,
     repair_symmetric_swaps,
     resolve_orientation,
@@ -104,9 +105,22 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     # Then the finished map's parts labelled jointly: undoes swaps the one-region-at-a-time repair
     # cannot (both arms on each other). Refined again only if that keeps the repair: a refinement
     # can slide back into the swap, judged by the distortion the confidence uses.
+    refined_relabelling: dict[str, np.ndarray] = {}
+
+    def second_look(kept: np.ndarray, relabelled: np.ndarray) -> bool:
+        # Both maps refined, then judged as the confidence judges them: the relabelling must
+        # preserve orientation about as well and be less distorted.
+        before, after = refine_from_map(result, kept, options), refine_from_map(result, relabelled, options)
+        refined_relabelling["map"] = after
+        return bool(score(after) >= score(before) - ORIENTATION_SLACK
+                    and judge(after).figures["distortion"] < judge(before).figures["distortion"])
+
     match, relabel = relabel_mirrored_parts(part_mesh.vertices, part_mesh.faces, full_mesh.vertices,
-                                            full_mesh.faces, match, symmetry, orientation=score)
-    if relabel["mirrored_fraction"]:
+                                            full_mesh.faces, match, symmetry, orientation=score,
+                                            second_look=second_look)
+    if relabel.get("kept_on_second_look"):
+        match, relabel["refined"] = refined_relabelling["map"], True
+    elif relabel["mirrored_fraction"]:
         refined = refine_from_map(result, match, options)
         relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
         match = refined if relabel["refined"] else match

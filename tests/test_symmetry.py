@@ -96,6 +96,17 @@ def test_joint_relabelling_undoes_swaps_that_only_make_sense_together(body):
     # A right map is left alone.
     kept, info = relabel_mirrored_parts(v, f, v, f, truth, sym, orientation=score)
     assert np.array_equal(kept, truth) and info["mirrored_fraction"] == 0.0
+    # An orientation test that would refuse it (as a raw map's noisy one does on thin limbs)
+    # defers to the caller's second look at the two maps, and only then.
+    refusing = lambda m: -float(np.mean(m != swapped))  # noqa: E731 (a score every change lowers)
+    asked = []
+    refused, info = relabel_mirrored_parts(v, f, v, f, swapped, sym, orientation=refusing,
+                                           second_look=lambda a, b: asked.append(b) or False)
+    assert np.array_equal(refused, swapped) and info["relabelling_refused"] and len(asked) == 1
+    kept, info = relabel_mirrored_parts(v, f, v, f, swapped, sym, orientation=refusing,
+                                        second_look=lambda a, b: True)
+    assert np.array_equal(kept, asked[0]) and np.mean(kept == truth) > 0.85
+    assert info["kept_on_second_look"] and not info["relabelling_refused"]
 
 
 def test_shortcut_free_distortions_leave_out_the_glued_pairs():
