@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= ../shared/data
 
-.PHONY: setup demo test lint bench-shrec16 bench-speed bench-scaling bench-faust bench-tracking clean
+.PHONY: setup demo test lint bench-shrec16 bench-speed bench-scaling bench-faust bench-pose bench-tracking clean
 
 setup: $(STAMP)
 
@@ -40,6 +40,10 @@ bench-scaling: $(STAMP)
 bench-faust: $(STAMP)
 	$(PY) -m data_tools.faust_scans --data $(DATA)/faust_r --out out/faust_inputs
 	$(VENV)/bin/scanmatch bench faust-scans --data out/faust_inputs --out out/bench_faust
+
+bench-pose: $(STAMP)
+	$(PY) -m data_tools.pose_scans --out out/pose_scans
+	$(VENV)/bin/scanmatch bench faust-scans --data out/pose_scans --out out/bench_pose
 
 bench-tracking: $(STAMP)
 	$(PY) -m data_tools.sequence crane --data $(DATA)/vlasic_crane --out out/crane_scans
