@@ -123,7 +123,7 @@ SequenceConfig = _section(SequenceOptions)
 
 
 #: The match section's keys that are the pipeline's own (mirror handling), not matcher options.
-PIPELINE_MATCH_KEYS = ("orientation", "shared_frame")
+PIPELINE_MATCH_KEYS = ("orientation", "shared_frame", "limb_swaps")
 
 
 class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
@@ -135,6 +135,10 @@ class MatchConfig(_section(MatchOptions, PIPELINE_MATCH_DEFAULTS)):
         False, description="scan and template captured in one frame (same up axis, the subject facing the same "
                            "way): a whole-body turn (front on back) is then undone by the normals; off by default, "
                            "because a hand-held or turntable scan would be judged against the wrong directions")
+    limb_swaps: bool = Field(
+        True, description="with a template symmetry: also test whether a limb pair (both arms, both legs) lies "
+                          "swapped as a whole, each hypothesis refined and judged by geodesic distortion (about two "
+                          "more refinements per limb pair the map reaches); off saves that time")
 
     @field_validator("orientation", mode="before")
     @classmethod

@@ -463,6 +463,29 @@ def repair_symmetric_swaps(part_vertices: np.ndarray, part_distances: np.ndarray
                      "regions_mirrored": mirrored, "mirrors_refused": refused}
 
 
+def geodesic_cells(vertices: np.ndarray, faces: np.ndarray, count: int, graph=None) -> np.ndarray:
+    """Geodesic Voronoi cells around ``count`` farthest-point seeds (edge-path distances).
+
+    Args:
+        vertices: (p, 3) float; faces: (f, 3) int.
+        count: cells (clipped to p).
+        graph: the mesh's :func:`~scanmatch.mesh.edge_length_graph` when the caller has it.
+
+    Returns:
+        (p,) int64 cell of each vertex in [0, count), -1 on pieces no seed reaches.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    from .mesh import edge_length_graph
+
+    graph = edge_length_graph(vertices, faces) if graph is None else graph
+    seeds = farthest_point_sampling(vertices, min(count, len(vertices)))
+    _, _, nearest_seed = dijkstra(graph, directed=False, indices=seeds, min_only=True, return_predecessors=True)
+    seed_region = np.full(len(vertices), -1, dtype=np.int64)
+    seed_region[seeds] = np.arange(len(seeds))
+    return np.where(nearest_seed >= 0, seed_region[np.maximum(nearest_seed, 0)], -1)
+
+
 #: The most parts :func:`relabel_mirrored_parts` labels jointly: it tries every labelling,
 #: 2^(parts - 1) of them, which stays well under a second at this count.
 MAX_LABELLED_PARTS = 18
@@ -513,12 +536,7 @@ def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, fu
 
     parts = int(min(parts, MAX_LABELLED_PARTS, len(part_vertices)))
     part_graph = edge_length_graph(part_vertices, part_faces)
-    seeds = farthest_point_sampling(part_vertices, parts)
-    _, _, nearest_seed = dijkstra(part_graph, directed=False, indices=seeds, min_only=True,
-                                  return_predecessors=True)
-    seed_region = np.full(len(part_vertices), -1, dtype=np.int64)
-    seed_region[seeds] = np.arange(parts)
-    region = np.where(nearest_seed >= 0, seed_region[np.maximum(nearest_seed, 0)], -1)  # -1: unreached piece
+    region = geodesic_cells(part_vertices, part_faces, parts, part_graph)
 
     samples, owner = [], []
     for r in range(parts):
@@ -573,3 +591,39 @@ def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, fu
     figures["inconsistency_after"] = round(float(cost[best]) / pairs, 6)
     figures["mirrored_fraction"] = round(float(flipped.mean()), 4)
     return relabelled, figures
+
+
+#: A limb-swap hypothesis mirrors the cells of the part most of whose vertices map into the limb
+#: pair: whole cells, so the seam between limb and torso is carried along with the limb.
+LIMB_CELL_SHARE = 0.5
+
+
+def limb_swap_candidates(cells: np.ndarray, match: np.ndarray, limb_pairs: list[np.ndarray]) -> list[np.ndarray]:
+    """Part vertices to mirror for each hypothesis "this limb pair lies on the wrong side, both limbs together".
+
+    Two swapped limbs (both legs on each other, the lower body laid turned
+    under a right upper body) are what region-by-region repairs cannot undo:
+    mirroring one limb alone puts both on the same side, and before a
+    refinement the distances of a swapped-and-turned limb are no better on
+    its own side than on the mirror side. A hypothesis names the cells of
+    the part that the map lays mostly on one limb pair of the template.
+
+    Args:
+        cells: (p,) int cell of each part vertex (:func:`geodesic_cells`; -1 none).
+        match: (p,) int full vertex per part vertex.
+        limb_pairs: (n,) bool masks of the full shape, one per limb pair
+            (:func:`scanmatch.symmetry.symmetric_limbs`).
+
+    Returns:
+        One (p,) bool mask per limb pair that the map reaches (distinct, non-empty).
+    """
+    count = int(cells.max()) + 1 if len(cells) else 0
+    sizes = np.bincount(cells[cells >= 0], minlength=count)
+    out: list[np.ndarray] = []
+    for pair in limb_pairs:
+        hits = np.bincount(cells[cells >= 0], weights=pair[match][cells >= 0].astype(float), minlength=count)
+        chosen = np.flatnonzero(hits > LIMB_CELL_SHARE * np.maximum(sizes, 1))
+        mask = np.isin(cells, chosen)
+        if mask.any() and not any(np.array_equal(mask, m) for m in out):
+            out.append(mask)
+    return out

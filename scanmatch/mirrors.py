@@ -17,12 +17,16 @@ map. The scan pipeline's match stage and the benchmarks call
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .correspondence import (
+    MAX_LABELLED_PARTS,
+    geodesic_cells,
+    limb_swap_candidates,
     relabel_mirrored_parts,
     repair_symmetric_swaps,
     resolve_orientation,
@@ -35,8 +39,9 @@ from .matching import (
     part_geodesics,
     refine_from_map,
 )
-from .mesh import vertex_normals
+from .mesh import Mesh, vertex_normals
 from .options import MatchOptions
+from .symmetry import symmetric_limbs
 from .turns import normal_agreement, resolve_turn_in_frame
 
 if TYPE_CHECKING:
@@ -64,7 +69,7 @@ class MirrorOutcome:
 
 def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
                    options: MatchOptions, judge: MapJudge | None = None,
-                   shared_frame: bool = False) -> MirrorOutcome:
+                   shared_frame: bool = False, limb_swaps: bool = False) -> MirrorOutcome:
     """Undo whole-body and limb mirrors of ``match`` using the full shape's left/right map.
 
     Pure: arrays and prepared shapes in, map and figures out; no I/O.
@@ -81,6 +86,8 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
             has one (its orientation scorer is used too); built here otherwise.
         shared_frame: the two shapes were captured in one frame (same up axis and facing):
             a whole-body turn is then undone by the normals (:mod:`scanmatch.turns`).
+        limb_swaps: also test the hypotheses that a limb pair lies swapped as a whole
+            (:func:`settle_limb_swaps`; the scan pipeline's ``match.limb_swaps``, on there).
 
     Returns:
         :class:`MirrorOutcome`.
@@ -92,42 +99,119 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     full_solver = geodesic_solver(result.full)
     judge = judge or MapJudge(result.partial, result.full)
     score = judge.orientation
-    match, info = resolve_orientation(match, symmetry, score)
-    match, swaps = repair_symmetric_swaps(
-        part_mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
-        match, symmetry, orientation=score)
-    if swaps["regions_mirrored"] or info["flipped"]:
-        # Mirrored regions leave seams and half-turned limbs: refining from the edited map makes it
-        # one smooth map again (the refinement's orientation term settles the turned limbs).
-        match = refine_from_map(result, match, options)
-        swaps["refined_after_repair"] = True
-    # Then the finished map's parts labelled jointly: undoes swaps the one-region-at-a-time repair
-    # cannot (both arms on each other). Refined again only if that keeps the repair: a refinement
-    # can slide back into the swap, judged by the distortion the confidence uses.
-    match, relabel = relabel_mirrored_parts(part_mesh.vertices, part_mesh.faces, full_mesh.vertices,
-                                            full_mesh.faces, match, symmetry, orientation=score)
-    if relabel["mirrored_fraction"]:
-        refined = refine_from_map(result, match, options)
-        relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
-        match = refined if relabel["refined"] else match
-    swaps["joint_relabelling"] = relabel
+    unit = common_unit(full_mesh)
+
+    def settle(match: np.ndarray) -> tuple[np.ndarray, dict]:
+        match, info = resolve_orientation(match, symmetry, score)
+        match, swaps = repair_symmetric_swaps(
+            part_mesh.vertices, part_d, sources, lambda vs: [full_solver.compute_distance(int(v)) for v in vs],
+            match, symmetry, orientation=score)
+        if swaps["regions_mirrored"] or info["flipped"]:
+            # Mirrored regions leave seams and half-turned limbs: refining from the edited map makes
+            # it one smooth map again (the refinement's orientation term settles the turned limbs).
+            match = refine_from_map(result, match, options)
+            swaps["refined_after_repair"] = True
+        # Then the finished map's parts labelled jointly: undoes swaps the one-region-at-a-time
+        # repair cannot (both arms on each other). Refined again only if that keeps the repair: a
+        # refinement can slide back into the swap, judged by the distortion the confidence uses.
+        match, relabel = relabel_mirrored_parts(part_mesh.vertices, part_mesh.faces, full_mesh.vertices,
+                                                full_mesh.faces, match, symmetry, orientation=score)
+        if relabel["mirrored_fraction"]:
+            refined = refine_from_map(result, match, options)
+            relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
+            match = refined if relabel["refined"] else match
+        swaps["joint_relabelling"] = relabel
+        # Distortions in the common unit (sqrt of the template's area), comparable across scans.
+        for key in ("distortion_before", "distortion_after"):
+            swaps[key] = round(swaps[key] / unit, 6)
+        return match, {**info, **swaps}
+
+    match, figures = settle(match)
+    if limb_swaps:
+        match, figures["limb_swaps"] = settle_limb_swaps(
+            match, symmetry, part_mesh, full_mesh, lambda m: settle(refine_from_map(result, m, options))[0],
+            judge.distortion, score)
     if shared_frame:
         # A whole-body turn keeps the handedness and the distances: only the shared frame's
         # normals tell it (the refined mirror replaces the map if they agree clearly better).
         part_normals = vertex_normals(part_mesh.vertices, part_mesh.faces)
         full_normals = vertex_normals(full_mesh.vertices, full_mesh.faces)
-        match, swaps["frame_turn"] = resolve_turn_in_frame(
+        match, figures["frame_turn"] = resolve_turn_in_frame(
             match, symmetry, lambda m: refine_from_map(result, m, options),
             lambda m: normal_agreement(part_normals, full_normals, m), orientation=score)
-    # Distortions in the common unit (sqrt of the template's area), comparable across scans.
-    unit = common_unit(full_mesh)
-    for key in ("distortion_before", "distortion_after"):
-        swaps[key] = round(swaps[key] / unit, 6)
-    return MirrorOutcome(match, {**info, **swaps}, judge)
+    return MirrorOutcome(match, figures, judge)
+
+
+#: A limb-swap hypothesis replaces the map only when its settled map is less distorted than the
+#: settled map without the swap by this fraction: a second refinement and mirror pass alone moves
+#: the distortion of a right map by a few percent either way.
+LIMB_SWAP_MARGIN = 0.05
+
+
+def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, full_mesh: Mesh,
+                      settle: Callable[[np.ndarray], np.ndarray], distortion: Callable[[np.ndarray], float],
+                      orientation: Callable[[np.ndarray], float],
+                      margin: float = LIMB_SWAP_MARGIN) -> tuple[np.ndarray, dict]:
+    """Test the hypotheses "this limb pair lies swapped, both limbs at once", each judged once settled.
+
+    Both legs laid on each other *and turned* (front on back) under a right
+    upper body keep the surface's handedness, and before a refinement their
+    distances are no better mirrored than as they are (a turned limb is off by
+    its own thickness, a swapped one by the hip width), so neither the
+    one-region repair nor the joint relabelling takes them. Mirrored, the
+    limbs lie on their own side but still turned; the refinement's
+    orientation term turns them round, and then the distances tell. So each
+    limb pair of the template (:func:`~scanmatch.symmetry.symmetric_limbs`:
+    the arms, the legs) gives a hypothesis (the part's cells the map lays
+    mostly on that pair, mirrored: :func:`~scanmatch.correspondence.limb_swap_candidates`),
+    and every hypothesis, including "no swap", goes through the same
+    ``settle`` (refinement, then the mirror handling) before the geodesic
+    distortion compares them: the same treatment on both sides, since a
+    second pass alone changes a map's distortion. A swap wins only by
+    ``margin``, and never when its map would be flagged as mirrored
+    (orientation score below :data:`~scanmatch.confidence.ORIENTATION_FLAG`).
+
+    Args:
+        match: (p,) int the settled map.
+        symmetry: (n,) int the full shape's left/right self-map.
+        part_mesh, full_mesh: the two shapes (p and n vertices).
+        settle: (p,) map -> (p,) map, refinement then mirror handling.
+        distortion: (p,) map -> mean geodesic distortion (the map judge's).
+        orientation: (p,) map -> orientation score in [-1, 1].
+        margin: the fraction of distortion a swap must save.
+
+    Returns:
+        The chosen (p,) map and figures: hypotheses tried, the distortions of "no swap" and of
+        the best swap (units of sqrt(full area)), whether a swap was taken.
+    """
+    from .confidence import ORIENTATION_FLAG
+
+    limbs = symmetric_limbs(full_mesh.vertices, full_mesh.faces, symmetry)
+    cells = geodesic_cells(part_mesh.vertices, part_mesh.faces, MAX_LABELLED_PARTS)
+    candidates = limb_swap_candidates(cells, match, limbs)
+    figures: dict = {"limb_pairs": len(limbs), "hypotheses": len(candidates), "swapped": False}
+    if not candidates:
+        return match, figures
+    kept = distortion(settle(match))
+    best, best_value, best_share = None, np.inf, 0.0
+    for mask in candidates:
+        trial = match.copy()
+        trial[mask] = symmetry[match[mask]]
+        trial = settle(trial)
+        value = distortion(trial)
+        if value < best_value and orientation(trial) >= ORIENTATION_FLAG:
+            best, best_value, best_share = trial, value, float(mask.mean())
+    figures.update({"distortion_kept": round(kept, 6),
+                    "distortion_best_swap": round(best_value, 6) if best is not None else None})
+    if best is None or best_value >= kept * (1 - margin):
+        return match, figures
+    figures.update({"swapped": True, "swapped_fraction": round(best_share, 4)})
+    return best, figures
 
 
 def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: MatchOptions,
-                 shared_frame: bool = False) -> tuple[np.ndarray, dict, MapAssessment | None]:
+                 shared_frame: bool = False,
+                 limb_swaps: bool = False) -> tuple[np.ndarray, dict, MapAssessment | None]:
     """A solver's map made final: :func:`settle_mirrors` when ``symmetry`` is given, then the
     assessment of the final map when ``options.assess`` is on (one map judge for both).
 
@@ -135,7 +219,7 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
         result: the match (run it with ``assess`` off: the map is judged here, once it is final).
         symmetry: (n,) int the full shape's left/right self-map, or None (no mirror handling).
         options: the matcher options of ``result``.
-        shared_frame: see :func:`settle_mirrors`.
+        shared_frame, limb_swaps: see :func:`settle_mirrors`.
 
     Returns:
         The final (p,) int64 map, the report's extra sections (``orientation`` when mirrors
@@ -145,7 +229,7 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
     judge = result.judge or MapJudge(result.partial, result.full)
     match, figures = result.map, {}
     if symmetry is not None:
-        outcome = settle_mirrors(result, match, symmetry, options, judge, shared_frame)
+        outcome = settle_mirrors(result, match, symmetry, options, judge, shared_frame, limb_swaps)
         match, figures["orientation"] = outcome.map, outcome.figures
     assessment = judge(match) if options.assess else None
     return match, figures, assessment

@@ -421,6 +421,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     params = dict(params)
     orientation = params.pop("orientation")
     shared_frame = params.pop("shared_frame", False)
+    limb_swaps = params.pop("limb_swaps", True)
     options = MatchOptions(**params)
     mesh = Mesh(up["vertices"], up["faces"], name="mesh.ply")
     # The template's side is prepared once per process and on disk (every scan of a batch shares it).
@@ -435,7 +436,7 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
     figures = result.report()
     figures["start"] = "cold" if start_map is None else "warm"
     match, extra, assessment = finish_match(result, symmetry if orientation == "auto" else None, options,
-                                            shared_frame=shared_frame)
+                                            shared_frame=shared_frame, limb_swaps=limb_swaps)
     figures.update(extra)
     arrays = {"map": match}
     if assessment is not None:

@@ -619,3 +619,91 @@ def cached_symmetry(vertices: np.ndarray, faces: np.ndarray, cache_dir: Path | N
     except OSError:  # a read-only cache folder costs a detection next time, nothing more
         pass
     return result
+
+
+# --------------------------------------------------------------- limbs of a symmetric shape
+
+#: Where a limb starts, as a fraction of the side coordinate's maximum (:func:`symmetric_limbs`).
+#: The coordinate grows from 0 on the midline along each side; a body's torso spans about a
+#: quarter of its range (its half-width against a limb's length), so above about a third the set
+#: falls apart into the limbs (arms and legs), and the seam between limb and torso is left to the
+#: refinement that follows any repair.
+LIMB_LEVEL = 0.35
+#: Pieces smaller than this share of the vertices are not limbs (a finger tip, a stray bump).
+LIMB_MIN_SHARE = 0.02
+
+
+def side_coordinate(vertices: np.ndarray, faces: np.ndarray, symmetry: np.ndarray, seeds: int = 2,
+                    samples: int = 128) -> np.ndarray:
+    """A signed coordinate across the left/right symmetry: 0 on the midline, + on one side, - on the other.
+
+    For a seed vertex s far from its mirror image T(s), ``d(x, T s) - d(x, s)``
+    (edge-path distances) is positive on s's side, negative on the other and
+    zero on the midline, for any pose, since only distances enter it. One seed
+    separates the limbs it lies on best (a foot seed barely tells the hands
+    apart), so ``seeds`` are combined: each next seed is the sample farthest
+    from its own mirror and from the seeds chosen so far, each term is
+    normalised to [-1, 1] and signed to agree with the first.
+
+    Args:
+        vertices: (n, 3) float; faces: (f, 3) int.
+        symmetry: (n,) int the shape's left/right self-map.
+        seeds: seed vertices combined.
+        samples: about this many vertices are candidates for the seeds.
+
+    Returns:
+        (n,) float in [-1, 1].
+    """
+    from .mesh import edge_length_graph, graph_distances
+
+    graph = edge_length_graph(vertices, faces)
+    pool = np.arange(0, len(vertices), max(1, len(vertices) // samples))
+    gap = graph_distances(graph, pool)[np.arange(len(pool)), symmetry[pool]]  # each sample to its mirror
+    coordinate, chosen = np.zeros(len(vertices)), []
+    for _ in range(seeds):
+        spread = graph_distances(graph, np.array(chosen + [symmetry[c] for c in chosen]))[:, pool].min(axis=0) \
+            if chosen else np.inf
+        seed = int(pool[np.argmax(np.minimum(gap, spread))])
+        pair = graph_distances(graph, np.array([seed, symmetry[seed]]))
+        term = pair[1] - pair[0]
+        term = np.where(np.isfinite(term), term, 0.0)
+        if chosen and np.dot(np.sign(coordinate), term) < 0:
+            term, seed = -term, int(symmetry[seed])
+        coordinate += term / max(float(np.abs(term).max()), 1e-300)
+        chosen.append(seed)
+    return coordinate / seeds
+
+
+def symmetric_limbs(vertices: np.ndarray, faces: np.ndarray, symmetry: np.ndarray,
+                    level: float = LIMB_LEVEL) -> list[np.ndarray]:
+    """The shape's limb pairs: the pieces far out on one side, each with its mirror piece.
+
+    The vertices whose :func:`side_coordinate` exceeds ``level`` times its
+    maximum fall apart into connected pieces, one per limb on that side (for
+    a body, an arm and a leg); each is joined with its image under
+    ``symmetry``, so a pair holds a limb and its mirror limb.
+
+    Args:
+        vertices: (n, 3) float; faces: (f, 3) int.
+        symmetry: (n,) int the shape's left/right self-map.
+        level: in (0, 1), see :data:`LIMB_LEVEL`.
+
+    Returns:
+        One (n,) bool mask per limb pair (both limbs), largest first; empty when
+        no piece holds :data:`LIMB_MIN_SHARE` of the vertices.
+    """
+    from .mesh import connected_component_labels
+
+    coordinate = side_coordinate(vertices, faces, symmetry)
+    outer = coordinate > level * coordinate.max()
+    kept = faces[outer[faces].all(axis=1)]
+    _, labels = connected_component_labels(len(vertices), kept)
+    pairs = []
+    for piece in np.unique(labels[outer]):
+        members = np.flatnonzero(outer & (labels == piece))
+        if len(members) >= LIMB_MIN_SHARE * len(vertices):
+            mask = np.zeros(len(vertices), dtype=bool)
+            mask[members] = True
+            mask[symmetry[members]] = True
+            pairs.append(mask)
+    return sorted(pairs, key=lambda m: -int(m.sum()))

@@ -139,3 +139,51 @@ def test_a_leg_folded_onto_the_other_is_mirrored_back_when_the_knees_are_glued(b
         return max(np.mean(repaired == truth), np.mean(repaired == sym))
     assert np.mean(folded == truth) < 0.9
     assert agreement(0.5) > 0.9
+
+
+def test_the_side_coordinate_changes_sign_under_the_mirror_and_the_limbs_come_in_pairs(body):
+    from scanmatch.symmetry import side_coordinate, symmetric_limbs
+
+    mesh, skeleton, sym = body
+    v, f = mesh.vertices, mesh.faces
+    side = side_coordinate(v, f, sym)
+    assert np.corrcoef(side, -side[sym])[0, 1] > 0.95  # odd under the left/right map
+    hands = skeleton.part_mask("left_wrist", "right_wrist")
+    assert np.abs(side[hands]).min() > 0.3 > 0.1 > np.abs(side[skeleton.part_mask("head")]).max()
+    limbs = symmetric_limbs(v, f, sym)
+    arms = skeleton.part_mask("left_elbow", "left_wrist", "right_elbow", "right_wrist")
+    shins = skeleton.part_mask("left_knee", "left_ankle", "right_knee", "right_ankle")
+    assert len(limbs) == 2
+    assert all(np.array_equal(pair, pair[sym]) for pair in limbs)  # each pair holds a limb and its mirror
+    # One pair is the arms, the other the legs; neither holds the head.
+    assert sorted(int(np.argmax([pair[arms].mean(), pair[shins].mean()])) for pair in limbs) == [0, 1]
+    assert max(pair[arms].mean() for pair in limbs) > 0.8 and max(pair[shins].mean() for pair in limbs) > 0.8
+    assert not any(pair[skeleton.part_mask("head")].any() for pair in limbs)
+
+
+def test_a_limb_pair_swapped_as_a_whole_is_one_hypothesis_and_is_taken(body):
+    from scanmatch.correspondence import geodesic_cells, limb_swap_candidates
+    from scanmatch.mirrors import settle_limb_swaps
+    from scanmatch.symmetry import symmetric_limbs
+
+    mesh, skeleton, sym = body
+    v, f = mesh.vertices, mesh.faces
+    truth = np.arange(mesh.n_vertices)
+    legs = skeleton.part_mask("left_hip", "left_knee", "left_ankle", "left_toe",
+                              "right_hip", "right_knee", "right_ankle", "right_toe")
+    swapped = truth.copy()
+    swapped[legs] = sym[truth[legs]]
+    candidates = limb_swap_candidates(geodesic_cells(v, f, 18), swapped, symmetric_limbs(v, f, sym))
+    shins = skeleton.part_mask("left_knee", "left_ankle", "right_knee", "right_ankle")
+    arms = skeleton.part_mask("left_elbow", "left_wrist", "right_elbow", "right_wrist")
+    assert any(c[shins].mean() > 0.8 and not c[arms].any() for c in candidates)  # one of them is the legs
+    # A stand-in judge that knows the answer: the hypothesis that undoes the swap wins, by the margin.
+    wrong = lambda m: float(np.mean(m != truth))  # noqa: E731
+    fixed, figures = settle_limb_swaps(swapped, sym, mesh, mesh, lambda m: m, wrong, lambda m: 1.0)
+    assert figures["swapped"] and wrong(fixed) < 0.6 * wrong(swapped)  # the hips are left to the refinement
+    # A right map keeps its map: no swap is less wrong.
+    kept, figures = settle_limb_swaps(truth, sym, mesh, mesh, lambda m: m, wrong, lambda m: 1.0)
+    assert figures["hypotheses"] >= 2 and not figures["swapped"] and np.array_equal(kept, truth)
+    # A swap whose map would be flagged as mirrored is never taken.
+    vetoed, figures = settle_limb_swaps(swapped, sym, mesh, mesh, lambda m: m, wrong, lambda m: 0.0)
+    assert not figures["swapped"] and np.array_equal(vetoed, swapped)
