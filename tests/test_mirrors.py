@@ -53,3 +53,19 @@ def test_a_shared_frame_judges_the_whole_body_turn_by_the_normals():
     turn = figures["orientation"]["frame_turn"]
     assert turn["normal_agreement"] > turn["mirror_normal_agreement"]  # a right map's mirror agrees worse
     assert not turn["turned_back"] and np.array_equal(settled, plain)
+
+
+def test_limb_swap_hypotheses_run_only_when_asked_and_leave_a_right_map_alone():
+    from data_tools.humanoid import rest_body, symmetry_map
+
+    body, _ = rest_body(target_vertices=1500)
+    symmetry = symmetry_map(body)
+    options = MatchOptions(k=30, starts=2, refine_rounds=2, cache=False)
+    result = match_partial(body, body, MatchOptions(**{**options.__dict__, "assess": False}))
+    plain, figures, _ = finish_match(result, symmetry, options)
+    assert "limb_swaps" not in figures["orientation"]  # off unless asked (the pipeline asks)
+    settled, figures, _ = finish_match(result, symmetry, options, limb_swaps=True)
+    swaps = figures["orientation"]["limb_swaps"]
+    assert swaps["limb_pairs"] == 2 and swaps["hypotheses"] >= 1
+    assert not swaps["swapped"] and np.array_equal(settled, plain)
+    assert swaps["distortion_best_swap"] > swaps["distortion_kept"]  # the swapped limbs stay visible
