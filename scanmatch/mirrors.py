@@ -143,9 +143,12 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
 
 
 #: A limb-swap hypothesis replaces the map only when its settled map is less distorted than the
-#: settled map without the swap by this fraction: a second refinement and mirror pass alone moves
-#: the distortion of a right map by a few percent either way.
-LIMB_SWAP_MARGIN = 0.05
+#: settled map without the swap by this fraction. A second refinement and mirror pass alone moves
+#: a map's distortion by several percent either way (a wrong hypothesis that slides back to the
+#: right map comes out a little more or less distorted than "no swap"), while undoing a real swap
+#: of a limb pair removes a hip or shoulder width from every distance between the limbs and the
+#: rest of the body (docs/benchmarks.md, "Limb-pair swaps (session 11)").
+LIMB_SWAP_MARGIN = 0.1
 
 
 def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, full_mesh: Mesh,
