@@ -171,7 +171,8 @@ def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, 
     ``settle`` (refinement, then the mirror handling) before the geodesic
     distortion compares them: the same treatment on both sides, since a
     second pass alone changes a map's distortion. A swap wins only by
-    ``margin``, and never when its map would be flagged as mirrored
+    ``margin`` over the less distorted of "no swap" settled again and the map
+    as it is, and never when its map would be flagged as mirrored
     (orientation score below :data:`~scanmatch.confidence.ORIENTATION_FLAG`).
 
     Args:
@@ -195,7 +196,9 @@ def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, 
     figures: dict = {"limb_pairs": len(limbs), "hypotheses": len(candidates), "swapped": False}
     if not candidates:
         return match, figures
-    kept = distortion(settle(match))
+    # "No swap" settled again as well, and the map as it is: a swap must beat both (the map kept is
+    # ``match`` itself, and a second pass alone can make it more distorted or less).
+    kept = min(distortion(match), distortion(settle(match)))
     best, best_value, best_share = None, np.inf, 0.0
     for mask in candidates:
         trial = match.copy()
