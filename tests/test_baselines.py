@@ -9,10 +9,9 @@ from data_tools.shapes import icosphere, ridged_sphere
 from scanmatch import baselines as bl
 from scanmatch.cli import main
 from scanmatch.comparison import parse_methods
-from scanmatch.descriptors import sampled_shot, shot
 from scanmatch.errors import InputError
 from scanmatch.matching import MatchOptions, match_partial
-from scanmatch.mesh import Mesh, subdivide, submesh, surface_area
+from scanmatch.mesh import Mesh, submesh, surface_area
 from scanmatch.solver import random_stiefel
 
 
@@ -221,20 +220,6 @@ def test_cli_match_with_a_method_and_a_bad_method(bumpy, tmp_path, capsys):
                  "--method", "nope"]) == 2
     assert main(["bench", "speed", "--out", str(tmp_path / "b"), "--methods", "fspm"]) == 2
     assert "--methods is for" in capsys.readouterr().err
-
-
-def test_sampled_shot_is_plain_shot_on_small_meshes_and_close_on_dense_ones():
-    v, f = ridged_sphere(4)
-    radius = 0.4  # about 100 neighbours at the decimated density, as 0.04 sqrt(area) at 20k vertices
-    np.testing.assert_array_equal(sampled_shot(v, f, radius), shot(v, f, radius))
-    fine_v, fine_f = subdivide(v, f, 1)
-    dense = sampled_shot(fine_v, fine_f, radius, max_points=len(v))
-    full = shot(fine_v, fine_f, radius)
-    cosine = np.einsum("ij,ij->i", dense, full)
-    assert np.median(cosine) > 0.85
-    out = np.empty_like(dense)
-    assert sampled_shot(fine_v, fine_f, radius, max_points=len(v), out=out) is out
-    np.testing.assert_array_equal(out, dense)
 
 
 def test_faust_cut_pairs_are_reproducible_and_their_truth_scores_zero(shared_data, tmp_path):

@@ -422,6 +422,9 @@ def test_sampled_shot_small_mesh_is_plain_and_dense_part_agrees_with_dense_whole
     cosine = np.einsum("ij,ij->i", whole[inner], part[renumber[inner]])
     assert np.median(cosine) > 0.85
     assert np.median(np.einsum("ij,ij->i", whole[inner], np.roll(part[renumber[inner]], 500, axis=0))) < 0.6
+    out = np.empty_like(whole)
+    assert sampled_shot(fine_v, fine_f, radius, out=out) is out
+    np.testing.assert_array_equal(out, whole)
 
 
 def test_carry_interpolates_between_copy_vertices():
