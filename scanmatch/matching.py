@@ -652,6 +652,8 @@ ZOOM_STEP = 10
 #: Full shapes with more vertices get no ZoomOut: their larger eigenbasis (zoom_k functions, n x 2 zoom_k
 #: Lanczos vectors) would cost more time and memory than the rest of the match.
 ZOOM_MAX_VERTICES = 40_000
+#: The ZoomOut's fits use at least this many part vertices per full-shape function.
+ZOOM_ROWS_PER_FUNCTION = 5
 
 
 def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, rank: int) -> int:
@@ -683,7 +685,13 @@ def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, 
         full.zoom_basis = _shape_basis(full.positions, full.mesh.faces, dataclasses.replace(opts, k=k_basis),
                                        timings)
     with timed(timings, "zoom"):
-        return slanted_zoomout(partial.basis.evecs, full.zoom_basis.evecs[:, :size], match, problem.samples,
+        samples = problem.samples
+        if len(samples) < ZOOM_ROWS_PER_FUNCTION * size:
+            # The fit of the last step has ``size`` unknowns per part function: with fewer sample
+            # rows than a few times that it is underdetermined and the map goes to noise.
+            samples = corr.farthest_point_sampling(
+                partial.mesh.vertices, min(partial.mesh.n_vertices, ZOOM_ROWS_PER_FUNCTION * size))
+        return slanted_zoomout(partial.basis.evecs, full.zoom_basis.evecs[:, :size], match, samples,
                                problem.rank / opts.k, opts.k, full.positions)
 
 
@@ -720,10 +728,14 @@ def slanted_zoomout(phi: np.ndarray, psi: np.ndarray, match: np.ndarray, samples
     sample_match = np.asarray(match, dtype=np.int64)[samples]
     for i, kf in enumerate(sizes):
         kp = int(np.clip(round(ratio * kf), 1, phi.shape[1]))
-        C = np.linalg.lstsq(phi[samples, :kp], psi[sample_match, :kf], rcond=None)[0]   # (kp, kf)
+        # Q carries full coefficients to part ones (psi[match] Q ~ phi), as the solver's Q does. Fitted
+        # this way round, not as the part-to-full map transposed: the full functions restricted to a
+        # part are far from orthonormal there, and the transpose shrinks the full embedding towards
+        # the origin by about the part's share of the area, which collapses the map onto a few vertices.
+        Q = np.linalg.lstsq(psi[sample_match, :kf], phi[samples, :kp], rcond=None)[0]   # (kf, kp)
         if i == len(sizes) - 1:
-            return _point_map(phi[:, :kp], psi[:, :kf], C.T, full_positions)
-        sample_match = reference[corr.nearest_rows(phi[samples, :kp], psi[reference, :kf] @ C.T)[0]]
+            return _point_map(phi[:, :kp], psi[:, :kf], Q, full_positions)
+        sample_match = reference[corr.nearest_rows(phi[samples, :kp], psi[reference, :kf] @ Q)[0]]
     raise AssertionError("unreachable: sizes is never empty")
 
 

@@ -278,7 +278,7 @@ def test_slanted_zoomout_sharpens_a_blocky_map():
     from data_tools.shapes import bumpy_sphere
     from scanmatch import correspondence as corr
     from scanmatch.laplacian import eigenbasis, laplacian
-    from scanmatch.matching import slanted_zoomout
+    from scanmatch.matching import ZOOM_ROWS_PER_FUNCTION, slanted_zoomout
 
     full = Mesh(*bumpy_sphere(4))  # no symmetries: its eigenfunctions are not degenerate
     part = submesh(full, full.vertices[:, 0] < -0.4)
@@ -287,7 +287,8 @@ def test_slanted_zoomout_sharpens_a_blocky_map():
     phi = eigenbasis(*laplacian(part.vertices, part.faces), k)
     psi = eigenbasis(*laplacian(full.vertices, full.faces), 100)
     r = int(round(surface_area(part.vertices, part.faces) / surface_area(full.vertices, full.faces) * k))
-    samples = corr.farthest_point_sampling(part.vertices, part.n_vertices // 10)
+    # As many fitting rows as the match gives it (``zoomed_map``): a few per full-shape function.
+    samples = corr.farthest_point_sampling(part.vertices, min(part.n_vertices, ZOOM_ROWS_PER_FUNCTION * 100))
     centres = corr.farthest_point_sampling(full.vertices, 100)
     blocky = centres[cKDTree(full.vertices[centres]).query(full.vertices[truth])[1]]
     sharp = slanted_zoomout(phi.evecs, psi.evecs, blocky, samples, r / k, k, full.vertices)
@@ -296,6 +297,23 @@ def test_slanted_zoomout_sharpens_a_blocky_map():
     edge /= np.sqrt(surface_area(full.vertices, full.faces))
     before, after = (_mean_euclidean_error(full, m, truth) for m in (blocky, sharp))
     assert before > edge and after < 0.3 * before and after < 0.5 * edge
+
+
+def test_zoomout_of_half_a_symmetric_sphere_sharpens_the_winner_and_does_not_collapse():
+    """Half a ridged sphere (305 vertices: fewer refinement samples than full-shape functions): the
+    zoomed map is better than the winner's own and keeps most part vertices apart. Fitting the
+    part-to-full map and transposing it shrank the full embedding by the part's share of the area
+    and sent every vertex to six full ones."""
+    v, f = ridged_sphere(3)
+    full = Mesh(v, f, name="full")
+    part = submesh(full, v[:, 0] < 0.0, name="half")
+    truth = _part_truth(full, part)
+    options = dict(k=30, starts=4, refine_rounds=2, agreement=0, seed=5, assess=False, cache=False,
+                   pick="distortion")
+    plain, zoomed = (match_partial(part, full, MatchOptions(**options, zoom_k=z)) for z in (0, 200))
+    assert zoomed.details["zoom_k"] > 30 and plain.details["zoom_k"] == 0
+    assert len(np.unique(zoomed.map)) > 0.8 * part.n_vertices
+    assert _mean_euclidean_error(full, zoomed.map, truth) < 0.6 * _mean_euclidean_error(full, plain.map, truth)
 
 
 def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):

@@ -14,7 +14,8 @@ def test_distortion_pick_takes_the_least_distorted_candidate():
     v, f = ridged_sphere(3)
     full = Mesh(v, f, name="full")
     part = submesh(full, v[:, 0] < 0.0, name="half")  # half the shape: candidates that differ
-    options = MatchOptions(k=30, starts=4, refine_rounds=2, agreement=0, seed=5, assess=False, cache=False)
+    options = MatchOptions(k=30, starts=4, refine_rounds=2, agreement=0, seed=5, assess=False, cache=False,
+                           zoom_k=0)  # the pick itself: its map before any ZoomOut
     by_objective = match_partial(part, full, MatchOptions(**{**options.__dict__, "pick": "objective"}))
     result = match_partial(part, full, MatchOptions(**{**options.__dict__, "pick": "distortion"}))
     judge = MapJudge(result.partial, result.full)
