@@ -494,9 +494,11 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
     """
     from tqdm import tqdm
 
+    from .config import MatchConfig
     from .mirrors import finish_match
     from .template_cache import prepare_template
 
+    limb_swaps = MatchConfig.model_fields["limb_swaps"].default  # the pipeline's mirror handling, as users run it
     if not data:
         raise InputError("--data is required for shrec16-topology (folder with kid00.off, kidXX.off, "
                          "kidXX_ref.txt, kidXX_sym.txt)")
@@ -520,7 +522,7 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
         t0 = time.perf_counter()
         result = match_partial(Mesh(part.vertices @ R.T + t, part.faces, name=part.name), full, unassessed,
                                prepared_full=prepared_full)
-        match, extra, assessment = finish_match(result, symmetry, options)
+        match, extra, assessment = finish_match(result, symmetry, options, limb_swaps=limb_swaps)
         seconds = time.perf_counter() - t0
         s = vertex_map_scores(geo, match, gt, gt_mirrored, area)
         scored = s["symmetric"][np.isfinite(s["symmetric"])]
