@@ -52,7 +52,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
-from .mesh import surface_area, vertex_areas, vertex_normals
+from .mesh import carry, decimate, surface_area, vertex_areas, vertex_normals
 
 N_AZIMUTH = 8
 N_ELEVATION = 2
@@ -580,8 +580,6 @@ def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, spacing
     Returns:
         (n, 352) float64, as :func:`shot`.
     """
-    import open3d as o3d
-
     v = _check_vertices(vertices)
     n = len(v)
     f = _check_faces(faces, n)
@@ -591,13 +589,7 @@ def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, spacing
     count = shot_sample_count(v, f, r, spacings)
     if n <= count:
         return shot(v, f, r, out=out)
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f.astype(np.int32)))
-    coarse = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * count)
-    coarse_f = np.asarray(coarse.triangles).astype(np.int64)
-    used = np.unique(coarse_f)  # decimation can leave unreferenced vertices behind
-    renumber = np.zeros(len(coarse.vertices), dtype=np.int64)
-    renumber[used] = np.arange(len(used))
-    coarse_v, coarse_f = np.asarray(coarse.vertices)[used], renumber[coarse_f]
+    coarse_v, coarse_f = decimate(v, f, count)
     desc = shot(coarse_v, coarse_f, r, point_weights=vertex_areas(coarse_v, coarse_f))
     carried = _interpolated(desc, coarse_v, v)
     if out is None:
@@ -609,22 +601,9 @@ def sampled_shot(vertices: np.ndarray, faces: np.ndarray, radius: float, spacing
     return out
 
 
-#: Copy vertices each vertex's descriptor is interpolated from (see :func:`_interpolated`).
-CARRY_NEIGHBOURS = 4
-
-
 def _interpolated(desc: np.ndarray, points: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """(t, q) rows of ``desc`` (s, q) at ``points`` (s, 3) carried to ``targets`` (t, 3): inverse-distance
-    weights over the nearest :data:`CARRY_NEIGHBOURS` points, rows renormalised (zero stays zero).
-
-    A blend rather than the nearest row: the nearest row is constant over each copy vertex's cell
-    and jumps between cells, while the field it samples varies continuously.
-    """
-    k = min(CARRY_NEIGHBOURS, len(points))
-    dist, idx = cKDTree(points).query(targets, k=k)
-    dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
-    w = 1.0 / np.maximum(dist, 1e-12 * max(float(dist.max()), 1e-300))
-    w /= w.sum(axis=1, keepdims=True)
-    blend = np.einsum("tk,tkq->tq", w, desc[idx])
+    """(t, q) descriptors ``desc`` (s, q) at ``points`` (s, 3) carried to ``targets`` (t, 3) by
+    :func:`~scanmatch.mesh.carry`, rows renormalised (zero stays zero)."""
+    blend = carry(desc, points, targets)
     norm = np.linalg.norm(blend, axis=1, keepdims=True)
     return np.divide(blend, norm, out=np.zeros_like(blend), where=norm > 0)

@@ -30,7 +30,7 @@ from . import correspondence as corr
 from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
-from .mesh import Mesh, canonical_coordinates, surface_area, validate_mesh
+from .mesh import Mesh, canonical_coordinates, carry, decimate, surface_area, validate_mesh
 from .options import MatchOptions
 from .orientation import orientation_operators
 from .parallel import SideJob, run_pair, shared_array, side_jobs_allowed
@@ -649,9 +649,11 @@ def _point_map(phi: np.ndarray, psi: np.ndarray, Q: np.ndarray, full_positions: 
 
 #: Full-shape eigenfunctions added per step of the final map's ZoomOut.
 ZOOM_STEP = 10
-#: Full shapes with more vertices get no ZoomOut: their larger eigenbasis (zoom_k functions, n x 2 zoom_k
-#: Lanczos vectors) would cost more time and memory than the rest of the match.
-ZOOM_MAX_VERTICES = 40_000
+#: Full shapes with more vertices get the ZoomOut's larger eigenbasis on a copy decimated to this many
+#: vertices, carried to every vertex: on the mesh itself (zoom_k functions, n x 2 zoom_k Lanczos vectors)
+#: it would cost more time and memory than the rest of the match, and functions of a few hundred
+#: wavelengths per body are smooth at that spacing.
+ZOOM_BASIS_VERTICES = 20_000
 #: The ZoomOut's fits use at least this many part vertices per full-shape function.
 ZOOM_ROWS_PER_FUNCTION = 5
 
@@ -663,12 +665,12 @@ def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, r
     part ones, so the part's k functions allow ``k^2 / rank`` full ones:
     beyond that the part's side could not follow and the map would only get
     noisier (a part of nearly the full area gains nothing). Capped by
-    ``opts.zoom_k`` and by the full mesh's size; 0 beyond :data:`ZOOM_MAX_VERTICES`.
+    ``opts.zoom_k`` and by the size of the mesh the basis is computed on.
     """
-    if opts.zoom_k <= opts.k or full.mesh.n_vertices > ZOOM_MAX_VERTICES:
+    if opts.zoom_k <= opts.k:
         return 0
     limit = round(partial.basis.k * opts.k / max(rank, 1))
-    return int(min(opts.zoom_k, limit, full.mesh.n_vertices - 2))
+    return int(min(opts.zoom_k, limit, min(full.mesh.n_vertices, ZOOM_BASIS_VERTICES) - 2))
 
 
 def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
@@ -681,9 +683,7 @@ def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, 
     size = zoom_size(partial, full, opts, problem.rank)
     if full.zoom_basis is None or full.zoom_basis.k < size:
         # One size per full shape (the cache is keyed by it), whatever each part's rank needs of it.
-        k_basis = min(opts.zoom_k, full.mesh.n_vertices - 2)
-        full.zoom_basis = _shape_basis(full.positions, full.mesh.faces, dataclasses.replace(opts, k=k_basis),
-                                       timings)
+        full.zoom_basis = zoom_basis(full.positions, full.mesh.faces, opts, timings)
     with timed(timings, "zoom"):
         samples = problem.samples
         if len(samples) < ZOOM_ROWS_PER_FUNCTION * size:
@@ -693,6 +693,22 @@ def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, 
                 partial.mesh.vertices, min(partial.mesh.n_vertices, ZOOM_ROWS_PER_FUNCTION * size))
         return slanted_zoomout(partial.basis.evecs, full.zoom_basis.evecs[:, :size], match, samples,
                                problem.rank / opts.k, opts.k, full.positions)
+
+
+def zoom_basis(points: np.ndarray, faces: np.ndarray, opts: MatchOptions, timings: dict[str, float]) -> Eigenbasis:
+    """The full shape's first ``opts.zoom_k`` eigenfunctions for the final map's ZoomOut: (n, K) evecs.
+
+    A mesh beyond :data:`ZOOM_BASIS_VERTICES` gets them on a decimated copy, carried to its
+    vertices (:func:`~scanmatch.mesh.carry`); they are then not M-orthonormal on the mesh itself,
+    which the ZoomOut's least-squares fits do not need. ``mass`` is the copy's there.
+    """
+    if len(points) <= ZOOM_BASIS_VERTICES:
+        return _shape_basis(points, faces, dataclasses.replace(opts, k=min(opts.zoom_k, len(points) - 2)), timings)
+    with timed(timings, "zoom"):
+        copy_v, copy_f = decimate(points, faces, ZOOM_BASIS_VERTICES)
+    basis = _shape_basis(copy_v, copy_f, dataclasses.replace(opts, k=min(opts.zoom_k, len(copy_v) - 2)), timings)
+    with timed(timings, "zoom"):
+        return Eigenbasis(basis.evals, carry(basis.evecs, copy_v, points), basis.mass)
 
 
 def slanted_zoomout(phi: np.ndarray, psi: np.ndarray, match: np.ndarray, samples: np.ndarray, ratio: float,

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .errors import InputError
 
@@ -420,3 +421,39 @@ def random_rigid_motion(seed: int = 0, translation_scale: float = 1.0) -> tuple[
     if np.linalg.det(q) < 0:
         q[:, 0] = -q[:, 0]
     return q, rng.standard_normal(3) * translation_scale
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """A copy of a mesh with about ``count`` vertices (quadric edge collapse, Open3D).
+
+    Args:
+        vertices: (n, 3) float; faces: (m, 3) int; count: the copy's vertex count (about).
+
+    Returns:
+        (c, 3) float64 vertices and (f, 3) int64 faces of the copy, unreferenced vertices dropped.
+    """
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))
+    coarse = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * int(count))
+    return remove_unreferenced_vertices(np.asarray(coarse.vertices), np.asarray(coarse.triangles).astype(np.int64))
+
+
+#: Copy vertices a value is carried from by :func:`carry`.
+CARRY_NEIGHBOURS = 4
+
+
+def carry(values: np.ndarray, points: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(t, q) values (s, q) known at ``points`` (s, 3) carried to ``targets`` (t, 3): the
+    inverse-distance blend of the nearest :data:`CARRY_NEIGHBOURS` points.
+
+    A blend rather than the nearest point's row: that row is constant over each point's cell and
+    jumps between cells, while the field it samples varies continuously.
+    """
+    k = min(CARRY_NEIGHBOURS, len(points))
+    dist, idx = cKDTree(points).query(targets, k=k)
+    dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
+    w = 1.0 / np.maximum(dist, 1e-12 * max(float(dist.max()), 1e-300))
+    w /= w.sum(axis=1, keepdims=True)
+    return np.einsum("tk,tkq->tq", w, values[idx])

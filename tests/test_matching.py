@@ -316,10 +316,27 @@ def test_zoomout_of_half_a_symmetric_sphere_sharpens_the_winner_and_does_not_col
     assert _mean_euclidean_error(full, zoomed.map, truth) < 0.6 * _mean_euclidean_error(full, plain.map, truth)
 
 
+def test_zoom_basis_of_a_dense_mesh_comes_from_a_copy_and_spans_its_own_low_functions(bumpy, monkeypatch):
+    """Beyond ZOOM_BASIS_VERTICES the larger basis is computed on a decimated copy and carried to
+    the vertices: the mesh's own first 10 eigenfunctions lie in the span of the carried 40."""
+    import scanmatch.matching as matching
+    from scanmatch.laplacian import eigenbasis, laplacian
+    from scanmatch.mesh import subdivide
+
+    v, f = subdivide(bumpy.vertices, bumpy.faces, 1)
+    monkeypatch.setattr(matching, "ZOOM_BASIS_VERTICES", len(v) // 4)
+    carried = matching.zoom_basis(v, f, MatchOptions(k=30, zoom_k=40, cache=False), {})
+    assert carried.evecs.shape == (len(v), 40)
+    own = eigenbasis(*laplacian(v, f), 10).evecs
+    fit = carried.evecs @ np.linalg.lstsq(carried.evecs, own, rcond=None)[0]
+    residual = np.linalg.norm(fit - own, axis=0) / np.linalg.norm(own, axis=0)
+    assert residual.max() < 0.05, residual
+
+
 def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     from types import SimpleNamespace
 
-    from scanmatch.matching import ZOOM_MAX_VERTICES, zoom_size
+    from scanmatch.matching import ZOOM_BASIS_VERTICES, zoom_size
 
     part, full = SimpleNamespace(basis=SimpleNamespace(k=50)), SimpleNamespace(mesh=bumpy)
     opts = MatchOptions(k=50, zoom_k=200)
@@ -329,8 +346,8 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     assert zoom_size(part, full, MatchOptions(k=50, zoom_k=0), rank=8) == 0
     small = SimpleNamespace(mesh=submesh(bumpy, bumpy.vertices[:, 0] < -0.9))
     assert zoom_size(part, small, opts, rank=8) == small.mesh.n_vertices - 2
-    dense = SimpleNamespace(mesh=SimpleNamespace(n_vertices=ZOOM_MAX_VERTICES + 1))
-    assert zoom_size(part, dense, opts, rank=8) == 0
+    dense = SimpleNamespace(mesh=SimpleNamespace(n_vertices=10 * ZOOM_BASIS_VERTICES))
+    assert zoom_size(part, dense, opts, rank=8) == 200       # its basis comes from a copy (zoom_basis)
     # The pipeline keeps the winner's own map (its figures were measured so).
     from scanmatch.options import PIPELINE_MATCH_DEFAULTS
 
