@@ -420,8 +420,8 @@ def _stage_match(up: dict, template: Mesh, symmetry: np.ndarray | None, params: 
 
     params = dict(params)
     orientation = params.pop("orientation")
-    shared_frame = params.pop("shared_frame", False)
-    limb_swaps = params.pop("limb_swaps", True)
+    shared_frame = params.pop("shared_frame")
+    limb_swaps = params.pop("limb_swaps")  # MatchConfig: the one definition of these defaults
     options = MatchOptions(**params)
     mesh = Mesh(up["vertices"], up["faces"], name="mesh.ply")
     # The template's side is prepared once per process and on disk (every scan of a batch shares it).
