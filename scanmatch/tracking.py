@@ -187,14 +187,16 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
     # surface; where the scan does not reach, no scan vertex claims a template vertex, so those stay
     # unsupported. These targets only move a vertex across the surface, so the position along it
     # stays that of the fit to the map.
+    # Each claim weighs what the fit to the map made of its vertex (the map's confidence times the
+    # robust weight, carried): closest points agree with any smooth placement by construction, so
+    # weights of their own would call a misplaced region as sure as a right one.
+    map_fit_confidence = result.confidence.astype(np.float64)
     for _ in range(closest_rounds):
         moved = result.positions.astype(np.float64)
         _, nearest = cKDTree(moved).query(scan_vertices)
         claimed = np.unique(nearest)
         on_surface, _, _ = closest_points(scan_vertices, scan_faces, moved[claimed])
-        claim_weight = np.bincount(nearest, weights=prior, minlength=len(moved)) / \
-            np.maximum(np.bincount(nearest, minlength=len(moved)), 1)
-        result = place(claimed, on_surface, claim_weight[claimed])
+        result = place(claimed, on_surface, 0.2 + 0.8 * map_fit_confidence[claimed])
     result.inlier_fraction = inlier_fraction
     return result
 

@@ -158,3 +158,22 @@ def test_pc2_errors(tmp_path):
     with pytest.raises(RuntimeError), PointCacheWriter(tmp_path / "gone.pc2", 2) as cache:
         raise RuntimeError
     assert not list(tmp_path.glob("*gone*"))
+
+
+def test_closest_point_rounds_keep_a_misplaced_region_unsure(half_scan):
+    """A patch of the scan matched 60 degrees away: the fit to the map marks it unsure, and the
+    closest-point rounds (whose targets agree with any smooth placement) must not make it sure."""
+    from scipy.spatial import cKDTree
+
+    T, scan = half_scan["template"], half_scan["scan"]
+    in_template_frame = (scan.vertices - np.array([0.5, -0.2, 0.1])) @ _rotation(30.0)
+    tree = cKDTree(T.vertices)
+    _, slid = tree.query(in_template_frame)
+    patch = in_template_frame[:, 0] > 0.7
+    slid[patch] = tree.query(in_template_frame[patch] @ _rotation(60.0).T)[1]
+    alone = template_on_scan(scan.vertices, scan.faces, slid, T.vertices, T.faces, closest_rounds=0)
+    rounds = template_on_scan(scan.vertices, scan.faces, slid, T.vertices, T.faces, closest_rounds=2)
+    patch_template = T.vertices[:, 0] > 0.75
+    right = (T.vertices[:, 0] < 0.3) & rounds.visible
+    assert alone.confidence[patch_template].mean() < 0.4 and rounds.confidence[right].mean() > 0.7
+    assert rounds.confidence[patch_template].mean() <= alone.confidence[patch_template].mean() + 0.05
