@@ -107,6 +107,7 @@ class MatchResult:
     P: np.ndarray | None = None                     # fspm-p2p: the part's (k, r) basis transform
     details: dict = field(default_factory=dict)     # method-specific figures (e.g. the ranks a sweep tried)
     judge: MapJudge | None = None                   # the distortion pick's judge (reused for the assessment)
+    unzoomed_map: np.ndarray | None = None          # (p,) the winner's own map when ZoomOut refined ``map``
 
     def report(self) -> dict:
         """The scalar figures of the match, timings rounded to 0.1 ms (for JSON reports)."""
@@ -617,9 +618,9 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         Q = found.Qs[best]
         with timed(timings, "map"):  # the distortion pick has mapped every candidate already
             match = final_map(partial, full, Q) if judge is None else judge.maps[best]
-        zoomed = zoom_size(partial, full, opts, problem.rank)
+        zoomed, unzoomed = zoom_size(partial, full, opts, problem.rank), None
         if zoomed > opts.k:
-            match = zoomed_map(partial, full, opts, problem, match, timings)
+            unzoomed, match = match, zoomed_map(partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
@@ -627,7 +628,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                        problem=problem,
                        candidate_distortions=None if judge is None else judge.distortions(found.Qs),
                        judge=None if judge is None else judge.judge,
-                       details={"zoom_k": zoomed if zoomed > opts.k else 0})
+                       details={"zoom_k": zoomed if zoomed > opts.k else 0}, unzoomed_map=unzoomed)
 
 
 #: Part x full vertex pairs beyond which the final map searches coarse, then locally.

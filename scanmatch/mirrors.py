@@ -39,6 +39,7 @@ from .matching import (
     geodesic_solver,
     part_geodesics,
     refine_from_map,
+    zoomed_map,
 )
 from .mesh import Mesh, vertex_normals
 from .options import MatchOptions
@@ -141,9 +142,12 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
 
     match, figures = settle(match)
     if limb_swaps:
-        match, figures["limb_swaps"] = settle_limb_swaps(
-            match, symmetry, part_mesh, full_mesh, lambda m: settle(refine_from_map(result, m, options))[0],
-            judge.distortion, score)
+        match, swaps = settle_limb_swaps(match, symmetry, part_mesh, full_mesh,
+                                         lambda m: settle(refine_from_map(result, m, options)),
+                                         judge.distortion, score)
+        # With a swap taken, the report describes the map kept: its own settle's figures.
+        figures = {**swaps.pop("settled"), "limb_swaps": swaps} if swaps["swapped"] else \
+            {**figures, "limb_swaps": swaps}
     if shared_frame:
         # A whole-body turn keeps the handedness and the distances: only the shared frame's
         # normals tell it (the refined mirror replaces the map if they agree clearly better).
@@ -165,7 +169,8 @@ LIMB_SWAP_MARGIN = 0.1
 
 
 def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, full_mesh: Mesh,
-                      settle: Callable[[np.ndarray], np.ndarray], distortion: Callable[[np.ndarray], float],
+                      settle: Callable[[np.ndarray], tuple[np.ndarray, dict]],
+                      distortion: Callable[[np.ndarray], float],
                       orientation: Callable[[np.ndarray], float],
                       margin: float = LIMB_SWAP_MARGIN) -> tuple[np.ndarray, dict]:
     """Test the hypotheses "this limb pair lies swapped, both limbs at once", each judged once settled.
@@ -192,14 +197,15 @@ def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, 
         match: (p,) int the settled map.
         symmetry: (n,) int the full shape's left/right self-map.
         part_mesh, full_mesh: the two shapes (p and n vertices).
-        settle: (p,) map -> (p,) map, refinement then mirror handling.
+        settle: (p,) map -> ((p,) map, its figures), refinement then mirror handling.
         distortion: (p,) map -> mean geodesic distortion (the map judge's).
         orientation: (p,) map -> orientation score in [-1, 1].
         margin: the fraction of distortion a swap must save.
 
     Returns:
         The chosen (p,) map and figures: hypotheses tried, the distortions of "no swap" and of
-        the best swap (units of sqrt(full area)), whether a swap was taken.
+        the best swap (units of sqrt(full area)), whether a swap was taken, and with a swap the
+        settle figures of its map (``settled``).
     """
     from .confidence import ORIENTATION_FLAG
 
@@ -211,20 +217,20 @@ def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, 
         return match, figures
     # "No swap" settled again as well, and the map as it is: a swap must beat both (the map kept is
     # ``match`` itself, and a second pass alone can make it more distorted or less).
-    kept = min(distortion(match), distortion(settle(match)))
-    best, best_value, best_share = None, np.inf, 0.0
+    kept = min(distortion(match), distortion(settle(match)[0]))
+    best, best_value, best_share, best_figures = None, np.inf, 0.0, {}
     for mask in candidates:
         trial = match.copy()
         trial[mask] = symmetry[match[mask]]
-        trial = settle(trial)
+        trial, trial_figures = settle(trial)
         value = distortion(trial)
         if value < best_value and orientation(trial) >= ORIENTATION_FLAG:
-            best, best_value, best_share = trial, value, float(mask.mean())
+            best, best_value, best_share, best_figures = trial, value, float(mask.mean()), trial_figures
     figures.update({"distortion_kept": round(kept, 6),
                     "distortion_best_swap": round(best_value, 6) if best is not None else None})
     if best is None or best_value >= kept * (1 - margin):
         return match, figures
-    figures.update({"swapped": True, "swapped_fraction": round(best_share, 4)})
+    figures.update({"swapped": True, "swapped_fraction": round(best_share, 4), "settled": best_figures})
     return best, figures
 
 
@@ -248,7 +254,14 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
     judge = result.judge or MapJudge(result.partial, result.full)
     match, figures = result.map, {}
     if symmetry is not None:
-        outcome = settle_mirrors(result, match, symmetry, options, judge, shared_frame, limb_swaps)
+        # The mirror handling refines and compares maps at the solver's k, so it starts from the
+        # winner's own map; a ZoomOut of ``result`` is done again on its outcome (a zoomed map
+        # judged against refined, unzoomed hypotheses would be a different treatment, and every
+        # repair would drop the zoom).
+        start = result.map if result.unzoomed_map is None else result.unzoomed_map
+        outcome = settle_mirrors(result, start, symmetry, options, judge, shared_frame, limb_swaps)
         match, figures["orientation"] = outcome.map, outcome.figures
+        if result.unzoomed_map is not None:
+            match = zoomed_map(result.partial, result.full, options, result.problem, match, result.timings)
     assessment = judge(match) if options.assess else None
     return match, figures, assessment

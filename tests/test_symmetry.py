@@ -190,11 +190,11 @@ def test_a_limb_pair_swapped_as_a_whole_is_one_hypothesis_and_is_taken(body):
     assert any(c[shins].mean() > 0.8 and not c[arms].any() for c in candidates)  # one of them is the legs
     # A stand-in judge that knows the answer: the hypothesis that undoes the swap wins, by the margin.
     wrong = lambda m: float(np.mean(m != truth))  # noqa: E731
-    fixed, figures = settle_limb_swaps(swapped, sym, mesh, mesh, lambda m: m, wrong, lambda m: 1.0)
+    fixed, figures = settle_limb_swaps(swapped, sym, mesh, mesh, lambda m: (m, {}), wrong, lambda m: 1.0)
     assert figures["swapped"] and wrong(fixed) < 0.6 * wrong(swapped)  # the hips are left to the refinement
     # A right map keeps its map: no swap is less wrong.
-    kept, figures = settle_limb_swaps(truth, sym, mesh, mesh, lambda m: m, wrong, lambda m: 1.0)
+    kept, figures = settle_limb_swaps(truth, sym, mesh, mesh, lambda m: (m, {}), wrong, lambda m: 1.0)
     assert figures["hypotheses"] >= 2 and not figures["swapped"] and np.array_equal(kept, truth)
     # A swap whose map would be flagged as mirrored is never taken.
-    vetoed, figures = settle_limb_swaps(swapped, sym, mesh, mesh, lambda m: m, wrong, lambda m: 0.0)
+    vetoed, figures = settle_limb_swaps(swapped, sym, mesh, mesh, lambda m: (m, {}), wrong, lambda m: 0.0)
     assert not figures["swapped"] and np.array_equal(vetoed, swapped)
