@@ -160,8 +160,9 @@ class PreparedShape:
     # As the full shape of a match: its orientation term's (q, m) directions and (m, k, k) operators by m,
     # built on first use (a template's serve every scan matched to it: see scanmatch.template_cache).
     orientation_operators: dict = field(default_factory=dict)
-    # As the full shape of a match with zoom_k: its larger eigenbasis for the final map's ZoomOut, built on
-    # first use (a separate solve: the first k eigenvectors of a larger one differ by round-off and sign).
+    # With zoom_k, as the full shape of a match (or either shape of a part-to-part one): its larger eigenbasis
+    # for the final map's ZoomOut, built on first use (a separate solve: the first k eigenvectors of a larger
+    # one differ by round-off and sign).
     zoom_basis: Eigenbasis | None = None
 
     @property
@@ -618,7 +619,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         Q = found.Qs[best]
         with timed(timings, "map"):  # the distortion pick has mapped every candidate already
             match = final_map(partial, full, Q) if judge is None else judge.maps[best]
-        zoomed, unzoomed = zoom_size(partial, full, opts, problem.rank), None
+        zoomed, unzoomed = zoom_size(partial, full, opts, problem.rank / opts.k), None
         if zoomed > opts.k:
             unzoomed, match = match, zoomed_map(partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
@@ -659,41 +660,80 @@ ZOOM_BASIS_VERTICES = 20_000
 ZOOM_ROWS_PER_FUNCTION = 5
 
 
-def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, rank: int) -> int:
+def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, ratio: float,
+              overlap: np.ndarray | None = None) -> int:
     """The full-shape basis size the final map's ZoomOut ends at (<= opts.k: no ZoomOut).
 
-    Along the slanted diagonal, kf full functions go with ``rank / k * kf``
-    part ones, so the part's k functions allow ``k^2 / rank`` full ones:
-    beyond that the part's side could not follow and the map would only get
-    noisier (a part of nearly the full area gains nothing). Capped by
-    ``opts.zoom_k`` and by the size of the mesh the basis is computed on.
+    Along the slanted diagonal, kf full functions go with ``ratio * kf``
+    part ones (part to full: ratio = rank / k), so the part's k functions
+    allow ``k / ratio`` full ones: beyond that the part's side could not
+    follow and the map would only get noisier (a part of nearly the full
+    area gains nothing). Capped by ``opts.zoom_k`` and by the size of the
+    mesh the basis is computed on.
+
+    ``overlap`` (p,) bool, part to part (:func:`zoomed_map`): the part's
+    own larger basis (:func:`zoom_functions`) sets the limit instead of its
+    k functions, and the overlap's vertices, the only rows the fits may use,
+    must give ``ZOOM_ROWS_PER_FUNCTION`` per full function. (Part to full,
+    every part vertex has a true match and a small part's fits take all of
+    them, however few.)
     """
     if opts.zoom_k <= opts.k:
         return 0
-    limit = round(partial.basis.k * opts.k / max(rank, 1))
-    return int(min(opts.zoom_k, limit, min(full.mesh.n_vertices, ZOOM_BASIS_VERTICES) - 2))
+    part_functions = partial.basis.k if overlap is None else zoom_functions(partial.mesh.n_vertices, opts)
+    size = min(opts.zoom_k, round(part_functions / max(ratio, 1e-9)),
+               min(full.mesh.n_vertices, ZOOM_BASIS_VERTICES) - 2)
+    if overlap is not None:
+        size = min(size, int(np.count_nonzero(overlap)) // ZOOM_ROWS_PER_FUNCTION)
+    return int(size)
+
+
+def zoom_functions(n_vertices: int, opts: MatchOptions) -> int:
+    """How many eigenfunctions :func:`zoom_basis` gives a mesh of ``n_vertices``."""
+    return min(opts.zoom_k, min(n_vertices, ZOOM_BASIS_VERTICES) - 2)
 
 
 def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
-               match: np.ndarray, timings: dict[str, float]) -> np.ndarray:
+               match: np.ndarray, timings: dict[str, float], ratio: float | None = None,
+               overlap: np.ndarray | None = None) -> np.ndarray:
     """The winner's (p,) map refined by :func:`slanted_zoomout` up to :func:`zoom_size` full-shape
-    eigenfunctions (the larger basis computed, or read from the cache, once per full shape).
+    eigenfunctions (the larger basis computed, or read from the cache, once per shape).
 
-    ``timings`` receives the larger basis' laplacian / eigen seconds and the ZoomOut's as ``zoom``.
+    Args:
+        ratio: part functions per full function (default: the solve's rank / k, part to full).
+        overlap: (p,) bool, part to part: the part vertices estimated to have a true match. The
+            fits then use well-spread vertices of the overlap only (elsewhere the map's matches
+            are arbitrary), and the part gets its larger basis too: neither shape is whole, so the
+            ratio can exceed 1, and the part's k functions would leave the second shape fewer than
+            its own k.
+
+    ``timings`` receives the larger bases' laplacian / eigen seconds and the ZoomOut's as ``zoom``.
     """
-    size = zoom_size(partial, full, opts, problem.rank)
-    if full.zoom_basis is None or full.zoom_basis.k < size:
-        # One size per full shape (the cache is keyed by it), whatever each part's rank needs of it.
-        full.zoom_basis = zoom_basis(full.positions, full.mesh.faces, opts, timings)
+    ratio = problem.rank / opts.k if ratio is None else ratio
+    size = zoom_size(partial, full, opts, ratio, overlap)
+    # One size per shape (the cache is keyed by it), whatever each match needs of it.
+    psi = _zoom_basis_of(full, size, opts, timings)
+    phi = partial.basis if overlap is None else _zoom_basis_of(partial, round(ratio * size), opts, timings)
     with timed(timings, "zoom"):
-        samples = problem.samples
-        if len(samples) < ZOOM_ROWS_PER_FUNCTION * size:
-            # The fit of the last step has ``size`` unknowns per part function: with fewer sample
-            # rows than a few times that it is underdetermined and the map goes to noise.
-            samples = corr.farthest_point_sampling(
-                partial.mesh.vertices, min(partial.mesh.n_vertices, ZOOM_ROWS_PER_FUNCTION * size))
-        return slanted_zoomout(partial.basis.evecs, full.zoom_basis.evecs[:, :size], match, samples,
-                               problem.rank / opts.k, opts.k, full.positions)
+        if overlap is not None:
+            candidates = np.flatnonzero(overlap)
+            samples = candidates[corr.farthest_point_sampling(
+                partial.mesh.vertices[candidates], min(len(candidates), ZOOM_ROWS_PER_FUNCTION * size))]
+        else:
+            samples = problem.samples
+            if len(samples) < ZOOM_ROWS_PER_FUNCTION * size:
+                # The fit of the last step has ``size`` unknowns per part function: with fewer sample
+                # rows than a few times that it is underdetermined and the map goes to noise.
+                samples = corr.farthest_point_sampling(
+                    partial.mesh.vertices, min(partial.mesh.n_vertices, ZOOM_ROWS_PER_FUNCTION * size))
+        return slanted_zoomout(phi.evecs, psi.evecs[:, :size], match, samples, ratio, opts.k, full.positions)
+
+
+def _zoom_basis_of(shape: PreparedShape, size: int, opts: MatchOptions, timings: dict[str, float]) -> Eigenbasis:
+    """``shape.zoom_basis``, computed first when it is missing or has fewer than ``size`` functions."""
+    if shape.zoom_basis is None or shape.zoom_basis.k < size:
+        shape.zoom_basis = zoom_basis(shape.positions, shape.mesh.faces, opts, timings)
+    return shape.zoom_basis
 
 
 def zoom_basis(points: np.ndarray, faces: np.ndarray, opts: MatchOptions, timings: dict[str, float]) -> Eigenbasis:
@@ -704,7 +744,7 @@ def zoom_basis(points: np.ndarray, faces: np.ndarray, opts: MatchOptions, timing
     which the ZoomOut's least-squares fits do not need. ``mass`` is the copy's there.
     """
     if len(points) <= ZOOM_BASIS_VERTICES:
-        return _shape_basis(points, faces, dataclasses.replace(opts, k=min(opts.zoom_k, len(points) - 2)), timings)
+        return _shape_basis(points, faces, dataclasses.replace(opts, k=zoom_functions(len(points), opts)), timings)
     with timed(timings, "zoom"):
         copy_v, copy_f = decimate(points, faces, ZOOM_BASIS_VERTICES)
     basis = _shape_basis(copy_v, copy_f, dataclasses.replace(opts, k=min(opts.zoom_k, len(copy_v) - 2)), timings)
@@ -731,7 +771,7 @@ def slanted_zoomout(phi: np.ndarray, psi: np.ndarray, match: np.ndarray, samples
     Args:
         phi: (p, kp_max) float part eigenvectors; psi: (n, K) float full eigenvectors, K the last size.
         match: (p,) int the starting map; samples: (s,) int part vertices of the intermediate steps.
-        ratio: part functions per full function (rank / k of the solve).
+        ratio: part functions per full function (rank / k of the solve; part to part, the area ratio).
         k_start: the first full basis size (the solve's k).
         full_positions: (n, 3) float, for the dense search of very large meshes (:func:`final_map`).
 

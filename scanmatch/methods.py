@@ -9,6 +9,9 @@ has ZoomOut), is refined by the same rounds as FSPM: the trusted matches of
 the refinement samples become heat-kernel data, the method re-solves
 warm-started, ``refine_rounds`` times (``fspm-p2p``: ``p2p_refine_rounds``
 times, trusting only round-trip-consistent matches, see :func:`_p2p`).
+``fspm-p2p``'s final map then gets the ZoomOut ``fspm``'s has (``zoom_k``),
+fitted on the first shape's estimated overlap
+(:func:`~scanmatch.matching.zoomed_map`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ from .matching import (
     normalised_coefficients,
     spectral_problem,
     timed,
+    zoom_size,
+    zoomed_map,
 )
 from .options import MatchOptions
 from .orientation import orientation_operators
@@ -122,8 +127,20 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
             best = (score, res)
     res = best[1]
     refinement = {"rounds": opts.p2p_refine_rounds, "trusted": trusted}
+
+    def zoom(PQ, match):
+        # The final map's ZoomOut fits on the first shape's vertices whose round trip is
+        # consistent, as the anchors do: those off the overlap have no true match to fit.
+        # Its slope is the area ratio, not the solver's rank: at equal frequency the first
+        # shape has area_m / area_n eigenfunctions per function of the second (Weyl's law),
+        # which may exceed 1. The rank, min of that ratio and its inverse times k, is the
+        # size of the subspace eq. 16 makes both bases share; as a slope it would pair the
+        # larger shape's functions with higher-frequency ones of the smaller.
+        return {"ratio": partial.area / full.area,
+                "overlap": trusted(PQ, np.arange(partial.mesh.n_vertices), match)}
+
     return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried,
-                                                "refinement": refinement}
+                                                "refinement": refinement, "zoom": zoom}
 
 
 def _p2p_orientation(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem,
@@ -175,13 +192,16 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
         MatchResult whose ``Q`` is the method's main transform (jad: the
         (k, k) orthogonal Q; fspm-p2p: the full shape's (k, r) Q, the part's
         P in ``P``; pfm: the (k, k) map C; fmap: the final ZoomOut map C);
-        no candidates; timings with solver, refine, map and total seconds.
+        no candidates; timings with solver, refine, map and total seconds (fspm-p2p with
+        ``zoom_k``: also zoom, and the larger bases' laplacian / eigen; ``map`` is then the
+        ZoomOut's and ``unzoomed_map`` the method's own).
     """
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     plain = dataclasses.replace(opts, orientation_weight=0.0)  # no method here has the orientation term
     phi, psi = partial.basis, full.basis
     extra: dict = {}
+    unzoomed = None
     with threadpool_limits(limits=1, user_api="blas"):
         problem = spectral_problem(partial, full, plain)
         if opts.method == "fmap":
@@ -200,10 +220,19 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
                                           **extra.pop("refinement", {}))
             with timed(timings, "map"):
                 match = point_map(transform, phi.evecs, psi.evecs)[0]
+            zoom = extra.pop("zoom", None)
+            if zoom is not None and opts.zoom_k > opts.k:
+                with timed(timings, "zoom"):
+                    fit = zoom(transform, match)
+                size = zoom_size(partial, full, opts, **fit)
+                if size > opts.k:
+                    unzoomed, match = match, zoomed_map(partial, full, opts, problem, match, timings, **fit)
+                extra["zoom_k"] = size if size > opts.k else 0
             rank = extra.get("rank", problem.rank)
     timings["total"] = time.perf_counter() - t_start
     Q = transform[1] if opts.method == "fspm-p2p" else transform[0] if opts.method == "pfm" else transform
     return MatchResult(map=match, Q=Q, k=phi.k, rank=int(rank), iterations=0, refine_iterations=0,
                        objective=float("nan"), timings=timings, problem=problem, method=opts.method,
                        P=transform[0] if opts.method == "fspm-p2p" else None,
-                       details={key: value for key, value in extra.items() if key != "rank"})
+                       details={key: value for key, value in extra.items() if key != "rank"},
+                       unzoomed_map=unzoomed)
