@@ -160,8 +160,9 @@ def bumpy():
 
 @pytest.mark.parametrize("method", ["jad", "fmap", "fspm-p2p"])
 def test_every_method_maps_a_shape_onto_itself(bumpy, method):
+    # Without fspm-p2p's ZoomOut (two 200-function bases: most of the time here; it has its own tests).
     res = match_partial(bumpy, bumpy, MatchOptions(method=method, k=30, cache=False, refine_rounds=2,
-                                                   assess=False))
+                                                   assess=False, zoom_k=0))
     assert res.method == method and res.map.shape == (bumpy.n_vertices,)
     area = surface_area(bumpy.vertices, bumpy.faces)
     error = np.linalg.norm(bumpy.vertices[res.map] - bumpy.vertices, axis=1).mean() / np.sqrt(area)
@@ -185,8 +186,12 @@ def test_part_to_part_matches_the_overlap_of_two_parts(scan_inputs):
     lookup = {tuple(p): i for i, p in enumerate(part_b.vertices)}
     rows, truth = np.array([(i, lookup[tuple(p)]) for i, p in enumerate(part_a.vertices) if tuple(p) in lookup]).T
     area = surface_area(body.vertices, body.faces)
-    error = np.linalg.norm(part_b.vertices[res.map[rows]] - part_b.vertices[truth], axis=1) / np.sqrt(area)
-    assert np.median(error) < 0.05
+    own, zoomed = (np.linalg.norm(part_b.vertices[m[rows]] - part_b.vertices[truth], axis=1) / np.sqrt(area)
+                   for m in (res.unzoomed_map, res.map))
+    assert np.median(own) < 0.05
+    # The final map's ZoomOut (zoom_k's default), fitted on the band where the round trip is consistent.
+    assert res.details["zoom_k"] > 30 and "zoom" in res.timings
+    assert zoomed.mean() < 0.5 * own.mean() and np.median(zoomed) < 0.01
 
 
 def test_pfm_matches_a_part(bumpy):

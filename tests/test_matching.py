@@ -316,6 +316,43 @@ def test_zoomout_of_half_a_symmetric_sphere_sharpens_the_winner_and_does_not_col
     assert _mean_euclidean_error(full, zoomed.map, truth) < 0.6 * _mean_euclidean_error(full, plain.map, truth)
 
 
+def test_part_to_part_zoomout_sharpens_the_overlap_of_two_pieces_of_a_sphere():
+    """Two overlapping pieces of one sphere, the first a little larger than the second (slope > 1):
+    a map that snaps the overlap to the nearest of 60 spread vertices of the second piece, and sends
+    the rest of the first anywhere, comes out of the part-to-part ZoomOut within a fraction of an
+    edge on the overlap. Its fits need the first piece's larger basis: with its own k functions and
+    a slope above 1 there would be no room to grow the second's."""
+    from types import SimpleNamespace
+
+    from scipy.spatial import cKDTree
+
+    from data_tools.shapes import bumpy_sphere
+    from scanmatch import correspondence as corr
+    from scanmatch.matching import zoomed_map
+
+    whole = Mesh(*bumpy_sphere(4))
+    x = whole.vertices[:, 0] / np.abs(whole.vertices[:, 0]).max()
+    first, second = submesh(whole, x < 0.45), submesh(whole, x > -0.25)
+    lookup = {tuple(p): i for i, p in enumerate(second.vertices)}
+    truth = np.array([lookup.get(tuple(p), -1) for p in first.vertices])
+    overlap = truth >= 0
+    ratio = surface_area(first.vertices, first.faces) / surface_area(second.vertices, second.faces)
+    assert ratio > 1 and 0.3 < overlap.mean() < 0.7
+    centres = corr.farthest_point_sampling(second.vertices, 60)
+    blocky = np.random.default_rng(0).integers(0, second.n_vertices, first.n_vertices)
+    blocky[overlap] = centres[cKDTree(second.vertices[centres]).query(second.vertices[truth[overlap]])[1]]
+    shapes = [SimpleNamespace(mesh=m, positions=m.vertices, basis=SimpleNamespace(k=30), zoom_basis=None)
+              for m in (first, second)]
+    sharp = zoomed_map(*shapes, MatchOptions(k=30, zoom_k=120, cache=False), None, blocky, {},
+                       ratio=ratio, overlap=overlap)
+    assert sharp.shape == (first.n_vertices,) and shapes[0].zoom_basis.k == 120
+    scale = np.sqrt(surface_area(whole.vertices, whole.faces))
+    edge = np.linalg.norm(whole.vertices[whole.faces[:, 0]] - whole.vertices[whole.faces[:, 1]], axis=1).mean()
+    before, after = (np.linalg.norm(second.vertices[m[overlap]] - second.vertices[truth[overlap]], axis=1).mean()
+                     for m in (blocky, sharp))
+    assert before > edge and after < 0.25 * edge, (before / scale, after / scale, edge / scale)
+
+
 def test_zoom_basis_of_a_dense_mesh_comes_from_a_copy_and_spans_its_own_low_functions(bumpy, monkeypatch):
     """Beyond ZOOM_BASIS_VERTICES the larger basis is computed on a decimated copy and carried to
     the vertices: the mesh's own first 10 eigenfunctions lie in the span of the carried 40."""
@@ -336,18 +373,25 @@ def test_zoom_basis_of_a_dense_mesh_comes_from_a_copy_and_spans_its_own_low_func
 def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     from types import SimpleNamespace
 
-    from scanmatch.matching import ZOOM_BASIS_VERTICES, zoom_size
+    from scanmatch.matching import ZOOM_BASIS_VERTICES, ZOOM_ROWS_PER_FUNCTION, zoom_size
 
     part, full = SimpleNamespace(basis=SimpleNamespace(k=50)), SimpleNamespace(mesh=bumpy)
     opts = MatchOptions(k=50, zoom_k=200)
-    assert zoom_size(part, full, opts, rank=8) == 200        # a small part: up to zoom_k
-    assert zoom_size(part, full, opts, rank=25) == 100       # k^2 / r: all the part's k functions in use
-    assert zoom_size(part, full, opts, rank=45) == 56
-    assert zoom_size(part, full, MatchOptions(k=50, zoom_k=0), rank=8) == 0
+    assert zoom_size(part, full, opts, 8 / 50) == 200        # a small part: up to zoom_k
+    assert zoom_size(part, full, opts, 25 / 50) == 100       # k^2 / r: all the part's k functions in use
+    assert zoom_size(part, full, opts, 45 / 50) == 56
+    assert zoom_size(part, full, MatchOptions(k=50, zoom_k=0), 8 / 50) == 0
     small = SimpleNamespace(mesh=submesh(bumpy, bumpy.vertices[:, 0] < -0.9))
-    assert zoom_size(part, small, opts, rank=8) == small.mesh.n_vertices - 2
+    assert zoom_size(part, small, opts, 8 / 50) == small.mesh.n_vertices - 2
     dense = SimpleNamespace(mesh=SimpleNamespace(n_vertices=10 * ZOOM_BASIS_VERTICES))
-    assert zoom_size(part, dense, opts, rank=8) == 200       # its basis comes from a copy (zoom_basis)
+    assert zoom_size(part, dense, opts, 8 / 50) == 200       # its basis comes from a copy (zoom_basis)
+    # Part to part: the first shape's own larger basis sets the limit (its zoom_k functions / ratio),
+    # and its overlap must give ZOOM_ROWS_PER_FUNCTION rows per full function.
+    part = SimpleNamespace(basis=SimpleNamespace(k=50), mesh=SimpleNamespace(n_vertices=3000))
+    wide = np.ones(3000, dtype=bool)
+    assert zoom_size(part, dense, opts, 1.25, overlap=wide) == 160
+    assert zoom_size(part, dense, opts, 0.8, overlap=wide) == 200
+    assert zoom_size(part, dense, opts, 0.8, overlap=wide[:ZOOM_ROWS_PER_FUNCTION * 70]) == 70
     # The pipeline keeps the winner's own map (its figures were measured so).
     from scanmatch.options import PIPELINE_MATCH_DEFAULTS
 
