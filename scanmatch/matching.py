@@ -160,9 +160,9 @@ class PreparedShape:
     # As the full shape of a match: its orientation term's (q, m) directions and (m, k, k) operators by m,
     # built on first use (a template's serve every scan matched to it: see scanmatch.template_cache).
     orientation_operators: dict = field(default_factory=dict)
-    # With zoom_k, as the full shape of a match (or either shape of a part-to-part one): its larger eigenbasis
-    # for the final map's ZoomOut, built on first use (a separate solve: the first k eigenvectors of a larger
-    # one differ by round-off and sign).
+    # With zoom_k, as the full shape of a match (or as a part whose ZoomOut needs more than its k functions):
+    # its larger eigenbasis for the final map's ZoomOut, built on first use (a separate solve: the first k
+    # eigenvectors of a larger one differ by round-off and sign).
     zoom_basis: Eigenbasis | None = None
 
     @property
@@ -665,23 +665,21 @@ def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, r
     """The full-shape basis size the final map's ZoomOut ends at (<= opts.k: no ZoomOut).
 
     Along the slanted diagonal, kf full functions go with ``ratio * kf``
-    part ones (part to full: ratio = rank / k), so the part's k functions
-    allow ``k / ratio`` full ones: beyond that the part's side could not
-    follow and the map would only get noisier (a part of nearly the full
-    area gains nothing). Capped by ``opts.zoom_k`` and by the size of the
-    mesh the basis is computed on.
+    part ones (part to full: ratio = rank / k). Where that needs more than
+    the part's own k functions (a nearly whole part, or part to part with a
+    ratio above 1) the part gets a larger basis of its own
+    (:func:`zoomed_map`), so the limit is what :func:`zoom_functions` gives
+    the part's mesh, over the ratio. Capped by ``opts.zoom_k`` and by the
+    size of the full mesh the basis is computed on.
 
-    ``overlap`` (p,) bool, part to part (:func:`zoomed_map`): the part's
-    own larger basis (:func:`zoom_functions`) sets the limit instead of its
-    k functions, and the overlap's vertices, the only rows the fits may use,
-    must give ``ZOOM_ROWS_PER_FUNCTION`` per full function. (Part to full,
-    every part vertex has a true match and a small part's fits take all of
-    them, however few.)
+    ``overlap`` (p,) bool, part to part: the overlap's vertices, the only
+    rows the fits may use, must give ``ZOOM_ROWS_PER_FUNCTION`` per full
+    function. (Part to full, every part vertex has a true match and a small
+    part's fits take all of them, however few.)
     """
     if opts.zoom_k <= opts.k:
         return 0
-    part_functions = partial.basis.k if overlap is None else zoom_functions(partial.mesh.n_vertices, opts)
-    size = min(opts.zoom_k, round(part_functions / max(ratio, 1e-9)),
+    size = min(opts.zoom_k, round(zoom_functions(partial.mesh.n_vertices, opts) / max(ratio, 1e-9)),
                min(full.mesh.n_vertices, ZOOM_BASIS_VERTICES) - 2)
     if overlap is not None:
         size = min(size, int(np.count_nonzero(overlap)) // ZOOM_ROWS_PER_FUNCTION)
@@ -689,7 +687,7 @@ def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, r
 
 
 def zoom_functions(n_vertices: int, opts: MatchOptions) -> int:
-    """How many eigenfunctions :func:`zoom_basis` gives a mesh of ``n_vertices``."""
+    """How many eigenfunctions :func:`zoom_basis` gives a mesh of ``n_vertices`` at most."""
     return min(opts.zoom_k, min(n_vertices, ZOOM_BASIS_VERTICES) - 2)
 
 
@@ -703,17 +701,21 @@ def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, 
         ratio: part functions per full function (default: the solve's rank / k, part to full).
         overlap: (p,) bool, part to part: the part vertices estimated to have a true match. The
             fits then use well-spread vertices of the overlap only (elsewhere the map's matches
-            are arbitrary), and the part gets its larger basis too: neither shape is whole, so the
-            ratio can exceed 1, and the part's k functions would leave the second shape fewer than
-            its own k.
+            are arbitrary).
 
+    The part keeps its own k functions when the last step needs no more; otherwise it gets a
+    larger basis of just the size needed (``partial.zoom_basis``): without it the slanted diagonal
+    would stop at k / ratio full functions, hardly more than k for a nearly whole part (a scan
+    against a whole template), and below k part to part with a ratio above 1.
     ``timings`` receives the larger bases' laplacian / eigen seconds and the ZoomOut's as ``zoom``.
     """
     ratio = problem.rank / opts.k if ratio is None else ratio
     size = zoom_size(partial, full, opts, ratio, overlap)
-    # One size per shape (the cache is keyed by it), whatever each match needs of it.
+    # One size per full shape (the cache is keyed by it), whatever each match needs of it.
     psi = _zoom_basis_of(full, size, opts, timings)
-    phi = partial.basis if overlap is None else _zoom_basis_of(partial, round(ratio * size), opts, timings)
+    part_size = max(1, round(ratio * size))
+    phi = partial.basis if part_size <= partial.basis.k else _zoom_basis_of(partial, part_size, opts, timings,
+                                                                             functions=part_size)
     with timed(timings, "zoom"):
         if overlap is not None:
             candidates = np.flatnonzero(overlap)
@@ -729,10 +731,13 @@ def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, 
         return slanted_zoomout(phi.evecs, psi.evecs[:, :size], match, samples, ratio, opts.k, full.positions)
 
 
-def _zoom_basis_of(shape: PreparedShape, size: int, opts: MatchOptions, timings: dict[str, float]) -> Eigenbasis:
-    """``shape.zoom_basis``, computed first when it is missing or has fewer than ``size`` functions."""
+def _zoom_basis_of(shape: PreparedShape, size: int, opts: MatchOptions, timings: dict[str, float],
+                   functions: int | None = None) -> Eigenbasis:
+    """``shape.zoom_basis``, computed first (``functions``, default ``opts.zoom_k``, of them) when it is
+    missing or has fewer than ``size`` functions."""
     if shape.zoom_basis is None or shape.zoom_basis.k < size:
-        shape.zoom_basis = zoom_basis(shape.positions, shape.mesh.faces, opts, timings)
+        own = opts if functions is None else dataclasses.replace(opts, zoom_k=functions)
+        shape.zoom_basis = zoom_basis(shape.positions, shape.mesh.faces, own, timings)
     return shape.zoom_basis
 
 

@@ -156,11 +156,12 @@ class MatchOptions:
     refine_keep: float = option(0.9, "anchors kept per round: the best-matched fraction", gt=0, le=1)
     refine_orientation: bool = option(False, "the orientation term in the refinement rounds too")
     zoom_k: int = option(200, "final map: ZoomOut along the slanted diagonal from the winner's map up to this many "
-                              "full-shape eigenfunctions (rank / k part functions for each, at most k), so a small "
-                              "part's map is not limited to its r-dimensional embedding (fspm-p2p: the area ratio "
-                              "of first-shape functions for each, from a larger basis of its own, fitted on its "
-                              "round-trip-consistent vertices) (0 = off: the winner's map at k; a match from a "
-                              "given map, such as a sequence's warm start, keeps its map at k)", ge=0, le=500)
+                              "full-shape eigenfunctions (rank / k part functions for each, from a larger basis of the "
+                              "part's own where it needs more than k), so a part's map is not limited to its "
+                              "r-dimensional embedding (fspm-p2p: the area ratio of first-shape functions for each, "
+                              "fitted on its round-trip-consistent vertices) (0 = off: the winner's map at k; a "
+                              "match from a given map, such as a sequence's warm start, keeps its map at k)",
+                      ge=0, le=500)
     heat_time: float = option(3.0, "heat-kernel time in units of 1 / (largest full eigenvalue)", gt=0)
     agreement: float = option(0.05, "objective and distortion picks: starts beyond two only if the first two maps "
                                     "differ by more (mean distance, units of sqrt(full area); 0 = every start)",

@@ -375,14 +375,15 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
 
     from scanmatch.matching import ZOOM_BASIS_VERTICES, ZOOM_ROWS_PER_FUNCTION, zoom_size
 
-    part, full = SimpleNamespace(basis=SimpleNamespace(k=50)), SimpleNamespace(mesh=bumpy)
+    part, full = SimpleNamespace(basis=SimpleNamespace(k=50), mesh=bumpy_part), SimpleNamespace(mesh=bumpy)
     opts = MatchOptions(k=50, zoom_k=200)
-    assert zoom_size(part, full, opts, 8 / 50) == 200        # a small part: up to zoom_k
-    assert zoom_size(part, full, opts, 25 / 50) == 100       # k^2 / r: all the part's k functions in use
-    assert zoom_size(part, full, opts, 45 / 50) == 56
+    for rank in (8, 25, 45):   # small to nearly whole parts: up to zoom_k (from a larger part basis past k)
+        assert zoom_size(part, full, opts, rank / 50) == 200
     assert zoom_size(part, full, MatchOptions(k=50, zoom_k=0), 8 / 50) == 0
     small = SimpleNamespace(mesh=submesh(bumpy, bumpy.vertices[:, 0] < -0.9))
     assert zoom_size(part, small, opts, 8 / 50) == small.mesh.n_vertices - 2
+    # A part of few vertices caps the full functions at what its own basis can follow.
+    assert zoom_size(small, full, opts, 45 / 50) == round((small.mesh.n_vertices - 2) / 0.9)
     dense = SimpleNamespace(mesh=SimpleNamespace(n_vertices=10 * ZOOM_BASIS_VERTICES))
     assert zoom_size(part, dense, opts, 8 / 50) == 200       # its basis comes from a copy (zoom_basis)
     # Part to part: the first shape's own larger basis sets the limit (its zoom_k functions / ratio),
