@@ -271,8 +271,8 @@ COMMAND_DEFAULTS: dict[str, Any] = {"workers": 0}
 #: the winner is the candidate the others agree with, because the objective
 #: alone picks mirrored maps too often on bodies; and the orientation term
 #: stays on in refinement so that the rounds cannot undo the left/right
-#: choice of the descriptor solve. The final map's ZoomOut stays off: the
-#: pipeline's figures (FAUST scans) were measured without it.
+#: choice of the descriptor solve. The final map gets the ZoomOut ``match``
+#: has (``zoom_k``; off for sequences: :data:`SEQUENCE_MATCH_DEFAULTS`).
 PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
     **COMMAND_DEFAULTS,
     "max_iter": 300,
@@ -281,7 +281,6 @@ PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
     "starts": 3,  # x 2 basis sizes: six candidates for the medoid (measured so; match's six are for its own pick)
     "pick": "consensus",
     "refine_orientation": True,
-    "zoom_k": 0,
 }
 
 
@@ -293,6 +292,12 @@ PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
 #: "Thinning sequence frames"). Applied by :func:`scanmatch.sequence.sequence_config` to the keys a
 #: pipeline does not set itself.
 SEQUENCE_CLEAN_DEFAULTS: dict[str, Any] = {"max_points": 60_000}
+#: ... and in their matcher: no ZoomOut of the final map. A warm frame's map comes from the previous
+#: one's (:func:`scanmatch.matching.match_from_map`, which has none), so only the cold and audited
+#: frames would be zoomed, and the warm-or-cold choice would then compare maps of two resolutions;
+#: zooming every frame would cost the larger scan basis per frame (about a second and a half here),
+#: past the per-frame budget. Applied as the cleaning defaults are.
+SEQUENCE_MATCH_DEFAULTS: dict[str, Any] = {"zoom_k": 0}
 
 
 #: Where a batch's scans run (the pipeline's ``run.executor``).

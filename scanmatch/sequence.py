@@ -117,14 +117,18 @@ class SequenceTemplate:
 
 
 def sequence_config(config: PipelineConfig) -> PipelineConfig:
-    """``config`` with the sequence's own cleaning defaults (:data:`~scanmatch.options.SEQUENCE_CLEAN_DEFAULTS`)
-    for the ``clean`` keys it does not set itself (in its file or with ``--set``)."""
-    from .options import SEQUENCE_CLEAN_DEFAULTS
+    """``config`` with the sequence's own defaults (:data:`~scanmatch.options.SEQUENCE_CLEAN_DEFAULTS`,
+    :data:`~scanmatch.options.SEQUENCE_MATCH_DEFAULTS`) for the keys of those sections it does not
+    set itself (in its file or with ``--set``)."""
+    from .options import SEQUENCE_CLEAN_DEFAULTS, SEQUENCE_MATCH_DEFAULTS
 
-    unset = {key: value for key, value in SEQUENCE_CLEAN_DEFAULTS.items() if key not in config.clean.model_fields_set}
-    if not unset:
-        return config
-    return config.model_copy(update={"clean": config.clean.model_copy(update=unset)})
+    update = {}
+    for section, defaults in (("clean", SEQUENCE_CLEAN_DEFAULTS), ("match", SEQUENCE_MATCH_DEFAULTS)):
+        current = getattr(config, section)
+        unset = {key: value for key, value in defaults.items() if key not in current.model_fields_set}
+        if unset:
+            update[section] = current.model_copy(update=unset)
+    return config.model_copy(update=update) if update else config
 
 
 def match_options(config: PipelineConfig) -> MatchOptions:

@@ -393,7 +393,10 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     assert zoom_size(part, dense, opts, 1.25, overlap=wide) == 160
     assert zoom_size(part, dense, opts, 0.8, overlap=wide) == 200
     assert zoom_size(part, dense, opts, 0.8, overlap=wide[:ZOOM_ROWS_PER_FUNCTION * 70]) == 70
-    # The pipeline keeps the winner's own map (its figures were measured so).
-    from scanmatch.options import PIPELINE_MATCH_DEFAULTS
+    # The scan pipeline zooms as match does; a sequence keeps its frames' maps at k unless asked.
+    from scanmatch.config import load_pipeline
+    from scanmatch.sequence import sequence_config
 
-    assert PIPELINE_MATCH_DEFAULTS["zoom_k"] == 0
+    assert load_pipeline("scan_to_template").match.zoom_k == MatchOptions().zoom_k
+    assert sequence_config(load_pipeline("sequence_to_template")).match.zoom_k == 0
+    assert sequence_config(load_pipeline("sequence_to_template", ["match.zoom_k=120"])).match.zoom_k == 120
