@@ -98,7 +98,7 @@ class MatchResult:
     partial: PreparedShape | None = None  # the prepared shapes, reusable by callers
     full: PreparedShape | None = None
     candidates: np.ndarray | None = None            # (c, k, r) every candidate's final Q
-    candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (the lowest wins by default)
+    candidate_objectives: np.ndarray | None = None  # (c,) their eq. 14 objectives (fspm-p2p: eq. 16)
     chosen: int | None = None                       # index of the winner in candidates (any pick)
     candidate_distortions: np.ndarray | None = None # (c,) their maps' geodesic distortions (pick="distortion")
     assessment: MapAssessment | None = None         # how sure the map is (``options.assess``)
@@ -373,6 +373,7 @@ class MapJudge:
         self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces)
         self._orientation = orientation
         self._meshes = (mesh_p, mesh_f)
+        self._part_graph = None
         self.unit = common_unit(mesh_f)
 
     @property
@@ -392,19 +393,46 @@ class MapJudge:
         return assess_map(self.part_distances, self._full_distances(match), match, self.unit,
                           self.orientation(match))
 
-    def distortion(self, match: np.ndarray) -> float:
+    def distortion(self, match: np.ndarray, within: np.ndarray | None = None) -> float:
         """The geodesic distortion of one (p,) map alone (the assessment's ``distortion`` figure,
-        without its orientation test), in units of sqrt(full area)."""
+        without its orientation test), in units of sqrt(full area).
+
+        ``within``: (p,) bool, the part vertices where the map means something (part to part: the
+        estimated overlap). Then both the sources (well spread over those vertices) and the mean are
+        taken there only: off the overlap a match is arbitrary, and a source there would make every
+        distance from it wrong."""
         from .confidence import mean_distortion, vertex_distortion
-
-        return mean_distortion(vertex_distortion(self.part_distances, self._full_distances(match), match,
-                                                 self.unit))
-
-    def _full_distances(self, match: np.ndarray) -> np.ndarray:
-        """(s, n) edge-path distances on the full shape from the sources' images under ``match``."""
         from .mesh import graph_distances
 
-        return graph_distances(self.full_graph, match[self.sources])
+        if within is None:
+            return mean_distortion(vertex_distortion(self.part_distances, self._full_distances(match), match,
+                                                     self.unit))
+        inside = np.flatnonzero(within)
+        if len(inside) == 0:
+            return float("inf")
+        mesh_p = self._meshes[0]
+        sources = inside[corr.farthest_point_sampling(mesh_p.vertices[inside],
+                                                      min(CONFIDENCE_SOURCES, len(inside)))]
+        part_distances = graph_distances(self.part_graph, sources)
+        per_vertex = vertex_distortion(part_distances, self._full_distances(match, sources), match, self.unit)
+        return mean_distortion(per_vertex[inside])
+
+    @property
+    def part_graph(self):
+        """The part's edge graph, built on first use (only a restricted distortion needs it again)."""
+        from .mesh import edge_length_graph
+
+        if self._part_graph is None:
+            mesh_p = self._meshes[0]
+            self._part_graph = edge_length_graph(mesh_p.vertices, mesh_p.faces)
+        return self._part_graph
+
+    def _full_distances(self, match: np.ndarray, sources: np.ndarray | None = None) -> np.ndarray:
+        """(s, n) edge-path distances on the full shape from the images under ``match`` of ``sources``
+        (default: the judge's own)."""
+        from .mesh import graph_distances
+
+        return graph_distances(self.full_graph, match[self.sources if sources is None else sources])
 
 
 def refine_from_map(result: MatchResult, match: np.ndarray, opts: MatchOptions) -> np.ndarray:
@@ -914,12 +942,29 @@ def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, probl
     candidates have no medoid, so there the objective decides.
     """
     objectives = objective(Qs, problem.evals, problem.A[:problem.rank], problem.B, opts.mu)
-    best = int(np.argmin(objectives))
-    if opts.pick == "consensus" and len(Qs) > 2:
-        best = _consensus_pick(partial.basis, full.basis, full.positions, Qs, problem.samples)
-    elif opts.pick == "distortion" and judge is not None:
-        best = int(np.lexsort((objectives, judge.distortions(Qs)))[0])
-    return objectives, best
+    images = (_sample_images(partial.basis, full.basis, full.positions, Qs, problem.samples)
+              if opts.pick == "consensus" and len(Qs) > 2 else None)
+    distortions = judge.distortions(Qs) if opts.pick == "distortion" and judge is not None else None
+    return objectives, pick_candidate(opts.pick, objectives, distortions, images)
+
+
+def pick_candidate(pick: str, objectives: np.ndarray, distortions: np.ndarray | None = None,
+                   images: np.ndarray | None = None) -> int:
+    """The index of the winning candidate under ``pick`` (``MatchOptions.pick``), for any method
+    with several candidates (``fspm``, ``fspm-p2p``).
+
+    Args:
+        objectives: (c,) each candidate's own objective (lower is better).
+        distortions: (c,) their maps' geodesic distortions (``pick="distortion"``; ties go to
+            the lower objective); None: the objective decides.
+        images: (c, s, 3) where each candidate sends the same s samples (``pick="consensus"``:
+            the medoid; with two candidates or fewer there is none and the objective decides).
+    """
+    if pick == "consensus" and images is not None and len(images) > 2:
+        return corr.medoid_candidate(images)
+    if pick == "distortion" and distortions is not None:
+        return int(np.lexsort((objectives, distortions))[0])
+    return int(np.argmin(objectives))
 
 
 def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
@@ -948,9 +993,8 @@ def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions,
         evals0 = psi0.evals / psi0.evals[-1]
         r0 = estimate_rank(phi0, psi0, partial.area / full.area, k0, opts.rank_rule, opts.rank_cap)
         with timed(timings, "solver"):
-            starts = ([descriptor_start(A[:r0], B[:k0])] if descriptor_first else []) + \
-                [random_stiefel(k0, r0, seed) for seed in seeds[int(descriptor_first):]]
-            results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, np.stack(starts), options=solver_opts,
+            starts = solver_starts(A[:r0], B[:k0], seeds, descriptor_first)
+            results = solve_partial_batch(evals0, A[:k0], B[:k0], r0, starts, options=solver_opts,
                                           orientation=orientation)
         first_results += results
         with timed(timings, "refine"):
@@ -990,6 +1034,15 @@ def _further_candidates(partial: PreparedShape, full: PreparedShape, opts: Match
     timings: dict[str, float] = {}
     with threadpool_limits(limits=1, user_api="blas"):
         return _candidates(partial, full, opts, problem, seeds, timings, descriptor_first=False), timings
+
+
+def solver_starts(A_r: np.ndarray, B: np.ndarray, seeds: list[int], descriptor_first: bool = True) -> np.ndarray:
+    """(len(seeds), k, r) the starts of the descriptor solves, one per seed: with
+    ``descriptor_first`` the first is :func:`descriptor_start`, the others seeded random Stiefel
+    points (k = B's rows, r = A_r's)."""
+    k, r = B.shape[0], A_r.shape[0]
+    return np.stack(([descriptor_start(A_r, B)] if descriptor_first else [])
+                    + [random_stiefel(k, r, seed) for seed in seeds[int(descriptor_first):]])
 
 
 def descriptor_start(A_r: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -1040,12 +1093,6 @@ def _truncate(basis: Eigenbasis, k: int) -> Eigenbasis:
 
 
 REFINE_REFERENCE = 10000
-
-
-def _consensus_pick(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
-                    samples: np.ndarray) -> int:
-    """Index of the candidate (b, k, r) whose map of the samples the others agree with (the medoid)."""
-    return corr.medoid_candidate(_sample_images(phi, psi, full_positions, Qs, samples))
 
 
 def _map_disagreement(phi: Eigenbasis, psi: Eigenbasis, full_positions: np.ndarray, Qs: np.ndarray,
