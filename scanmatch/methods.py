@@ -9,9 +9,11 @@ has ZoomOut), is refined by the same rounds as FSPM: the trusted matches of
 the refinement samples become heat-kernel data, the method re-solves
 warm-started, ``refine_rounds`` times (``fspm-p2p``: ``p2p_refine_rounds``
 times, trusting only round-trip-consistent matches, see :func:`_p2p`).
-``fspm-p2p``'s final map then gets the ZoomOut ``fspm``'s has (``zoom_k``),
-fitted on the first shape's estimated overlap
-(:func:`~scanmatch.matching.zoomed_map`).
+``fspm-p2p`` solves and refines one candidate per start (``starts``, as
+``fspm``) and picks one as ``fspm`` does (``pick``; its distortion measured on
+the first shape's round-trip-consistent vertices only); the winner's final
+map then gets the ZoomOut ``fspm``'s has (``zoom_k``), fitted on the first
+shape's estimated overlap (:func:`~scanmatch.matching.zoomed_map`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from threadpoolctl import threadpool_limits
 from . import baselines as bl
 from . import correspondence as corr
 from .matching import (
+    MapJudge,
     MatchResult,
     PreparedShape,
     SpectralProblem,
@@ -34,6 +37,8 @@ from .matching import (
     full_orientation_operators,
     heat_kernel_data,
     normalised_coefficients,
+    pick_candidate,
+    solver_starts,
     spectral_problem,
     timed,
     zoom_size,
@@ -42,6 +47,9 @@ from .matching import (
 from .options import MatchOptions
 from .orientation import orientation_operators
 
+#: A method's solver: (partial, full, problem, opts) -> (candidate transforms, point map, re-solve, extra);
+#: ``extra`` may hold ``refinement`` (refine_rounds' keywords), ``zoom`` and ``pick``
+#: ((refined transforms, their maps) -> (winner, objectives (c,), distortions (c,) or None)).
 #: A method's point map: (transform, part eigenvector rows, full eigenvector rows) -> (matches, residuals).
 PointMap = Callable[[object, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 #: A method's re-solve on heat-kernel data: (A_h (k, a), B_h (k, a), full anchor vertices (a,), transform) -> transform.
@@ -84,7 +92,7 @@ def _jad(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
 
     k = len(problem.evals)
     Q = bl.solve_jad(problem.evals, problem.A, problem.B, opts.mu, np.eye(k))
-    return Q, point_map, resolve, {}
+    return [Q], point_map, resolve, {}
 
 
 def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, opts: MatchOptions):
@@ -111,22 +119,47 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
     orientation = _p2p_orientation(partial, full, problem, opts) if opts.orientation_weight > 0 else None
     rank = bl.part_to_part_rank(partial.area, full.area, k)
     ranks = sorted({int(np.clip(round(rank * f), 2, k)) for f in opts.p2p_rank_sweep}) or [rank]
+    seeds = list(range(opts.seed, opts.seed + opts.starts))
+
+    def solve(r, Q0):
+        # P starts where FSPM's part does: the part's own first r eigenfunctions.
+        return bl.solve_part_to_part(evals_m, problem.evals, problem.A, problem.B, r, opts.mu, np.eye(k)[:, :r], Q0,
+                                     max_iter=opts.max_iter, inner_iter=opts.inner_iter, barzilai_borwein=True,
+                                     orientation=orientation, orientation_weight=opts.orientation_weight)
+
     best, tried = None, {}
     for r in ranks:
-        # Started where FSPM's first start is: the part's own first r eigenfunctions, and the
-        # full shape's transform that best fits the descriptors to them (Procrustes).
-        P0 = np.eye(k)[:, :r]
-        res = bl.solve_part_to_part(evals_m, problem.evals, problem.A, problem.B, r, opts.mu, P0,
-                                    descriptor_start(problem.A[:r], problem.B),
-                                    max_iter=opts.max_iter, inner_iter=opts.inner_iter, barzilai_borwein=True,
-                                    orientation=orientation, orientation_weight=opts.orientation_weight)
+        # The rank is chosen on the descriptor start alone (the full shape's transform that best
+        # fits the descriptors to the part's first r functions, Procrustes), as before the starts.
+        res = solve(r, descriptor_start(problem.A[:r], problem.B))
         # Objectives of different ranks are compared per basis function (the data term grows with r).
         score = res.objective / r
         tried[r] = round(score, 6)
         if best is None or score < best[0]:
             best = (score, res)
     res = best[1]
+    r = res.P.shape[1]
+    # FSPM's further starts at that rank: seeded random transforms of the second shape. Eq. 16 and
+    # its orientation term leave basins of about equal cost (a body and its mirror, a limb on the
+    # other limb), and the descriptor start alone falls into the wrong one on some pairs; the
+    # pick below tells them apart by the maps, not by the cost.
+    found = [res] + [solve(r, Q0) for Q0 in solver_starts(problem.A[:r], problem.B, seeds)[1:]]
     refinement = {"rounds": opts.p2p_refine_rounds, "trusted": trusted}
+
+    def pick(PQs, maps):
+        # Distortion where a map means something: the first shape's round-trip-consistent
+        # vertices (each candidate's own); off the overlap every candidate's matches are arbitrary.
+        objectives = np.array([bl.part_to_part_objective(P, Q, evals_m, problem.evals, problem.A, problem.B,
+                                                         opts.mu) for P, Q in PQs])
+        distortions, images = None, None
+        if opts.pick == "distortion":
+            judge = MapJudge(partial, full)
+            every = np.arange(partial.mesh.n_vertices)
+            distortions = np.array([judge.distortion(match, trusted(PQ, every, match))
+                                    for PQ, match in zip(PQs, maps)])
+        elif opts.pick == "consensus":
+            images = np.stack([full.positions[match[problem.samples]] for match in maps])
+        return pick_candidate(opts.pick, objectives, distortions, images), objectives, distortions
 
     def zoom(PQ, match):
         # The final map's ZoomOut fits on the first shape's vertices whose round trip is
@@ -139,8 +172,9 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
         return {"ratio": partial.area / full.area,
                 "overlap": trusted(PQ, np.arange(partial.mesh.n_vertices), match)}
 
-    return (res.P, res.Q), point_map, resolve, {"rank": res.P.shape[1], "ranks_tried": tried,
-                                                "refinement": refinement, "zoom": zoom}
+    return [(f.P, f.Q) for f in found], point_map, resolve, {"rank": r, "ranks_tried": tried,
+                                                            "refinement": refinement, "zoom": zoom,
+                                                            "pick": pick}
 
 
 def _p2p_orientation(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem,
@@ -178,7 +212,7 @@ def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
                              bl.pfm_weights(A_h.shape[1])), v
 
     C, v = bl.solve_pfm(problem.A, full.descriptors / norm, shape, part_area, problem.rank, opts.pfm_alternations)
-    return (C, v), point_map, resolve, {}
+    return [(C, v)], point_map, resolve, {}
 
 
 SOLVERS = {"jad": _jad, "fspm-p2p": _p2p, "pfm": _pfm}
@@ -192,12 +226,16 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
         MatchResult whose ``Q`` is the method's main transform (jad: the
         (k, k) orthogonal Q; fspm-p2p: the full shape's (k, r) Q, the part's
         P in ``P``; pfm: the (k, k) map C; fmap: the final ZoomOut map C);
-        no candidates; timings with solver, refine, map and total seconds (fspm-p2p with
+        fspm-p2p with several starts: every candidate's Q, eq. 16 objective and (``pick``
+        distortion) distortion, the winner in ``chosen`` and its objective in ``objective``;
+        timings with solver, refine (the pick included), map and total seconds (fspm-p2p with
         ``zoom_k``: also zoom, and the larger bases' laplacian / eigen; ``map`` is then the
         ZoomOut's and ``unzoomed_map`` the method's own).
     """
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    candidate_objectives = candidate_distortions = transforms = None
+    best = None
     plain = dataclasses.replace(opts, orientation_weight=0.0)  # no method here has the orientation term
     phi, psi = partial.basis, full.basis
     extra: dict = {}
@@ -214,12 +252,19 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
             transform, rank = C, opts.k
         else:
             with timed(timings, "solver"):
-                transform, point_map, resolve, extra = SOLVERS[opts.method](partial, full, problem, opts)
+                transforms, point_map, resolve, extra = SOLVERS[opts.method](partial, full, problem, opts)
+            refinement = extra.pop("refinement", {})
             with timed(timings, "refine"):
-                transform = refine_rounds(partial, full, problem, opts, transform, point_map, resolve,
-                                          **extra.pop("refinement", {}))
+                transforms = [refine_rounds(partial, full, problem, opts, transform, point_map, resolve,
+                                            **refinement) for transform in transforms]
             with timed(timings, "map"):
-                match = point_map(transform, phi.evecs, psi.evecs)[0]
+                maps = [point_map(transform, phi.evecs, psi.evecs)[0] for transform in transforms]
+            pick = extra.pop("pick", None)
+            best = 0
+            if pick is not None and len(transforms) > 1:
+                with timed(timings, "refine"):  # the pick counts as refinement, as fspm's does
+                    best, candidate_objectives, candidate_distortions = pick(transforms, maps)
+            transform, match = transforms[best], maps[best]
             zoom = extra.pop("zoom", None)
             if zoom is not None and opts.zoom_k > opts.k:
                 with timed(timings, "zoom"):
@@ -231,8 +276,13 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
             rank = extra.get("rank", problem.rank)
     timings["total"] = time.perf_counter() - t_start
     Q = transform[1] if opts.method == "fspm-p2p" else transform[0] if opts.method == "pfm" else transform
+    several = candidate_objectives is not None
     return MatchResult(map=match, Q=Q, k=phi.k, rank=int(rank), iterations=0, refine_iterations=0,
-                       objective=float("nan"), timings=timings, problem=problem, method=opts.method,
+                       objective=float(candidate_objectives[best]) if several else float("nan"),
+                       timings=timings, problem=problem, method=opts.method,
                        P=transform[0] if opts.method == "fspm-p2p" else None,
+                       candidates=np.stack([t[1] for t in transforms]) if several else None,
+                       candidate_objectives=candidate_objectives, chosen=best if several else None,
+                       candidate_distortions=candidate_distortions,
                        details={key: value for key, value in extra.items() if key != "rank"},
                        unzoomed_map=unzoomed)

@@ -144,7 +144,9 @@ class MatchOptions:
     max_iter: int = option(150, "MADMM iterations of the descriptor solve", ge=1)
     inner_iter: int = option(4, "manifold steps per MADMM iteration", ge=1)
     starts: int = option(6, "solver starts, one candidate each: the descriptor fit, then seeded random "
-                            "points (see pick and agreement)", ge=1)
+                            "points (see pick and agreement; fspm-p2p: the same starts of the second shape's "
+                            "transform, every one solved and refined, at the rank the descriptor start chose)",
+                         ge=1)
     coarse_ks: tuple[int, ...] = option((), "also start every seed from these coarse basis sizes, refined and "
                                             "lifted to k (a size >= k adds nothing)", ge=2, cli="--coarse-k")
     coarse_rounds: int = option(2, "refinement rounds of coarse candidates before they are lifted to k", ge=0)
@@ -171,7 +173,9 @@ class MatchOptions:
                                        ge=0)
     pick: str = option("distortion", "the winning candidate: lowest geodesic distortion of its map (see "
                                      "confidence), lowest eq. 14 objective, or consensus (the medoid map; needs 3+ "
-                                     "candidates)", choices=("distortion", "objective", "consensus"))
+                                     "candidates); fspm-p2p: the distortion on the first shape's "
+                                     "round-trip-consistent vertices, the eq. 16 objective",
+                       choices=("distortion", "objective", "consensus"))
     orientation_weight: float = option(2.0, "weight of the orientation-preserving term (0 = off)", ge=0)
     orientation_functions: int = option(8, "descriptor directions the orientation term uses", ge=1)
     seed: int = option(0, "seed of the random starts")

@@ -160,9 +160,10 @@ def bumpy():
 
 @pytest.mark.parametrize("method", ["jad", "fmap", "fspm-p2p"])
 def test_every_method_maps_a_shape_onto_itself(bumpy, method):
-    # Without fspm-p2p's ZoomOut (two 200-function bases: most of the time here; it has its own tests).
+    # Without fspm-p2p's ZoomOut (two 200-function bases: most of the time here; it has its own tests)
+    # and with one start (the pick has its own test).
     res = match_partial(bumpy, bumpy, MatchOptions(method=method, k=30, cache=False, refine_rounds=2,
-                                                   assess=False, zoom_k=0))
+                                                   assess=False, zoom_k=0, starts=1))
     assert res.method == method and res.map.shape == (bumpy.n_vertices,)
     area = surface_area(bumpy.vertices, bumpy.faces)
     error = np.linalg.norm(bumpy.vertices[res.map] - bumpy.vertices, axis=1).mean() / np.sqrt(area)
@@ -181,7 +182,7 @@ def test_part_to_part_matches_the_overlap_of_two_parts(scan_inputs):
     low, high = np.quantile(height, [0.3, 0.7])
     (part_a, _), (part_b, _) = cut_part(body, height < high, "a"), cut_part(body, height > low, "b")
     res = match_partial(part_a, part_b, MatchOptions(method="fspm-p2p", k=30, cache=False, p2p_refine_rounds=3,
-                                                     assess=False))
+                                                     assess=False, starts=1))
     assert res.P.shape == res.Q.shape == (30, res.rank)
     lookup = {tuple(p): i for i, p in enumerate(part_b.vertices)}
     rows, truth = np.array([(i, lookup[tuple(p)]) for i, p in enumerate(part_a.vertices) if tuple(p) in lookup]).T
@@ -302,3 +303,31 @@ def test_compare_methods_writes_both_figures_and_the_direct_error(bumpy, tmp_pat
     fspm = summary["results"]["fspm"]["test"]
     assert fspm["pairs"] == 1 and fspm["mean_direct_x100"] == fspm["mean_error_x100"] < 5.0
     assert summary["results"]["jad"]["test"]["median_seconds"] > 0
+
+
+def test_part_to_part_pick_judges_maps_on_the_overlap_only(bumpy):
+    from types import SimpleNamespace
+
+    from scanmatch import correspondence as corr
+    from scanmatch.matching import MapJudge
+
+    # Two pieces of the bumpy sphere overlapping in the band |x| < 0.4.
+    part_a, part_b = submesh(bumpy, bumpy.vertices[:, 0] < 0.4), submesh(bumpy, bumpy.vertices[:, 0] > -0.4)
+    lookup = {tuple(p): i for i, p in enumerate(part_b.vertices)}
+    on_b = np.array([tuple(p) in lookup for p in part_a.vertices])
+    truth = np.array([lookup.get(tuple(p), 0) for p in part_a.vertices])
+    # The true map on the overlap, every other vertex of A sent to one vertex of B (a part-to-part
+    # map's arbitrary matches): distorted as a whole, not where it is meaningful.
+    judge = MapJudge(SimpleNamespace(mesh=part_a), SimpleNamespace(mesh=part_b))  # it reads the meshes only
+    assert judge.distortion(truth, within=on_b) < 0.2 * judge.distortion(truth)
+    assert judge.distortion(truth, within=np.zeros_like(on_b)) == float("inf")
+
+    # End to end: every start a candidate, the least distorted on its own overlap wins.
+    res = match_partial(part_a, part_b, MatchOptions(method="fspm-p2p", k=20, cache=False, starts=3,
+                                                     p2p_refine_rounds=2, assess=False, zoom_k=0))
+    assert res.candidates.shape == (3, 20, res.rank) and res.candidate_distortions.shape == (3,)
+    assert res.chosen == int(np.argmin(res.candidate_distortions))
+    np.testing.assert_allclose(res.Q, res.candidates[res.chosen])
+    phi, psi = res.partial.basis, res.full.basis
+    np.testing.assert_array_equal(res.map, corr.nearest_rows(phi.evecs @ res.P, psi.evecs @ res.Q)[0])
+    assert res.objective == pytest.approx(res.candidate_objectives[res.chosen])
