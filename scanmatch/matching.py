@@ -369,11 +369,12 @@ class MapJudge:
 
         mesh_p, mesh_f = partial.mesh, full.mesh
         self.sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
-        self.part_distances = graph_distances(edge_length_graph(mesh_p.vertices, mesh_p.faces), self.sources)
+        # Kept: a distortion restricted to part of the part (``within``) takes sources of its own.
+        self.part_graph = edge_length_graph(mesh_p.vertices, mesh_p.faces)
+        self.part_distances = graph_distances(self.part_graph, self.sources)
         self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces)
         self._orientation = orientation
         self._meshes = (mesh_p, mesh_f)
-        self._part_graph = None
         self.unit = common_unit(mesh_f)
 
     @property
@@ -416,16 +417,6 @@ class MapJudge:
         part_distances = graph_distances(self.part_graph, sources)
         per_vertex = vertex_distortion(part_distances, self._full_distances(match, sources), match, self.unit)
         return mean_distortion(per_vertex[inside])
-
-    @property
-    def part_graph(self):
-        """The part's edge graph, built on first use (only a restricted distortion needs it again)."""
-        from .mesh import edge_length_graph
-
-        if self._part_graph is None:
-            mesh_p = self._meshes[0]
-            self._part_graph = edge_length_graph(mesh_p.vertices, mesh_p.faces)
-        return self._part_graph
 
     def _full_distances(self, match: np.ndarray, sources: np.ndarray | None = None) -> np.ndarray:
         """(s, n) edge-path distances on the full shape from the images under ``match`` of ``sources``
@@ -780,7 +771,7 @@ def zoom_basis(points: np.ndarray, faces: np.ndarray, opts: MatchOptions, timing
         return _shape_basis(points, faces, dataclasses.replace(opts, k=zoom_functions(len(points), opts)), timings)
     with timed(timings, "zoom"):
         copy_v, copy_f = decimate(points, faces, ZOOM_BASIS_VERTICES)
-    basis = _shape_basis(copy_v, copy_f, dataclasses.replace(opts, k=min(opts.zoom_k, len(copy_v) - 2)), timings)
+    basis = _shape_basis(copy_v, copy_f, dataclasses.replace(opts, k=zoom_functions(len(copy_v), opts)), timings)
     with timed(timings, "zoom"):
         return Eigenbasis(basis.evals, carry(basis.evecs, copy_v, points), basis.mass)
 
