@@ -19,7 +19,7 @@ import numpy as np
 
 from data_tools.sequence import make_generated
 from scanmatch.cli import main as cli_main
-from scanmatch.tracking_bench import load_sequence_manifest, score_tracks
+from scanmatch.tracking_bench import MISPLACED_FRACTION, load_sequence_manifest, score_tracks
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,12 +43,12 @@ def main(argv: list[str] | None = None) -> int:
     with np.load(result / "tracks.npz") as tracks:
         scores = score_tracks(manifest, manifest["frames"], {"tracked": dict(tracks)})
     errors = [frame["tracked"]["error_x100"] for frame in scores]
-    misplaced = sum((frame["tracked"]["misplaced_fraction"] or 0) > 0.02 for frame in scores)
+    misplaced = sum((frame["tracked"]["misplaced_fraction"] or 0) > MISPLACED_FRACTION for frame in scores)
     print("mean geodesic error x100 of the visible tracked template points, per frame (direct: left is left):")
     print("  " + "  ".join(f"{e:.2f}" for e in errors))
     print(f"mean {np.mean(errors):.2f}; frames with a misplaced limb: {misplaced} of {len(errors)}")
-    print(f"outputs: {result} (tracks.npz, tracks.pc2 + template_tracked.ply for Blender, tracks.mp4, view.html; "
-          f"per frame under frames/: mesh_textured.obj, contact_sheet.png, maps, report.json)")
+    print(f"outputs: {result} (tracks.npz, tracks.pc2 + template_tracked.ply for Blender, tracks.mp4, view.html, "
+          f"contact_sheet.png of the least sure frame; per frame under frames/: mesh_textured.obj, maps, report.json)")
     return 0
 
 

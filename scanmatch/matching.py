@@ -491,11 +491,17 @@ def match_from_map(partial: Mesh, full: PreparedShape, start_map: np.ndarray,
         problem = spectral_problem(prepared_partial, full, opts, timings=timings)
     with timed(timings, "refine"):
         match, Q, iterations = _refined_from_map(prepared_partial, full, problem, start_map, opts)
+    # The same ZoomOut as a cold match's winner, so that a frame's warm and cold maps compare at one resolution.
+    zoomed, unzoomed = zoom_size(prepared_partial, full, opts, problem.rank / opts.k), None
+    if zoomed > opts.k:
+        with threadpool_limits(limits=1, user_api="blas"):
+            unzoomed, match = match, zoomed_map(prepared_partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=0, refine_iterations=iterations,
                        objective=float(objective(Q[None], problem.evals, problem.A[:problem.rank], problem.B,
                                                  opts.mu)[0]),
-                       timings=timings, partial=prepared_partial, full=full, problem=problem)
+                       timings=timings, partial=prepared_partial, full=full, problem=problem,
+                       details={"zoom_k": zoomed if zoomed > opts.k else 0}, unzoomed_map=unzoomed)
 
 
 def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray,

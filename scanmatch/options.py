@@ -260,6 +260,8 @@ class SequenceOptions:
     # On by default: what a person looks at first; the video costs about a second per frame.
     video: bool = option(True, "write tracks.mp4: the tracked template next to each frame's scan")
     viewer: bool = option(True, "write view.html: the sequence in a browser (orbit, pick a point, step frames)")
+    contact_sheet: bool = option(True, "write contact_sheet.png of the least sure frame (lowest confidence score; "
+                                       "frames get none each unless export.contact_sheet is set)")
 
 
 #: The commands (``scanmatch match``, ``run``, ``bench``) own their process, so
@@ -276,7 +278,7 @@ COMMAND_DEFAULTS: dict[str, Any] = {"workers": 0}
 #: alone picks mirrored maps too often on bodies; and the orientation term
 #: stays on in refinement so that the rounds cannot undo the left/right
 #: choice of the descriptor solve. The final map gets the ZoomOut ``match``
-#: has (``zoom_k``; off for sequences: :data:`SEQUENCE_MATCH_DEFAULTS`).
+#: has (``zoom_k``; shorter for sequences: :data:`SEQUENCE_MATCH_DEFAULTS`).
 PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
     **COMMAND_DEFAULTS,
     "max_iter": 300,
@@ -296,12 +298,15 @@ PIPELINE_MATCH_DEFAULTS: dict[str, Any] = {
 #: "Thinning sequence frames"). Applied by :func:`scanmatch.sequence.sequence_config` to the keys a
 #: pipeline does not set itself.
 SEQUENCE_CLEAN_DEFAULTS: dict[str, Any] = {"max_points": 60_000}
-#: ... and in their matcher: no ZoomOut of the final map. A warm frame's map comes from the previous
-#: one's (:func:`scanmatch.matching.match_from_map`, which has none), so only the cold and audited
-#: frames would be zoomed, and the warm-or-cold choice would then compare maps of two resolutions;
-#: zooming every frame would cost the larger scan basis per frame (about a second and a half here),
-#: past the per-frame budget. Applied as the cleaning defaults are.
-SEQUENCE_MATCH_DEFAULTS: dict[str, Any] = {"zoom_k": 0}
+#: ... in their matcher: a shorter ZoomOut of the final map (warm frames too:
+#: :func:`scanmatch.matching.match_from_map`). It sharpens a warm map that slid along a limb the way
+#: it sharpens a cold one, and both directions then compare at one resolution; the scan's larger basis
+#: of a full ZoomOut would cost more than the per-frame budget allows (docs/benchmarks.md, "ZoomOut
+#: in sequences").
+SEQUENCE_MATCH_DEFAULTS: dict[str, Any] = {"zoom_k": 100}
+#: ... and in their export: no contact sheet per frame (about a second each). The sequence draws one
+#: of its least sure frame (``sequence.contact_sheet``) beside its video and viewer.
+SEQUENCE_EXPORT_DEFAULTS: dict[str, Any] = {"contact_sheet": False}
 
 
 #: Where a batch's scans run (the pipeline's ``run.executor``).

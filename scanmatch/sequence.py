@@ -24,7 +24,8 @@ order, with three differences from a batch of unrelated scans:
 Outputs in ``DIR``: ``frames/<name>/`` (each frame's scan outputs, as
 ``scanmatch run`` writes them, ``template_on_scan.npz`` among them),
 ``tracks.npz``, ``tracks.pc2`` + ``template_tracked.ply`` (Blender: Mesh
-Cache modifier) and ``report.json``.
+Cache modifier), ``tracks.mp4``, ``view.html``, ``contact_sheet.png`` (of the
+least sure frame; frames get none each) and ``report.json``.
 """
 
 from __future__ import annotations
@@ -118,12 +119,13 @@ class SequenceTemplate:
 
 def sequence_config(config: PipelineConfig) -> PipelineConfig:
     """``config`` with the sequence's own defaults (:data:`~scanmatch.options.SEQUENCE_CLEAN_DEFAULTS`,
-    :data:`~scanmatch.options.SEQUENCE_MATCH_DEFAULTS`) for the keys of those sections it does not
-    set itself (in its file or with ``--set``)."""
-    from .options import SEQUENCE_CLEAN_DEFAULTS, SEQUENCE_MATCH_DEFAULTS
+    :data:`~scanmatch.options.SEQUENCE_MATCH_DEFAULTS`, :data:`~scanmatch.options.SEQUENCE_EXPORT_DEFAULTS`)
+    for the keys of those sections it does not set itself (in its file or with ``--set``)."""
+    from .options import SEQUENCE_CLEAN_DEFAULTS, SEQUENCE_EXPORT_DEFAULTS, SEQUENCE_MATCH_DEFAULTS
 
     update = {}
-    for section, defaults in (("clean", SEQUENCE_CLEAN_DEFAULTS), ("match", SEQUENCE_MATCH_DEFAULTS)):
+    for section, defaults in (("clean", SEQUENCE_CLEAN_DEFAULTS), ("match", SEQUENCE_MATCH_DEFAULTS),
+                              ("export", SEQUENCE_EXPORT_DEFAULTS)):
         current = getattr(config, section)
         unset = {key: value for key, value in defaults.items() if key not in current.model_fields_set}
         if unset:
@@ -324,8 +326,8 @@ def export_frame(frame_dir: Path, scan: ScanOutputs, template: Mesh, config: Pip
     """The per-frame export hook: called once per finished frame, after the frame's scan outputs
     (``mesh.ply``, the maps, ``template_on_scan.npz``, ``report.json``) are in ``frame_dir``.
 
-    The scan export already wrote the frame's textured mesh (``mesh_textured.obj``), coloured
-    PLYs and contact sheet; extra per-frame files go here, and the returned figures join the
+    The scan export already wrote the frame's textured mesh (``mesh_textured.obj``) and coloured
+    PLYs; extra per-frame files go here, and the returned figures join the
     frame's row of the sequence report. The default adds nothing.
     """
     return {}
@@ -490,7 +492,7 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
             if ahead:
                 ahead.close()
         tracks.close()
-        pictures = _sequence_pictures(out, options) if any("error" not in row for row in rows) else {}
+        pictures = _sequence_pictures(out, options, rows, dirs, mesh) if any("error" not in row for row in rows) else {}
     for row, figures in zip(rows, per_frame):
         row.update(figures)
     report = _sequence_report(config, out, rows, consistency, prepare_seconds, time.perf_counter() - t_run)
@@ -499,18 +501,28 @@ def run_sequence(config: PipelineConfig, out: str | Path, *, force: set[str] | N
     return report
 
 
-def _sequence_pictures(out: Path, options) -> dict:
-    """``tracks.mp4`` and ``view.html`` of the finished sequence, as ``options`` asks; their seconds."""
+def _sequence_pictures(out: Path, options, rows: list[dict], dirs: list[Path], template: Mesh) -> dict:
+    """``tracks.mp4``, ``view.html`` and ``contact_sheet.png`` of the finished sequence, as ``options``
+    asks; their seconds (and the frame the contact sheet shows)."""
     from . import pictures
 
-    seconds = {}
+    figures = {}
     for name, wanted, write in (("video", options.video, pictures.write_tracking_video),
                                 ("viewer", options.viewer, pictures.write_viewer)):
         if wanted:
             t0 = time.perf_counter()
             write(out)
-            seconds[f"{name}_seconds"] = round(time.perf_counter() - t0, 3)
-    return seconds
+            figures[f"{name}_seconds"] = round(time.perf_counter() - t0, 3)
+    if options.contact_sheet:
+        t0 = time.perf_counter()
+        # The least sure frame is the one worth a look first (a frame without a score counts as sure).
+        done = [(row, folder) for row, folder in zip(rows, dirs) if "error" not in row]
+        _, folder = min(done, key=lambda pair: pair[0].get("confidence_score") or 1.0)
+        run = pictures.read_scan_run(folder, template)
+        io.write_png(out / "contact_sheet.png", pictures.sheet_of_run(run, title=f"{out.name}: {folder.name}"))
+        figures["contact_sheet_seconds"] = round(time.perf_counter() - t0, 3)
+        figures["contact_sheet_frame"] = folder.name
+    return figures
 
 
 def _repair_backwards(t: int, scan: ScanOutputs, rows: list[dict], dirs: list[Path],

@@ -118,7 +118,8 @@ def _sequence_config(manifest: dict, frames: list[dict], start: str, overrides: 
 #: The cold run is scored on its tracks only: its pictures and textured exports (which differ from the
 #: warm run's only through the map) are skipped, which keeps a 60-frame suite within a session.
 COLD_SKIPS = ("export.textured=false", "export.colored_ply=false", "export.contact_sheet=false",
-              "export.scan_colors=false", "sequence.video=false", "sequence.viewer=false", "sequence.pc2=false")
+              "export.scan_colors=false", "sequence.video=false", "sequence.viewer=false",
+              "sequence.contact_sheet=false", "sequence.pc2=false")
 #: The sections of a frame's work: an independent run does the same work as a sequence frame.
 FRAME_SECTIONS = ("clean", "normals", "reconstruct", "remesh", "match", "on_scan", "export")
 

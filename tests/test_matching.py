@@ -393,10 +393,13 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     assert zoom_size(part, dense, opts, 1.25, overlap=wide) == 160
     assert zoom_size(part, dense, opts, 0.8, overlap=wide) == 200
     assert zoom_size(part, dense, opts, 0.8, overlap=wide[:ZOOM_ROWS_PER_FUNCTION * 70]) == 70
-    # The scan pipeline zooms as match does; a sequence keeps its frames' maps at k unless asked.
+    # The scan pipeline zooms as match does; a sequence's frames zoom less far unless asked.
     from scanmatch.config import load_pipeline
+    from scanmatch.options import SEQUENCE_MATCH_DEFAULTS
     from scanmatch.sequence import sequence_config
 
     assert load_pipeline("scan_to_template").match.zoom_k == MatchOptions().zoom_k
-    assert sequence_config(load_pipeline("sequence_to_template")).match.zoom_k == 0
+    sequence = sequence_config(load_pipeline("sequence_to_template"))
+    assert sequence.match.zoom_k == SEQUENCE_MATCH_DEFAULTS["zoom_k"] < MatchOptions().zoom_k
+    assert not sequence.export.contact_sheet  # one sheet for the sequence, not one per frame
     assert sequence_config(load_pipeline("sequence_to_template", ["match.zoom_k=120"])).match.zoom_k == 120

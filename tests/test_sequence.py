@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from conftest import SMALL_RUN
+from PIL import Image
 
 from data_tools.sequence import generated_poses, make_generated
 from scanmatch import io
@@ -71,6 +72,9 @@ def test_sequence_report(finished):
     assert rows[0]["start"] == "cold"
     assert rows[1]["re_solved"]["why"] == "audit"  # frame 1 is checked against a cold solve
     assert rows[2]["start"] == "warm" and rows[2]["carried_gap"] < 0.05
+    # A warm frame's map is zoomed out as a cold one's is (both compared at one resolution).
+    warm = json.loads((finished / "frames" / "frame_0002" / "report.json").read_text())["stages"]["match"]
+    assert warm["details"]["zoom_k"] > warm["k"]
     assert report["temporal_consistency"]["mean_jitter_x100"] > 0
     assert rows[2]["jitter"] is not None and rows[0]["speed"] is None
     assert report["peak_memory_mb"]["process"] > 0
@@ -82,9 +86,13 @@ def test_each_frame_is_textured_and_the_sequence_is_drawn(finished):
         frame = finished / "frames" / f"frame_{t:04d}"
         mesh, face_uv, _, _ = io.read_obj_materials(frame / "mesh_textured.obj")
         assert mesh.n_vertices == io.read_mesh(frame / "mesh.ply").n_vertices and np.isfinite(face_uv).all()
-        assert (frame / "contact_sheet.png").stat().st_size > 0
+        assert not (frame / "contact_sheet.png").exists()  # one for the sequence, not one per frame
     report = json.loads((finished / "report.json").read_text())
-    assert set(report["pictures"]) == {"video_seconds", "viewer_seconds"}
+    assert set(report["pictures"]) == {"video_seconds", "viewer_seconds", "contact_sheet_seconds",
+                                       "contact_sheet_frame"}
+    scores = {row["frame"]: row["confidence_score"] for row in report["per_frame"]}
+    assert scores[report["pictures"]["contact_sheet_frame"]] == min(scores.values())
+    assert Image.open(finished / "contact_sheet.png").size[0] > 0
     assert (finished / "tracks.mp4").read_bytes()[4:8] == b"ftyp"  # an MP4 container
     page = (finished / "view.html").read_text()
     assert page.startswith("<!DOCTYPE html>") and "frame_0002" in page

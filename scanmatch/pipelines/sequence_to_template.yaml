@@ -4,7 +4,9 @@
 # Frames: a glob (natural order: frame2 before frame10), a list, or @list.txt (in its order).
 # Each frame goes through the scan pipeline (the same sections as scan_to_template);
 # frame t starts from frame t-1. Unlike single scans, dense frames are thinned before
-# cleaning (clean.max_points 60000 unless set here: options.SEQUENCE_CLEAN_DEFAULTS).
+# cleaning (clean.max_points 60000 unless set here: options.SEQUENCE_CLEAN_DEFAULTS), their
+# maps get a shorter ZoomOut (match.zoom_k 100) and no contact sheet each (export.contact_sheet:
+# the sequence draws its least sure frame), unless set here.
 # Every key and its default is defined once, in scanmatch/options.py; to see them all:
 #   scanmatch run sequence_to_template --print-config
 name: sequence_to_template
