@@ -259,6 +259,25 @@ def orientation_scorer(part_vertices: np.ndarray, part_faces: np.ndarray, full_v
         full_vertices: (n, 3) float; full_faces: (g, 3) int, outward wound.
         samples: about this many test triangles per 1/4 of the part's vertices.
     """
+    signs = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, samples, seed)[1]
+
+    def score(match: np.ndarray) -> float:
+        values = signs(match)
+        return float(values.mean()) if len(values) else 0.0
+
+    return score
+
+
+def orientation_signs(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
+                      full_faces: np.ndarray, samples: int = 400, seed: int = 0
+                      ) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+    """The test triangles of :func:`orientation_scorer`, one by one.
+
+    Returns:
+        ``anchors`` (t,) int, the part vertex each test triangle is built around, and a function
+        ``match -> (t,)`` float: +1 where the triangle's image winds as it does, -1 where it is
+        reversed, 0 where it cannot be told (a degenerate triangle or image).
+    """
     from .mesh import vertex_normals
 
     part_n = vertex_normals(part_vertices, part_faces)
@@ -276,14 +295,14 @@ def orientation_scorer(part_vertices: np.ndarray, part_faces: np.ndarray, full_v
     b, c = np.where(wind > 0, b, c), np.where(wind > 0, c, b)
     usable = wind != 0
 
-    def score(match: np.ndarray) -> float:
+    def signs(match: np.ndarray) -> np.ndarray:
         ma, mb, mc = match[a], match[b], match[c]
         image = np.einsum("ij,ij->i", np.cross(fv[mb] - fv[ma], fv[mc] - fv[ma]),
                           full_n[ma] + full_n[mb] + full_n[mc])
         valid = usable & (ma != mb) & (mb != mc) & (ma != mc)
-        return float(np.where(valid, np.sign(image), 0.0).mean()) if len(a) else 0.0
+        return np.where(valid, np.sign(image), 0.0)
 
-    return score
+    return a, signs
 
 
 def orientation_score(part_vertices: np.ndarray, part_faces: np.ndarray, full_vertices: np.ndarray,
@@ -601,6 +620,62 @@ def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, fu
     figures["inconsistency_after"] = round(float(cost[best]) / pairs, 6)
     figures["mirrored_fraction"] = round(float(flipped.mean()), 4)
     return relabelled, figures
+
+
+#: A cell of the part is mirrored in place when its own test triangles come out reversed on average
+#: by more than this (a right map's cells score about +0.7 to +0.9), and only if mirroring it makes
+#: them come out right by as much.
+REVERSED_CELL = 0.5
+#: ... and only a cell holding at least this many test triangles is judged (fewer are noise).
+REVERSED_CELL_TRIANGLES = 20
+
+
+def mirror_reversed_cells(cells: np.ndarray, anchors: np.ndarray, signs: Callable[[np.ndarray], np.ndarray],
+                          match: np.ndarray, symmetry: np.ndarray,
+                          accept: Callable[[np.ndarray, np.ndarray], bool] | None = None,
+                          ) -> tuple[np.ndarray, dict]:
+    """Mirror, cell by cell, the regions of a map whose own surface is laid on its mirror image.
+
+    A region on the symmetry plane (the head, the middle of the torso)
+    mirrored through the full shape's symmetry stays where it is: its
+    distances to the rest of the body change by less than its own width, so
+    on a real map (another person's body, a noisy scan) the distance tests
+    of the swap repair and the joint relabelling miss it, and it is too
+    small a share of the test triangles to move the whole map's orientation
+    score. Its own test triangles do see it: their images
+    wind the wrong way. So each cell whose triangles come out reversed (mean
+    below -:data:`REVERSED_CELL`) is mirrored, and kept mirrored only if its
+    triangles then come out right (above +:data:`REVERSED_CELL`) and
+    ``accept`` agrees.
+
+    Args:
+        cells: (p,) int cell per part vertex (:func:`geodesic_cells`; -1: none).
+        anchors: (t,) int the part vertex of each test triangle; signs: ``match -> (t,)``
+            their orientations (both from :func:`orientation_signs`).
+        match: (p,) int full vertex per part vertex.
+        symmetry: (n,) int the full shape's left/right self-map.
+        accept: optional ``(match, mirrored) -> keep?`` for each cell's change (the caller's
+            distortion test: a mirrored cell off the symmetry plane moves to the other side).
+
+    Returns:
+        The (p,) map and figures: the cells tested and the fraction of part vertices mirrored.
+    """
+    out = np.array(match, copy=True)
+    anchor_cell = cells[anchors]
+    before = signs(out)
+    mirrored = np.zeros(len(out), dtype=bool)
+    reversed_cells = 0
+    for cell in np.unique(anchor_cell[anchor_cell >= 0]):
+        own = anchor_cell == cell
+        if own.sum() < REVERSED_CELL_TRIANGLES or before[own].mean() >= -REVERSED_CELL:
+            continue
+        reversed_cells += 1
+        trial = out.copy()
+        members = cells == cell
+        trial[members] = symmetry[out[members]]
+        if signs(trial)[own].mean() > REVERSED_CELL and (accept is None or accept(out, trial)):
+            out, mirrored = trial, mirrored | members
+    return out, {"reversed_cells": reversed_cells, "mirrored_fraction": round(float(mirrored.mean()), 4)}
 
 
 #: A limb-swap hypothesis mirrors the cells of the part most of whose vertices map into the limb

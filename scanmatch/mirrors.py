@@ -10,8 +10,9 @@ the one-region-at-a-time limb-swap repair
 refinement of the edited map, then the joint relabelling of mirrored parts
 (:func:`~scanmatch.correspondence.relabel_mirrored_parts`) and a
 re-refinement kept only when the map judge prefers it. :func:`finish_match`
-puts it in its place: the mirror handling, then the assessment of the final
-map. The scan pipeline's match stage and the benchmarks call
+puts it in its place: the mirror handling, the final ZoomOut, the regions
+mirrored in place on the symmetry plane (:func:`mirror_in_place`), then the
+assessment of the final map. The scan pipeline's match stage and the benchmarks call
 :func:`finish_match`, so that a benchmark measures what users run.
 """
 
@@ -28,6 +29,8 @@ from .correspondence import (
     ORIENTATION_SLACK,
     geodesic_cells,
     limb_swap_candidates,
+    mirror_reversed_cells,
+    orientation_signs,
     relabel_mirrored_parts,
     repair_symmetric_swaps,
     resolve_orientation,
@@ -51,6 +54,11 @@ if TYPE_CHECKING:
 
 #: Sources of the swap repair's geodesic-distortion test.
 SWAP_REPAIR_SOURCES = 32
+#: A cell mirrored in place (:func:`~scanmatch.correspondence.mirror_reversed_cells`) may raise the
+#: map's distortion by this fraction at most: on the symmetry plane its image stays where it was (a
+#: seam at its border costs a little), while a cell off the plane moves across the body, which raises
+#: the distances of its vertices by a limb's width.
+IN_PLACE_SLACK = 0.05
 
 
 @dataclass
@@ -263,5 +271,25 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
         match, figures["orientation"] = outcome.map, outcome.figures
         if result.unzoomed_map is not None:
             match = zoomed_map(result.partial, result.full, options, result.problem, match, result.timings)
+        match, figures["orientation"]["reversed_cells"] = mirror_in_place(result, match, symmetry, judge)
     assessment = judge(match) if options.assess else None
     return match, figures, assessment
+
+
+def mirror_in_place(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
+                    judge: MapJudge) -> tuple[np.ndarray, dict]:
+    """The last mirror test: regions on the symmetry plane (the head) laid on their mirror image in
+    place (:func:`~scanmatch.correspondence.mirror_reversed_cells`, the cells of the joint
+    relabelling), on the final (p,) map.
+
+    On the final map because its test triangles need a map smooth at their scale: the solver's raw
+    map of a small part is not, and there a mirrored head mirrored back does not come out clearly
+    right. A cell is kept mirrored only if the map's distortion rises by :data:`IN_PLACE_SLACK` at
+    most: a cell off the symmetry plane would move across the body.
+    """
+    part_mesh, full_mesh = result.partial.mesh, result.full.mesh
+    cells = geodesic_cells(part_mesh.vertices, part_mesh.faces, MAX_LABELLED_PARTS)
+    anchors, signs = orientation_signs(part_mesh.vertices, part_mesh.faces, full_mesh.vertices, full_mesh.faces)
+    return mirror_reversed_cells(
+        cells, anchors, signs, match, symmetry,
+        accept=lambda kept, mirrored: judge.distortion(mirrored) <= judge.distortion(kept) * (1 + IN_PLACE_SLACK))

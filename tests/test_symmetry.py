@@ -198,3 +198,32 @@ def test_a_limb_pair_swapped_as_a_whole_is_one_hypothesis_and_is_taken(body):
     # A swap whose map would be flagged as mirrored is never taken.
     vetoed, figures = settle_limb_swaps(swapped, sym, mesh, mesh, lambda m: (m, {}), wrong, lambda m: 0.0)
     assert not figures["swapped"] and np.array_equal(vetoed, swapped)
+
+
+def test_a_head_mirrored_in_place_is_mirrored_back_by_its_own_triangles(body):
+    from scanmatch.correspondence import (
+        MAX_LABELLED_PARTS,
+        geodesic_cells,
+        mirror_reversed_cells,
+        orientation_signs,
+    )
+
+    mesh, skeleton, sym = body
+    v, f = mesh.vertices, mesh.faces
+    truth = np.arange(mesh.n_vertices)
+    cells = geodesic_cells(v, f, MAX_LABELLED_PARTS)
+    # The cells that lie on the head: mirrored there, the map stays on the head, left on right.
+    head = np.isin(cells, np.unique(cells[skeleton.part_mask("head", "head_top")]))
+    head &= np.isin(cells, [c for c in np.unique(cells) if (v[cells == c, 1] > 1.5).mean() > 0.5])
+    assert 0.02 < head.mean() < 0.2
+    mirrored = truth.copy()
+    mirrored[head] = sym[head]
+    anchors, signs = orientation_signs(v, f, v, f)
+    assert signs(mirrored)[head[anchors]].mean() < -0.5 < 0.5 < signs(truth)[head[anchors]].mean()
+    repaired, info = mirror_reversed_cells(cells, anchors, signs, mirrored, sym)
+    assert np.array_equal(repaired, truth) and info["mirrored_fraction"] == pytest.approx(head.mean(), abs=1e-3)
+    # A right map is left alone; so is a mirror the caller's test refuses.
+    right, info = mirror_reversed_cells(cells, anchors, signs, truth, sym)
+    assert np.array_equal(right, truth) and info["reversed_cells"] == 0
+    refused, info = mirror_reversed_cells(cells, anchors, signs, mirrored, sym, accept=lambda kept, new: False)
+    assert np.array_equal(refused, mirrored) and info["reversed_cells"] >= 1 and info["mirrored_fraction"] == 0
