@@ -259,8 +259,11 @@ def orientation_scorer(part_vertices: np.ndarray, part_faces: np.ndarray, full_v
         full_vertices: (n, 3) float; full_faces: (g, 3) int, outward wound.
         samples: about this many test triangles per 1/4 of the part's vertices.
     """
-    signs = orientation_signs(part_vertices, part_faces, full_vertices, full_faces, samples, seed)[1]
+    return mean_orientation(orientation_signs(part_vertices, part_faces, full_vertices, full_faces, samples, seed)[1])
 
+
+def mean_orientation(signs: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], float]:
+    """The score ``match -> float`` in [-1, 1] of per-triangle ``signs`` (:func:`orientation_signs`): their mean."""
     def score(match: np.ndarray) -> float:
         values = signs(match)
         return float(values.mean()) if len(values) else 0.0

@@ -374,6 +374,7 @@ class MapJudge:
         self.part_distances = graph_distances(self.part_graph, self.sources)
         self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces)
         self._orientation = orientation
+        self._orientation_signs = None
         self._meshes = (mesh_p, mesh_f)
         self.unit = common_unit(mesh_f)
 
@@ -381,11 +382,18 @@ class MapJudge:
     def orientation(self) -> Callable[[np.ndarray], float]:
         """The orientation scorer, built on first use (the distortion pick does not need it)."""
         if self._orientation is None:
-            from .correspondence import orientation_scorer
-
-            mesh_p, mesh_f = self._meshes
-            self._orientation = orientation_scorer(mesh_p.vertices, mesh_p.faces, mesh_f.vertices, mesh_f.faces)
+            self._orientation = corr.mean_orientation(self.orientation_signs[1])
         return self._orientation
+
+    @property
+    def orientation_signs(self) -> tuple[np.ndarray, Callable[[np.ndarray], np.ndarray]]:
+        """The orientation test's triangles one by one (:func:`~scanmatch.correspondence.orientation_signs`:
+        their anchor part vertices and ``match -> (t,)`` signs), built on first use."""
+        if self._orientation_signs is None:
+            mesh_p, mesh_f = self._meshes
+            self._orientation_signs = corr.orientation_signs(mesh_p.vertices, mesh_p.faces,
+                                                             mesh_f.vertices, mesh_f.faces)
+        return self._orientation_signs
 
     def __call__(self, match: np.ndarray) -> MapAssessment:
         """The assessment of one (p,) map."""
@@ -492,16 +500,14 @@ def match_from_map(partial: Mesh, full: PreparedShape, start_map: np.ndarray,
     with timed(timings, "refine"):
         match, Q, iterations = _refined_from_map(prepared_partial, full, problem, start_map, opts)
     # The same ZoomOut as a cold match's winner, so that a frame's warm and cold maps compare at one resolution.
-    zoomed, unzoomed = zoom_size(prepared_partial, full, opts, problem.rank / opts.k), None
-    if zoomed > opts.k:
-        with threadpool_limits(limits=1, user_api="blas"):
-            unzoomed, match = match, zoomed_map(prepared_partial, full, opts, problem, match, timings)
+    with threadpool_limits(limits=1, user_api="blas"):
+        match, unzoomed, zoomed = _zoomed_winner(prepared_partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=0, refine_iterations=iterations,
                        objective=float(objective(Q[None], problem.evals, problem.A[:problem.rank], problem.B,
                                                  opts.mu)[0]),
                        timings=timings, partial=prepared_partial, full=full, problem=problem,
-                       details={"zoom_k": zoomed if zoomed > opts.k else 0}, unzoomed_map=unzoomed)
+                       details={"zoom_k": zoomed}, unzoomed_map=unzoomed)
 
 
 def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray,
@@ -644,9 +650,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
         Q = found.Qs[best]
         with timed(timings, "map"):  # the distortion pick has mapped every candidate already
             match = final_map(partial, full, Q) if judge is None else judge.maps[best]
-        zoomed, unzoomed = zoom_size(partial, full, opts, problem.rank / opts.k), None
-        if zoomed > opts.k:
-            unzoomed, match = match, zoomed_map(partial, full, opts, problem, match, timings)
+        match, unzoomed, zoomed = _zoomed_winner(partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
@@ -654,7 +658,7 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                        problem=problem,
                        candidate_distortions=None if judge is None else judge.distortions(found.Qs),
                        judge=None if judge is None else judge.judge,
-                       details={"zoom_k": zoomed if zoomed > opts.k else 0}, unzoomed_map=unzoomed)
+                       details={"zoom_k": zoomed}, unzoomed_map=unzoomed)
 
 
 #: Part x full vertex pairs beyond which the final map searches coarse, then locally.
@@ -714,6 +718,16 @@ def zoom_size(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, r
 def zoom_functions(n_vertices: int, opts: MatchOptions) -> int:
     """How many eigenfunctions :func:`zoom_basis` gives a mesh of ``n_vertices`` at most."""
     return min(opts.zoom_k, min(n_vertices, ZOOM_BASIS_VERTICES) - 2)
+
+
+def _zoomed_winner(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
+                   match: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """A part-to-full winner's (p,) map after :func:`zoomed_map` when :func:`zoom_size` asks for one:
+    (the map, the winner's own map or None when not zoomed, the ZoomOut's size or 0)."""
+    zoomed = zoom_size(partial, full, opts, problem.rank / opts.k)
+    if zoomed <= opts.k:
+        return match, None, 0
+    return zoomed_map(partial, full, opts, problem, match, timings), match, zoomed
 
 
 def zoomed_map(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,

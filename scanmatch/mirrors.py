@@ -30,7 +30,6 @@ from .correspondence import (
     geodesic_cells,
     limb_swap_candidates,
     mirror_reversed_cells,
-    orientation_signs,
     relabel_mirrored_parts,
     repair_symmetric_swaps,
     resolve_orientation,
@@ -287,9 +286,9 @@ def mirror_in_place(result: MatchResult, match: np.ndarray, symmetry: np.ndarray
     right. A cell is kept mirrored only if the map's distortion rises by :data:`IN_PLACE_SLACK` at
     most: a cell off the symmetry plane would move across the body.
     """
-    part_mesh, full_mesh = result.partial.mesh, result.full.mesh
+    part_mesh = result.partial.mesh
     cells = geodesic_cells(part_mesh.vertices, part_mesh.faces, MAX_LABELLED_PARTS)
-    anchors, signs = orientation_signs(part_mesh.vertices, part_mesh.faces, full_mesh.vertices, full_mesh.faces)
+    anchors, signs = judge.orientation_signs  # the triangles of the judge's orientation score
     return mirror_reversed_cells(
         cells, anchors, signs, match, symmetry,
         accept=lambda kept, mirrored: judge.distortion(mirrored) <= judge.distortion(kept) * (1 + IN_PLACE_SLACK))

@@ -517,7 +517,8 @@ def _sequence_pictures(out: Path, options, rows: list[dict], dirs: list[Path], t
         t0 = time.perf_counter()
         # The least sure frame is the one worth a look first (a frame without a score counts as sure).
         done = [(row, folder) for row, folder in zip(rows, dirs) if "error" not in row]
-        _, folder = min(done, key=lambda pair: pair[0].get("confidence_score") or 1.0)
+        _, folder = min(done, key=lambda pair: 1.0 if pair[0].get("confidence_score") is None
+                        else pair[0]["confidence_score"])
         run = pictures.read_scan_run(folder, template)
         io.write_png(out / "contact_sheet.png", pictures.sheet_of_run(run, title=f"{out.name}: {folder.name}"))
         figures["contact_sheet_seconds"] = round(time.perf_counter() - t0, 3)
