@@ -489,8 +489,10 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
     (:func:`scanmatch.mirrors.finish_match`: the solver, then the mirror
     handling with kid00's left/right map, ``kid00_sym.txt`` when present,
     else one detected on kid00 as the pipeline does). Writes
-    ``per_shape.csv``, ``summary.json``, ``summary.txt`` and
-    ``cumulative.png`` into ``out``.
+    ``per_shape.csv``, ``summary.json``, ``summary.txt``,
+    ``cumulative.png`` and every kid's map (``maps/kidXX.map``, a kid00
+    vertex per kid vertex, 0-based) into ``out``, so a new confidence or
+    scoring can be tried on the maps without matching again.
     """
     from tqdm import tqdm
 
@@ -505,7 +507,7 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
     out_dir = Path(out)
     reference, kids, skipped = topkids_shapes(Path(data))
     kids = kids[:limit] if limit else kids
-    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "maps").mkdir(parents=True, exist_ok=True)
     full = io.read_mesh(reference)
     area = surface_area(full.vertices, full.faces)
     geo = ev.cached_geodesic_matrix(full.vertices, full.faces)
@@ -524,6 +526,7 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
                                prepared_full=prepared_full)
         match, extra, assessment = finish_match(result, symmetry, options, limb_swaps=limb_swaps)
         seconds = time.perf_counter() - t0
+        io.write_map(out_dir / "maps" / f"{kid}.map", match)
         s = vertex_map_scores(geo, match, gt, gt_mirrored, area)
         scored = s["symmetric"][np.isfinite(s["symmetric"])]
         row = {"kid": kid, "vertices": part.n_vertices,

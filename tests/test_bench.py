@@ -21,6 +21,7 @@ from scanmatch.bench import (
 )
 from scanmatch.cli import main
 from scanmatch.errors import InputError
+from scanmatch.evaluation import cached_geodesic_matrix
 from scanmatch.export import score_scan_map
 from scanmatch.mesh import Mesh, submesh, surface_area
 
@@ -178,10 +179,18 @@ def test_shrec16_topology_bench_end_to_end(tmp_path, monkeypatch, capsys):
     code = main(["bench", "shrec16-topology", "--data", str(data), "--out", str(out),
                  "--k", "30", "--starts", "2", "--refine-rounds", "3", "--no-cache"])
     assert code == 0
-    assert sorted(p.name for p in out.iterdir()) == ["cumulative.png", "per_shape.csv", "summary.json", "summary.txt"]
+    assert sorted(p.name for p in out.iterdir()) == ["cumulative.png", "maps", "per_shape.csv", "summary.json",
+                                                      "summary.txt"]
     with open(out / "per_shape.csv") as fh:
         (row,) = list(csv.DictReader(fh))
     assert row["kid"] == "kid01" and int(row["vertices"]) == part.n_vertices
+    # The stored map is the scored one: rescored against the truth it gives the table's direct error.
+    stored = io.read_map(out / "maps" / "kid01.map", part.n_vertices)
+    assert stored.min() >= 0 and stored.max() < full.n_vertices
+    truths = topkids_ground_truth(io.read_ref_pairs(data / "kid01_ref.txt"), io.read_ref_pairs(data / "kid01_sym.txt"),
+                                  part.n_vertices)
+    rescored = vertex_map_scores(cached_geodesic_matrix(v, full.faces), stored, *truths, surface_area(v, full.faces))
+    assert 100 * np.nanmean(rescored["direct"]) == pytest.approx(float(row["direct"]), abs=0.01)
     assert float(row["symmetric"]) <= float(row["direct"])  # the mirror covers every vertex here
     summary = json.loads((out / "summary.json").read_text())
     assert summary["kids"] == 1 and summary["skipped"] == ["kid02"]
