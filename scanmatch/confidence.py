@@ -88,6 +88,40 @@ def vertex_distortion(part_distances: np.ndarray, full_distances: np.ndarray, ma
         return np.where(counts > 0, total / np.maximum(counts, 1), np.nan) / unit
 
 
+def contraction_distortion(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray,
+                           unit: float) -> np.ndarray:
+    """Per part vertex, how much closer the map brings it to the sources than it is on the part:
+    ``2 * mean_s max(d_part(s, x) - d_full(m(s), m(x)), 0)``, in ``unit``.
+
+    The distortion that decides between candidate maps of a whole part
+    (:meth:`scanmatch.matching.MapJudge.distortion`). A topological merge (a
+    hand glued to the hip) only *shortens* the part's distances, so on a
+    correct map of a merged scan it only makes image distances too long,
+    and those are not counted. What a wrong map does is
+    counted in full: a limb laid on the wrong one, or on its intact twin,
+    puts its image next to the sources on that limb (image distances far
+    too short); a part shrunk onto a smaller region shortens every image
+    distance; and a hole or a cut lengthens the part's distances, on the
+    right map as on the others. The factor 2 makes an error that goes both
+    ways evenly score as :func:`vertex_distortion` does.
+
+    Args:
+        part_distances: (s, p) float geodesics on the part from s sources.
+        full_distances: (s, n) float geodesics on the full shape from the sources' images.
+        match: (p,) int full vertex per part vertex.
+        unit: the length unit of the result (sqrt of the full shape's area).
+
+    Returns:
+        (p,) float; a vertex no source reaches (another component) gets NaN.
+    """
+    diff = part_distances - full_distances[:, match]
+    finite = np.isfinite(diff)
+    counts = finite.sum(axis=0)
+    total = np.where(finite, np.maximum(diff, 0.0), 0.0).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, 2.0 * total / np.maximum(counts, 1), np.nan) / unit
+
+
 def mean_distortion(per_vertex: np.ndarray) -> float:
     """The map's distortion: the mean of :func:`vertex_distortion` (p,) over the vertices a source
     reaches (inf when none is)."""

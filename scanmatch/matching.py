@@ -348,6 +348,12 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
 
 #: Sources of the confidence's distortion test: enough to see a swapped limb from several sides.
 CONFIDENCE_SOURCES = 16
+#: A part with at least this share of the full shape's area is a whole shape (a scan of the whole
+#: body, a kid with glued parts): it has no spare surface to be spread over, so a map of it that
+#: stretches distances does so because the part is glued somewhere, and candidate maps are judged
+#: without counting stretch (:func:`~scanmatch.confidence.contraction_distortion`). A smaller
+#: part can be laid over more surface than it covers, which only stretch shows.
+WHOLE_PART_AREA = 0.9
 
 
 class MapJudge:
@@ -377,6 +383,8 @@ class MapJudge:
         self._orientation_signs = None
         self._meshes = (mesh_p, mesh_f)
         self.unit = common_unit(mesh_f)
+        self.whole_part = bool(surface_area(mesh_p.vertices, mesh_p.faces)
+                               >= WHOLE_PART_AREA * surface_area(mesh_f.vertices, mesh_f.faces))
 
     @property
     def orientation(self) -> Callable[[np.ndarray], float]:
@@ -403,19 +411,27 @@ class MapJudge:
                           self.orientation(match))
 
     def distortion(self, match: np.ndarray, within: np.ndarray | None = None) -> float:
-        """The geodesic distortion of one (p,) map alone (the assessment's ``distortion`` figure,
-        without its orientation test), in units of sqrt(full area).
+        """The geodesic distortion that decides between maps of one part, in units of sqrt(full area).
+
+        Of a whole part (:data:`WHOLE_PART_AREA`), the mean
+        :func:`~scanmatch.confidence.contraction_distortion`: it does not count the
+        stretched image distances that glued parts (a topological merge, an armpit filled by
+        the reconstruction) give a correct map. Of a smaller part, both ways
+        (:func:`~scanmatch.confidence.vertex_distortion`). The assessment's ``distortion``
+        figure always counts both ways.
 
         ``within``: (p,) bool, the part vertices where the map means something (part to part: the
         estimated overlap). Then both the sources (well spread over those vertices) and the mean are
         taken there only: off the overlap a match is arbitrary, and a source there would make every
-        distance from it wrong."""
-        from .confidence import mean_distortion, vertex_distortion
+        distance from it wrong. Part to part, a cut of either shape makes a correct map's
+        distances come out wrong either way, so both ways are counted
+        (:func:`~scanmatch.confidence.vertex_distortion`)."""
+        from .confidence import contraction_distortion, mean_distortion, vertex_distortion
         from .mesh import graph_distances
 
         if within is None:
-            return mean_distortion(vertex_distortion(self.part_distances, self._full_distances(match), match,
-                                                     self.unit))
+            per_vertex = contraction_distortion if self.whole_part else vertex_distortion
+            return mean_distortion(per_vertex(self.part_distances, self._full_distances(match), match, self.unit))
         inside = np.flatnonzero(within)
         if len(inside) == 0:
             return float("inf")

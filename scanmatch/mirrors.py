@@ -111,12 +111,12 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     unit = common_unit(full_mesh)
 
     def second_look(kept: np.ndarray, relabelled: np.ndarray, refined: dict) -> bool:
-        # Both maps refined, then judged as the confidence judges them: the relabelling must
+        # Both maps refined, then judged as the map judge judges candidates: the relabelling must
         # preserve orientation about as well and be less distorted.
         before, after = refine_from_map(result, kept, options), refine_from_map(result, relabelled, options)
         refined["map"] = after
         return bool(score(after) >= score(before) - ORIENTATION_SLACK
-                    and judge(after).figures["distortion"] < judge(before).figures["distortion"])
+                    and judge.distortion(after) < judge.distortion(before))
 
     def settle(match: np.ndarray) -> tuple[np.ndarray, dict]:
         match, info = resolve_orientation(match, symmetry, score)
@@ -130,7 +130,7 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
             swaps["refined_after_repair"] = True
         # Then the finished map's parts labelled jointly: undoes swaps the one-region-at-a-time
         # repair cannot (both arms on each other). Refined again only if that keeps the repair: a
-        # refinement can slide back into the swap, judged by the distortion the confidence uses.
+        # refinement can slide back into the swap, judged by the map judge's distortion.
         refined_relabelling: dict[str, np.ndarray] = {}
         match, relabel = relabel_mirrored_parts(
             part_mesh.vertices, part_mesh.faces, full_mesh.vertices, full_mesh.faces, match, symmetry,
@@ -139,7 +139,7 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
             match, relabel["refined"] = refined_relabelling["map"], True
         elif relabel["mirrored_fraction"]:
             refined = refine_from_map(result, match, options)
-            relabel["refined"] = bool(judge(refined).figures["distortion"] <= judge(match).figures["distortion"])
+            relabel["refined"] = bool(judge.distortion(refined) <= judge.distortion(match))
             match = refined if relabel["refined"] else match
         swaps["joint_relabelling"] = relabel
         # Distortions in the common unit (sqrt of the template's area), comparable across scans.

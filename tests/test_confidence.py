@@ -80,3 +80,29 @@ def test_judge_figures_flags_each_failure_alone_and_scores_below_half_exactly_th
     # Topological merges: a correct map can have half its vertices at low confidence and stay unflagged.
     assert judge_figures(0.09, 0.5, 0.5)[1] == ()
     assert judge_figures(0.03, 0.1, None)[1] == ()
+
+
+def test_the_deciding_distortion_forgives_glued_parts_not_a_swapped_arm(body):
+    """Both hands glued to the hips (the scan's edge graph gets short cuts there) only shorten the
+    scan's distances: the two-way distortion of the correct map is large on much of the body, the
+    contraction the candidates are judged by is 0. An arm laid on its twin brings its image next to
+    the twin's sources: the contraction sees it at least as clearly as the two-way distortion."""
+    import scipy.sparse as sp
+
+    from scanmatch.confidence import contraction_distortion, vertex_distortion
+
+    mesh, symmetry, graph, sources = body
+    v = mesh.vertices
+    unit = np.sqrt(surface_area(v, mesh.faces))
+    hands = [int(np.argmax(v[:, 0])), int(np.argmin(v[:, 0]))]
+    hips = [int(np.argmin(np.linalg.norm(v - [side * 0.15, 0.85, 0.0], axis=1))) for side in (1, -1)]
+    glue = sp.csr_matrix((np.full(4, 0.01), (hands + hips, hips + hands)), shape=graph.shape)
+    identity = np.arange(mesh.n_vertices)
+    glued = graph_distances((graph + glue).tocsr(), sources), graph_distances(graph, sources)
+    assert (vertex_distortion(*glued, identity, unit) > 0.075).mean() > 0.5
+    assert np.abs(contraction_distortion(*glued, identity, unit)).max() < 1e-12
+    arm = v[:, 0] > 0.35 * v[:, 0].max()
+    swapped = np.where(arm, symmetry, identity)
+    distances = graph_distances(graph, sources), graph_distances(graph, swapped[sources])
+    contraction = contraction_distortion(*distances, swapped, unit)[arm].mean()
+    assert contraction >= vertex_distortion(*distances, swapped, unit)[arm].mean() > 0.075
