@@ -80,12 +80,7 @@ def vertex_distortion(part_distances: np.ndarray, full_distances: np.ndarray, ma
     Returns:
         (p,) float; a vertex no source reaches (another component) gets NaN.
     """
-    diff = np.abs(part_distances - full_distances[:, match])
-    finite = np.isfinite(diff)
-    counts = finite.sum(axis=0)
-    total = np.where(finite, diff, 0.0).sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(counts > 0, total / np.maximum(counts, 1), np.nan) / unit
+    return _mean_over_sources(np.abs(part_distances - full_distances[:, match])) / unit
 
 
 def contraction_distortion(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray,
@@ -105,21 +100,19 @@ def contraction_distortion(part_distances: np.ndarray, full_distances: np.ndarra
     right map as on the others. The factor 2 makes an error that goes both
     ways evenly score as :func:`vertex_distortion` does.
 
-    Args:
-        part_distances: (s, p) float geodesics on the part from s sources.
-        full_distances: (s, n) float geodesics on the full shape from the sources' images.
-        match: (p,) int full vertex per part vertex.
-        unit: the length unit of the result (sqrt of the full shape's area).
-
-    Returns:
-        (p,) float; a vertex no source reaches (another component) gets NaN.
+    Arguments and result: as :func:`vertex_distortion`.
     """
-    diff = part_distances - full_distances[:, match]
-    finite = np.isfinite(diff)
+    return 2.0 * _mean_over_sources(np.maximum(part_distances - full_distances[:, match], 0.0)) / unit
+
+
+def _mean_over_sources(per_source: np.ndarray) -> np.ndarray:
+    """(p,) the mean over the sources (rows) of a (s, p) array, skipping non-finite entries
+    (a pair no path joins); NaN for a vertex with none."""
+    finite = np.isfinite(per_source)
     counts = finite.sum(axis=0)
-    total = np.where(finite, np.maximum(diff, 0.0), 0.0).sum(axis=0)
+    total = np.where(finite, per_source, 0.0).sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(counts > 0, 2.0 * total / np.maximum(counts, 1), np.nan) / unit
+        return np.where(counts > 0, total / np.maximum(counts, 1), np.nan)
 
 
 def mean_distortion(per_vertex: np.ndarray) -> float:
