@@ -265,7 +265,7 @@ def flag_precision_recall(failed: list[bool], flagged: list[bool]) -> dict:
 
 
 #: The confidence figures :func:`scanmatch.confidence.judge_figures` decides the flag from.
-FLAG_FIGURES = ("distortion", "low_confidence_fraction", "orientation_score")
+FLAG_FIGURES = ("distortion", "low_confidence_fraction", "orientation_score", "torn_area")
 #: The per-map tables of the benchmarks that carry a confidence, and the run folders beside them.
 FLAG_TABLES = ("per_pair.csv", "per_shape.csv")
 
@@ -324,7 +324,7 @@ def run_flag_check(folders: list[str], out: str) -> int:
     if not rows:
         raise InputError("no map in those folders has stored confidence figures")
     for row in rows:
-        score, reasons = judge_figures(row["distortion"], row["low_confidence_fraction"], row["orientation_score"])
+        score, reasons = judge_figures(*(row[key] for key in FLAG_FIGURES))
         row.update(score=round(score, 4), flagged=bool(reasons), reasons="; ".join(reasons))
 
     def check(group: list[dict], flag_key: str) -> dict:

@@ -11,7 +11,13 @@ Two failures leave the matcher's own objective looking fine:
 - a **whole-body mirror** (left on right everywhere): a mirror is an
   isometry, so distortion cannot see it; orientation can. The orientation
   score (:func:`scanmatch.correspondence.orientation_scorer`) is near +1 for
-  a map that keeps the surface's handedness and negative for a mirrored one.
+  a map that keeps the surface's handedness and negative for a mirrored one;
+- a **torn-off block** (the hips and legs turned half a turn against the
+  torso, both legs laid on each other): every piece keeps its handedness and
+  its own distances, and the few distances across the tear do not move the
+  mean distortion much. The map is torn along a closed line all the same:
+  neighbouring vertices there land far apart. :func:`torn_area` measures how
+  much of the surface such lines cut off the rest.
 
 Pure functions: arrays in, arrays out.
 """
@@ -21,6 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 #: A vertex whose distances to the sources are off by this much on average (in units of
 #: sqrt(template area)) has confidence 0: the scale of a limb laid on its mirror limb.
@@ -40,6 +48,19 @@ LOW_CONFIDENCE_FLAG = 2 / 3
 #: handedness of most test triangles, a whole-body mirror reverses nearly all of them
 #: (the score of correct maps varies with the meshes' quality, so the bar is low).
 ORIENTATION_FLAG = 0.1
+#: An edge is torn by a map when its endpoints' images lie this many times farther apart than the
+#: edge is long (or than a typical edge of the full shape, when that is longer: a finer part's
+#: neighbours may land on neighbouring full vertices). A smooth map, even between different bodies,
+#: stretches an edge by a small factor; a tear moves its images by a limb's width.
+TEAR_STRETCH = 5.0
+#: Pieces cut off with less than this share of the part's area are not counted: single vertices
+#: and slivers that a noisy map isolates, or a finger.
+TORN_PIECE_MIN_AREA = 0.01
+#: A map is flagged when the pieces its tears cut off the largest one hold this share of the part's
+#: area: more than a limb. A map is continuous on a connected surface, so a correct one cuts no block
+#: off (a glued limb's bridge is torn along a loop that cuts nothing off); a hand or the head mapped
+#: apart is a local error, below this.
+TORN_AREA_FLAG = 0.15
 
 
 @dataclass(frozen=True)
@@ -122,8 +143,51 @@ def mean_distortion(per_vertex: np.ndarray) -> float:
     return float(per_vertex[reached].mean()) if reached.any() else float("inf")
 
 
+def torn_pieces(edges: np.ndarray, edge_lengths: np.ndarray, vertex_area: np.ndarray,
+                full_vertices: np.ndarray, full_edge_length: float, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pieces a map's tears cut the part into.
+
+    Args:
+        edges: (E, 2) int the part's edges.
+        edge_lengths: (E,) float their lengths, in the full shape's units.
+        vertex_area: (p,) float the part's vertex areas (any scale).
+        full_vertices: (n, 3) float the full shape's vertices.
+        full_edge_length: a typical (median) edge length of the full shape.
+        match: (p,) int full vertex per part vertex (-1: unmatched, never torn).
+
+    Returns:
+        ``(labels, shares)``: labels (p,) int the piece of every part vertex
+        (edges torn by :data:`TEAR_STRETCH` removed); shares (k,) float each
+        piece's share of the part's area, the largest first (labels are
+        ranks into it).
+    """
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    match = np.asarray(match)
+    n = len(match)
+    a, b = match[edges[:, 0]], match[edges[:, 1]]
+    matched = (a >= 0) & (b >= 0)
+    jump = np.zeros(len(edges))
+    jump[matched] = np.linalg.norm(full_vertices[a[matched]] - full_vertices[b[matched]], axis=1)
+    kept = edges[jump <= TEAR_STRETCH * np.maximum(edge_lengths, full_edge_length)]
+    graph = sp.coo_matrix((np.ones(len(kept)), (kept[:, 0], kept[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    area = np.bincount(labels, weights=vertex_area, minlength=labels.max(initial=-1) + 1)
+    order = np.argsort(-area, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    total = float(area.sum())
+    return rank[labels], area[order] / total if total > 0 else area[order]
+
+
+def torn_area(shares: np.ndarray) -> float:
+    """The share of the part's area that a map's tears cut off its largest piece, from the
+    :func:`torn_pieces` shares (k,): the pieces of at least :data:`TORN_PIECE_MIN_AREA` after the first."""
+    rest = np.asarray(shares, dtype=float)[1:]
+    return float(rest[rest >= TORN_PIECE_MIN_AREA].sum())
+
+
 def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray, unit: float,
-               orientation_score: float | None = None) -> MapAssessment:
+               orientation_score: float | None = None, torn: float | None = None) -> MapAssessment:
     """Confidence of a map from its geodesic distortion and its orientation score.
 
     Args:
@@ -133,6 +197,7 @@ def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np
         unit: sqrt of the full shape's area (the distances' scale).
         orientation_score: the map's orientation score in [-1, 1], or None
             when it cannot be computed (then only distortion is judged).
+        torn: the map's :func:`torn_area`, or None when not measured.
 
     Returns:
         :class:`MapAssessment`.
@@ -142,21 +207,25 @@ def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np
     confidence = np.clip(1.0 - np.nan_to_num(per_vertex, nan=DISTORTION_ZERO_CONFIDENCE)
                          / DISTORTION_ZERO_CONFIDENCE, 0.0, 1.0)
     low = float((confidence < 0.5).mean())
-    score, reasons = judge_figures(distortion, low, orientation_score)
+    score, reasons = judge_figures(distortion, low, orientation_score, torn)
     figures = {"distortion": round(distortion, 5), "low_confidence_fraction": round(low, 4)}
     if orientation_score is not None:
         figures["orientation_score"] = round(float(orientation_score), 4)
+    if torn is not None:
+        figures["torn_area"] = round(float(torn), 4)
     return MapAssessment(confidence, score, bool(reasons), reasons, figures)
 
 
-def judge_figures(distortion: float, low_fraction: float,
-                  orientation_score: float | None = None) -> tuple[float, tuple[str, ...]]:
-    """The per-map score and the flag's reasons from a map's three figures.
+def judge_figures(distortion: float, low_fraction: float, orientation_score: float | None = None,
+                  torn: float | None = None) -> tuple[float, tuple[str, ...]]:
+    """The per-map score and the flag's reasons from a map's figures.
 
     Args:
         distortion: mean per-vertex distortion, in units of sqrt(full area).
         low_fraction: fraction of the part vertices with confidence below 1/2.
         orientation_score: in [-1, 1], or None when it could not be computed.
+        torn: :func:`torn_area`, or None when not measured (a stored figure
+            of a run before it was).
 
     Returns:
         The score in [0, 1] (below 1/2 exactly when flagged) and the reasons
@@ -173,8 +242,13 @@ def judge_figures(distortion: float, low_fraction: float,
     if orientation_score is not None and orientation_score < ORIENTATION_FLAG:
         reasons.append(f"orientation score {orientation_score:.2f} (below {ORIENTATION_FLAG}): the map is "
                        f"mirrored, wholly or in part")
+    if torn is not None and torn >= TORN_AREA_FLAG:
+        reasons.append(f"{torn:.0%} of the surface is torn off the rest (at least {TORN_AREA_FLAG:.0%}): a block "
+                       f"mapped apart from its neighbours (turned, or laid on another limb)")
     # Each measure is 1/2 at its flag level, so the score is below 1/2 exactly when the map is flagged.
     parts = [1.0 - distortion / (2 * DISTORTION_FLAG), 1.0 - low_fraction / (2 * LOW_CONFIDENCE_FLAG)]
     if orientation_score is not None:
         parts.append(0.5 + (orientation_score - ORIENTATION_FLAG) / (2 * (1.0 - ORIENTATION_FLAG)))
+    if torn is not None:
+        parts.append(1.0 - torn / (2 * TORN_AREA_FLAG))
     return float(np.clip(min(parts), 0.0, 1.0)), tuple(reasons)

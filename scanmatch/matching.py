@@ -30,7 +30,7 @@ from . import correspondence as corr
 from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
-from .mesh import Mesh, canonical_coordinates, carry, decimate, surface_area, validate_mesh
+from .mesh import Mesh, canonical_coordinates, carry, decimate, surface_area, unique_edges, validate_mesh, vertex_areas
 from .options import MatchOptions
 from .orientation import orientation_operators
 from .parallel import SideJob, run_pair, shared_array, side_jobs_allowed
@@ -385,6 +385,14 @@ class MapJudge:
         self.unit = common_unit(mesh_f)
         self.whole_part = bool(surface_area(mesh_p.vertices, mesh_p.faces)
                                >= WHOLE_PART_AREA * surface_area(mesh_f.vertices, mesh_f.faces))
+        # The tear test's part edges and areas (:func:`~scanmatch.confidence.torn_pieces`).
+        self.part_edges = unique_edges(mesh_p.faces)[0]
+        self.part_edge_lengths = np.linalg.norm(mesh_p.vertices[self.part_edges[:, 0]]
+                                                - mesh_p.vertices[self.part_edges[:, 1]], axis=1)
+        self.part_vertex_area = vertex_areas(mesh_p.vertices, mesh_p.faces)
+        full_edges = unique_edges(mesh_f.faces)[0]
+        self.full_edge_length = float(np.median(np.linalg.norm(mesh_f.vertices[full_edges[:, 0]]
+                                                               - mesh_f.vertices[full_edges[:, 1]], axis=1)))
 
     @property
     def orientation(self) -> Callable[[np.ndarray], float]:
@@ -405,10 +413,17 @@ class MapJudge:
 
     def __call__(self, match: np.ndarray) -> MapAssessment:
         """The assessment of one (p,) map."""
-        from .confidence import assess_map
+        from .confidence import assess_map, torn_area
 
         return assess_map(self.part_distances, self._full_distances(match), match, self.unit,
-                          self.orientation(match))
+                          self.orientation(match), torn_area(self.torn_pieces(match)[1]))
+
+    def torn_pieces(self, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pieces the tears of a (p,) map cut the part into: :func:`~scanmatch.confidence.torn_pieces`."""
+        from .confidence import torn_pieces
+
+        return torn_pieces(self.part_edges, self.part_edge_lengths, self.part_vertex_area,
+                           self._meshes[1].vertices, self.full_edge_length, match)
 
     def distortion(self, match: np.ndarray, within: np.ndarray | None = None) -> float:
         """The geodesic distortion that decides between maps of one part, in units of sqrt(full area).

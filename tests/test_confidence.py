@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from data_tools.humanoid import rest_body, symmetry_map
-from scanmatch.confidence import DISTORTION_FLAG, LOW_CONFIDENCE_FLAG, ORIENTATION_FLAG, assess_map, judge_figures
+from scanmatch.confidence import (
+    DISTORTION_FLAG,
+    LOW_CONFIDENCE_FLAG,
+    ORIENTATION_FLAG,
+    TORN_AREA_FLAG,
+    assess_map,
+    judge_figures,
+)
 from scanmatch.correspondence import farthest_point_sampling, orientation_score
 from scanmatch.mesh import edge_length_graph, graph_distances, surface_area
 
@@ -74,12 +81,14 @@ def test_judge_figures_flags_each_failure_alone_and_scores_below_half_exactly_th
     assert judge_figures(0.03, 0.1, 0.6)[0] > 0.5
     for figures, word in (((DISTORTION_FLAG * 1.1, 0.1, 0.6), "distortion"),
                           ((0.03, LOW_CONFIDENCE_FLAG + 0.05, 0.6), "low confidence"),
-                          ((0.03, 0.1, ORIENTATION_FLAG - 0.2), "mirrored")):
+                          ((0.03, 0.1, ORIENTATION_FLAG - 0.2), "mirrored"),
+                          ((0.03, 0.1, 0.6, TORN_AREA_FLAG + 0.05), "torn off")):
         score, reasons = judge_figures(*figures)
         assert score < 0.5 and len(reasons) == 1 and word in reasons[0]
     # Topological merges: a correct map can have half its vertices at low confidence and stay unflagged.
     assert judge_figures(0.09, 0.5, 0.5)[1] == ()
     assert judge_figures(0.03, 0.1, None)[1] == ()
+    assert judge_figures(0.03, 0.1, 0.6, TORN_AREA_FLAG - 0.05)[1] == ()
 
 
 def test_the_deciding_distortion_forgives_glued_parts_not_a_swapped_arm(body):
@@ -106,3 +115,40 @@ def test_the_deciding_distortion_forgives_glued_parts_not_a_swapped_arm(body):
     distances = graph_distances(graph, sources), graph_distances(graph, swapped[sources])
     contraction = contraction_distortion(*distances, swapped, unit)[arm].mean()
     assert contraction >= vertex_distortion(*distances, swapped, unit)[arm].mean() > 0.075
+
+
+def test_a_block_turned_against_the_rest_is_torn_off_and_flagged(body):
+    """The hips and legs turned half a turn about the body's axis (each leg laid on the other, front
+    on back): every piece keeps its handedness and its distances, but the map is torn around the
+    waist. An arm laid on its twin is torn off too, but it is less than a limb's share of the area."""
+    from scipy.spatial import cKDTree
+
+    from scanmatch.confidence import torn_area, torn_pieces
+    from scanmatch.mesh import unique_edges, vertex_areas
+
+    mesh, symmetry = body[0], body[1]
+    v, f = mesh.vertices, mesh.faces
+    edges = unique_edges(f)[0]
+    lengths = np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)
+    area = vertex_areas(v, f)
+
+    def torn(match):
+        labels, shares = torn_pieces(edges, lengths, area, v, float(np.median(lengths)), match)
+        assert labels.shape == (mesh.n_vertices,) and shares[0] == shares.max()
+        return torn_area(shares)
+
+    identity = np.arange(mesh.n_vertices)
+    assert torn(identity) == 0.0
+    hips = v[:, 1] < np.percentile(v[:, 1], 45)
+    centre = v[hips].mean(axis=0)
+    turned = (v[hips] - centre) * [-1.0, 1.0, -1.0] + centre
+    match = identity.copy()
+    match[hips] = cKDTree(v).query(turned)[1]
+    assert torn(match) > 0.3
+    result = assess_map(graph_distances(body[2], body[3]), graph_distances(body[2], match[body[3]]), match,
+                        np.sqrt(surface_area(v, f)), orientation_score(v, f, v, f, match), torn(match))
+    assert result.flagged and any("torn off" in reason for reason in result.reasons)
+    arm = v[:, 0] > 0.35 * v[:, 0].max()
+    assert 0.01 < torn(np.where(arm, symmetry, identity)) < TORN_AREA_FLAG
+    # Unmatched vertices (-1) tear nothing.
+    assert torn(np.where(arm, -1, identity)) == 0.0
