@@ -27,7 +27,6 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from . import correspondence as corr
-from .confidence import TORN_AREA_FLAG
 from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
@@ -107,7 +106,7 @@ class MatchResult:
     method: str = "fspm"                            # the method that made the map (MatchOptions.method)
     P: np.ndarray | None = None                     # fspm-p2p: the part's (k, r) basis transform
     details: dict = field(default_factory=dict)     # method-specific figures (e.g. the ranks a sweep tried)
-    judge: MapJudge | None = None                   # the pick's judge (reused for the assessment)
+    judge: MapJudge | None = None                   # the distortion pick's judge (reused for the assessment)
     unzoomed_map: np.ndarray | None = None          # (p,) the winner's own map when ZoomOut refined ``map``
 
     def report(self) -> dict:
@@ -673,26 +672,24 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     with threadpool_limits(limits=1, user_api="blas"):
         problem = spectral_problem(partial, full, opts, timings=timings)
         seeds = list(range(opts.seed, opts.seed + opts.starts))
-        judge = CandidateJudge(partial, full, timings)
-        found = _all_candidates(partial, full, opts, problem, seeds, timings,
-                                judge if opts.pick == "distortion" else None)
-        if opts.pick == "distortion":
+        judge = CandidateJudge(partial, full, timings) if opts.pick == "distortion" else None
+        found = _all_candidates(partial, full, opts, problem, seeds, timings, judge)
+        if judge is not None:
             judge.distortions(found.Qs)  # every candidate mapped and judged, each under its own stage
         with timed(timings, "refine"):  # the pick compares refined candidates: part of refinement
             objectives, best = _pick(partial, full, opts, problem, found.Qs, judge)
         Q = found.Qs[best]
-        match = judge.maps[best]  # every candidate was mapped for the tear test
-        torn = judge.torn_areas(found.Qs)
+        with timed(timings, "map"):  # the distortion pick has mapped every candidate already
+            match = final_map(partial, full, Q) if judge is None else judge.maps[best]
         match, unzoomed, zoomed = _zoomed_winner(partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),
                        timings=timings, candidates=found.Qs, candidate_objectives=objectives, chosen=best,
                        problem=problem,
-                       candidate_distortions=judge.distortions(found.Qs) if opts.pick == "distortion" else None,
-                       judge=judge.judge,
-                       details={"zoom_k": zoomed, "candidates_torn": int((torn >= TORN_AREA_FLAG).sum()),
-                                "torn_area": round(float(torn[best]), 4)}, unzoomed_map=unzoomed)
+                       candidate_distortions=None if judge is None else judge.distortions(found.Qs),
+                       judge=None if judge is None else judge.judge,
+                       details={"zoom_k": zoomed}, unzoomed_map=unzoomed)
 
 
 #: Part x full vertex pairs beyond which the final map searches coarse, then locally.
@@ -915,42 +912,27 @@ def _adaptive_starts(opts: MatchOptions) -> bool:
 
 
 class CandidateJudge:
-    """The pick's view of the candidates: each one's point map, its geodesic distortion
-    (:meth:`MapJudge.distortion`, for the distortion pick) and the share of the part its tears
-    cut off (:meth:`MapJudge.torn_pieces`, for every pick), each computed once per candidate,
-    in candidate order. ``timings`` receives the maps' seconds under ``map`` (the winner's map
-    is one of them) and the judging under ``refine`` (the pick counts as refinement)."""
+    """The distortion pick's view of the candidates: each one's point map and its geodesic
+    distortion (:meth:`MapJudge.distortion`), computed once per candidate, in candidate order.
+    ``timings`` receives the maps' seconds under ``map`` (the winner's map is one of them) and
+    the distortions' under ``refine`` (the pick counts as refinement)."""
 
     def __init__(self, partial: PreparedShape, full: PreparedShape, timings: dict[str, float]) -> None:
         self.partial, self.full, self.timings = partial, full, timings
         self.judge = MapJudge(partial, full)
-        self.maps: list[np.ndarray] = []      # (p,) int64 per candidate mapped so far
+        self.maps: list[np.ndarray] = []      # (p,) int64 per candidate judged so far
         self._distortions: list[float] = []
-        self._torn: list[float] = []
-
-    def _map_up_to(self, count: int, Qs: np.ndarray) -> None:
-        """Map the candidates of Qs (c, k, r) not mapped yet (the candidates only ever grow at the end)."""
-        for Q in Qs[len(self.maps):count]:
-            with timed(self.timings, "map"):
-                self.maps.append(final_map(self.partial, self.full, Q))
 
     def distortions(self, Qs: np.ndarray) -> np.ndarray:
-        """(c,) the distortions of the maps of candidates Qs (c, k, r); those judged before are reused."""
-        self._map_up_to(len(Qs), Qs)
-        for match in self.maps[len(self._distortions):len(Qs)]:
+        """(c,) the distortions of the maps of candidates Qs (c, k, r); those of a longer list
+        judged before are reused (the candidates only ever grow at the end)."""
+        for Q in Qs[len(self.maps):]:
+            with timed(self.timings, "map"):
+                match = final_map(self.partial, self.full, Q)
+            self.maps.append(match)
             with timed(self.timings, "refine"):
                 self._distortions.append(self.judge.distortion(match))
         return np.array(self._distortions[:len(Qs)])
-
-    def torn_areas(self, Qs: np.ndarray) -> np.ndarray:
-        """(c,) the :func:`~scanmatch.confidence.torn_area` of the maps of candidates Qs (c, k, r)."""
-        from .confidence import torn_area
-
-        self._map_up_to(len(Qs), Qs)
-        for match in self.maps[len(self._torn):len(Qs)]:
-            with timed(self.timings, "refine"):
-                self._torn.append(torn_area(self.judge.torn_pieces(match)[1]))
-        return np.array(self._torn[:len(Qs)])
 
 
 def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
@@ -987,16 +969,8 @@ def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOpti
 
 
 def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
-          Qs: np.ndarray, judge: CandidateJudge) -> tuple[np.ndarray, int]:
+          Qs: np.ndarray, judge: CandidateJudge | None = None) -> tuple[np.ndarray, int]:
     """The eq. 14 objectives (c,) of candidates Qs (c, k, r) and the index of the winner.
-
-    Whatever the pick, a candidate whose map tears a block off the part (a
-    :func:`~scanmatch.confidence.torn_area` of :data:`~scanmatch.confidence.TORN_AREA_FLAG`
-    or more: the hips turned half a turn against the torso) is not chosen
-    while another candidate tears none off. Such a map fits the
-    descriptors and keeps most distances, so neither the objective, the
-    distortion nor the other candidates' agreement rules it out, but no
-    continuous map of a connected surface has it.
 
     ``pick="distortion"`` (with its ``judge``): the candidate whose map
     keeps geodesic distances best (ties: the lower objective). The
@@ -1010,17 +984,14 @@ def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, probl
     candidates have no medoid, so there the objective decides.
     """
     objectives = objective(Qs, problem.evals, problem.A[:problem.rank], problem.B, opts.mu)
-    allowed = judge.torn_areas(Qs) < TORN_AREA_FLAG
-    if not allowed.any():
-        allowed[:] = True  # every candidate tears: the flag will say so, the pick decides as usual
     images = (_sample_images(partial.basis, full.basis, full.positions, Qs, problem.samples)
               if opts.pick == "consensus" and len(Qs) > 2 else None)
-    distortions = judge.distortions(Qs) if opts.pick == "distortion" else None
-    return objectives, pick_candidate(opts.pick, objectives, distortions, images, allowed)
+    distortions = judge.distortions(Qs) if opts.pick == "distortion" and judge is not None else None
+    return objectives, pick_candidate(opts.pick, objectives, distortions, images)
 
 
 def pick_candidate(pick: str, objectives: np.ndarray, distortions: np.ndarray | None = None,
-                   images: np.ndarray | None = None, allowed: np.ndarray | None = None) -> int:
+                   images: np.ndarray | None = None) -> int:
     """The index of the winning candidate under ``pick`` (``MatchOptions.pick``), for any method
     with several candidates (``fspm``, ``fspm-p2p``).
 
@@ -1030,14 +1001,12 @@ def pick_candidate(pick: str, objectives: np.ndarray, distortions: np.ndarray | 
             the lower objective); None: the objective decides.
         images: (c, s, 3) where each candidate sends the same s samples (``pick="consensus"``:
             the medoid; with two candidates or fewer there is none and the objective decides).
-        allowed: (c,) bool the candidates that may win (default: all); at least one.
     """
-    among = np.arange(len(objectives)) if allowed is None else np.flatnonzero(allowed)
-    if pick == "consensus" and images is not None and len(among) > 2:
-        return int(among[corr.medoid_candidate(images[among])])
+    if pick == "consensus" and images is not None and len(images) > 2:
+        return corr.medoid_candidate(images)
     if pick == "distortion" and distortions is not None:
-        return int(among[np.lexsort((objectives[among], distortions[among]))[0]])
-    return int(among[np.argmin(objectives[among])])
+        return int(np.lexsort((objectives, distortions))[0])
+    return int(np.argmin(objectives))
 
 
 def _candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,

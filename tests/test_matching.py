@@ -403,19 +403,3 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     assert sequence.match.zoom_k == SEQUENCE_MATCH_DEFAULTS["zoom_k"] < MatchOptions().zoom_k
     assert not sequence.export.contact_sheet  # one sheet for the sequence, not one per frame
     assert sequence_config(load_pipeline("sequence_to_template", ["match.zoom_k=120"])).match.zoom_k == 120
-
-
-def test_no_pick_chooses_a_candidate_that_tears_while_another_does_not():
-    """Candidate 0 wins every pick on its own figures; barred, the same rule decides among the rest."""
-    from scanmatch.matching import pick_candidate
-
-    objectives = np.array([1.0, 3.0, 2.0, 4.0])
-    distortions = np.array([0.01, 0.05, 0.03, 0.02])
-    # Each candidate sends every sample to one point: 0 is the medoid of the four, 2 of the other three.
-    points = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-0.5, 0.1, 0.0], [-0.5, -0.9, 0.0]])
-    images = np.repeat(points[:, None], 5, axis=1)
-    for pick, alone, barred in (("objective", 0, 2), ("distortion", 0, 3), ("consensus", 0, 2)):
-        assert pick_candidate(pick, objectives, distortions, images) == alone
-        assert pick_candidate(pick, objectives, distortions, images, np.array([False, True, True, True])) == barred
-    # Two allowed candidates have no medoid: the objective decides between them.
-    assert pick_candidate("consensus", objectives, None, images, np.array([False, True, False, True])) == 1
