@@ -413,10 +413,10 @@ class MapJudge:
 
     def __call__(self, match: np.ndarray) -> MapAssessment:
         """The assessment of one (p,) map."""
-        from .confidence import assess_map, torn_area
+        from .confidence import assess_map
 
         return assess_map(self.part_distances, self._full_distances(match), match, self.unit,
-                          self.orientation(match), torn_area(self.torn_pieces(match)[1]))
+                          self.orientation(match), self.torn_area(match))
 
     def torn_pieces(self, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The pieces the tears of a (p,) map cut the part into: :func:`~scanmatch.confidence.torn_pieces`."""
@@ -424,6 +424,12 @@ class MapJudge:
 
         return torn_pieces(self.part_edges, self.part_edge_lengths, self.part_vertex_area,
                            self._meshes[1].vertices, self.full_edge_length, match)
+
+    def torn_area(self, match: np.ndarray) -> float:
+        """The share of the part a (p,) map's tears cut off: :func:`~scanmatch.confidence.torn_area`."""
+        from .confidence import torn_area
+
+        return torn_area(self.torn_pieces(match)[1])
 
     def distortion(self, match: np.ndarray, within: np.ndarray | None = None) -> float:
         """The geodesic distortion that decides between maps of one part, in units of sqrt(full area).
@@ -690,6 +696,17 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                        candidate_distortions=None if judge is None else judge.distortions(found.Qs),
                        judge=None if judge is None else judge.judge,
                        details={"zoom_k": zoomed}, unzoomed_map=unzoomed)
+
+
+def candidate_result(result: MatchResult, index: int, opts: MatchOptions) -> MatchResult:
+    """``result`` as if its candidate ``index`` had won the pick: that candidate's point map,
+    zoomed as the winner's was (the ZoomOut's seconds are added to ``result.timings``)."""
+    Q = result.candidates[index]
+    with timed(result.timings, "map"):
+        match = final_map(result.partial, result.full, Q)
+    match, unzoomed, _ = _zoomed_winner(result.partial, result.full, opts, result.problem, match, result.timings)
+    return dataclasses.replace(result, map=match, Q=Q, chosen=index, unzoomed_map=unzoomed,
+                               objective=float(result.candidate_objectives[index]))
 
 
 #: Part x full vertex pairs beyond which the final map searches coarse, then locally.

@@ -70,3 +70,30 @@ def test_limb_swap_hypotheses_run_only_when_asked_and_leave_a_right_map_alone():
     assert swaps["limb_pairs"] == 2 and swaps["hypotheses"] >= 1
     assert not swaps["swapped"] and np.array_equal(settled, plain)
     assert swaps["distortion_best_swap"] > swaps["distortion_kept"]  # the swapped limbs stay visible
+
+
+def test_a_final_map_that_tears_a_block_off_gives_way_to_an_untorn_candidate():
+    """The winner's map replaced by one with the lower half turned half a turn about the axis (torn
+    along the equator): the finish takes the best other candidate whose map tears nothing off."""
+    import dataclasses
+
+    from scipy.spatial import cKDTree
+
+    from scanmatch.confidence import TORN_AREA_FLAG
+    from scanmatch.matching import candidate_result
+
+    v, f = ridged_sphere(3)
+    full = Mesh(v, f, name="full")
+    part = submesh(full, v[:, 0] < 0.55, name="part")
+    options = MatchOptions(k=30, starts=3, refine_rounds=2, agreement=0, zoom_k=0, cache=False)
+    result = match_partial(part, full, MatchOptions(**{**options.__dict__, "assess": False}))
+    kept, figures, assessment = finish_match(result, None, options)
+    assert "torn_fallback" not in figures and assessment.figures["torn_area"] < TORN_AREA_FLAG
+    lower = result.partial.mesh.vertices[:, 2] < 0.0
+    turned = result.map.copy()
+    turned[lower] = cKDTree(v).query(v[result.map[lower]] * [-1.0, -1.0, 1.0])[1]
+    assert MapJudge(result.partial, result.full).torn_area(turned) >= TORN_AREA_FLAG
+    replaced, figures, assessment = finish_match(dataclasses.replace(result, map=turned), None, options)
+    fallback = figures["torn_fallback"]
+    assert fallback["replaced_by"] not in (None, result.chosen) and not assessment.flagged
+    assert np.array_equal(replaced, candidate_result(result, fallback["replaced_by"], options).map)
