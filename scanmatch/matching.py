@@ -24,13 +24,25 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from . import correspondence as corr
 from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
-from .mesh import Mesh, canonical_coordinates, carry, decimate, surface_area, unique_edges, validate_mesh, vertex_areas
+from .mesh import (
+    CARRY_NEIGHBOURS,
+    Mesh,
+    canonical_coordinates,
+    carry,
+    component_count,
+    decimate,
+    surface_area,
+    unique_edges,
+    validate_mesh,
+    vertex_areas,
+)
 from .options import MatchOptions
 from .orientation import orientation_operators
 from .parallel import SideJob, run_pair, shared_array, side_jobs_allowed
@@ -244,6 +256,101 @@ def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, un
             _prepared(full, full_points, full_basis, full_descriptors))
 
 
+#: A pair is matched on working copies when one of its shapes has this many times the vertices of
+#: its copy: a mesh only a little finer than SHOT's sample spacing costs about what its copy would
+#: (its SHOT is sampled already), and keeping its own triangulation keeps its map.
+WORKING_COPY_FACTOR = 2.0
+
+
+def working_copies(partial: Mesh, full: Mesh, radius: float) -> tuple[Mesh, Mesh] | None:
+    """Copies of a dense pair at SHOT's sample spacing, or None when neither shape is
+    :data:`WORKING_COPY_FACTOR` times finer.
+
+    Both shapes get the vertex count of that spacing over their own area
+    (:func:`~scanmatch.descriptors.shot_sample_count`), so the copies share one
+    density whatever the inputs' (quadric edge collapse; a shape already at or
+    below it is kept as it is). Every part of the match then costs what it
+    does at that density: the eigenbases, SHOT, the candidates' maps, ZoomOut.
+
+    Args:
+        radius: the SHOT radius in the meshes' units (:func:`descriptor_radius` x :func:`common_unit`).
+    """
+    from .descriptors import shot_sample_count
+
+    counts = [shot_sample_count(mesh.vertices, mesh.faces, radius) for mesh in (partial, full)]
+    if all(mesh.n_vertices < WORKING_COPY_FACTOR * count for mesh, count in zip((partial, full), counts)):
+        return None
+    copies = []
+    for mesh, count in zip((partial, full), counts):
+        if mesh.n_vertices <= count:
+            copies.append(mesh)
+            continue
+        vertices, faces = decimate(mesh.vertices, mesh.faces, count)
+        copy = Mesh(vertices, faces, name=f"{mesh.name} (working copy)")
+        if component_count(copy.n_vertices, copy.faces) != component_count(mesh.n_vertices, mesh.faces):
+            return None  # the decimation split or merged parts: match the mesh itself
+        copies.append(copy)
+    return copies[0], copies[1]
+
+
+def carry_map(copy_map: np.ndarray, copy_partial: np.ndarray, copy_full: np.ndarray, partial: np.ndarray,
+              full: np.ndarray, spacing: float) -> np.ndarray:
+    """A point map between working copies carried to the meshes they were made from.
+
+    Each part vertex takes the blend (:func:`~scanmatch.mesh.carry`) of the images of its nearest
+    copy vertices, or the nearest one's image where those images lie apart by more than
+    :data:`CARRY_SPREAD` ``spacing`` (a seam of the map: a blend there would fall between two
+    limbs), and then the nearest full vertex.
+
+    Args:
+        copy_map: (c,) int full-copy vertex per part-copy vertex.
+        copy_partial: (c, 3) and copy_full: (d, 3) float the copies' vertices.
+        partial: (p, 3) and full: (n, 3) float the meshes' vertices (same units).
+        spacing: the copies' vertex spacing.
+
+    Returns:
+        (p,) int64 full vertex per part vertex.
+    """
+    images = copy_full[copy_map]
+    blend = carry(images, copy_partial, partial)
+    k = min(CARRY_NEIGHBOURS, len(copy_partial))
+    _, idx = cKDTree(copy_partial).query(partial, k=k)
+    idx = idx.reshape(len(partial), k)
+    spread = np.linalg.norm(images[idx] - blend[:, None], axis=2).max(axis=1)
+    nearest = images[idx[:, 0]]
+    target = np.where((spread < CARRY_SPREAD * spacing)[:, None], blend, nearest)
+    return cKDTree(full).query(target)[1].astype(np.int64)
+
+
+#: Images of neighbouring copy vertices more than this many copy spacings apart are not blended
+#: (:func:`carry_map`): a correct map moves them by about one spacing.
+CARRY_SPREAD = 3.0
+
+
+def _match_on_copies(partial: Mesh, full: Mesh, copy_partial: Mesh, copy_full: Mesh, opts: MatchOptions,
+                     timings: dict[str, float], t_start: float) -> MatchResult:
+    """:func:`match_partial` of a dense pair solved on its :func:`working_copies`.
+
+    The result's map and per-vertex confidence are the meshes' own (carried from the copies); its
+    ``partial`` / ``full`` are the copies' prepared shapes the spectral problem was solved on, so
+    ``candidates`` and ``Q`` refer to their bases; ``details["working_copies"]`` says so.
+    """
+    result = match_partial(copy_partial, copy_full, dataclasses.replace(opts, working_copies=False))
+    spacing = float(np.sqrt(surface_area(copy_full.vertices, copy_full.faces) / copy_full.n_vertices))
+    with timed(timings, "map"):
+        result.map = carry_map(result.map, copy_partial.vertices, copy_full.vertices, partial.vertices,
+                               full.vertices, spacing)
+    if result.assessment is not None:
+        nearest = cKDTree(copy_partial.vertices).query(partial.vertices)[1]
+        result.assessment = dataclasses.replace(result.assessment,
+                                                vertex_confidence=result.assessment.vertex_confidence[nearest])
+    result.unzoomed_map = None
+    result.details = {**result.details, "working_copies": {"partial_vertices": copy_partial.n_vertices,
+                                                           "full_vertices": copy_full.n_vertices}}
+    result.timings = {**add_timings(dict(result.timings), timings), "total": time.perf_counter() - t_start}
+    return result
+
+
 def _check_size(mesh: Mesh, options: MatchOptions) -> None:
     if mesh.n_vertices <= options.k + 1:
         raise InputError(f"{mesh.name}: {mesh.n_vertices} vertices is too few for k = {options.k}")
@@ -322,6 +429,11 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
                          f"share units (millimetres against metres gives 1e6)")
     unit = common_unit(full)
     radius = descriptor_radius(full, opts, unit)
+    if opts.working_copies and opts.method == "fspm" and prepared_full is None:
+        with timed(timings, "working_copies"):
+            copies = working_copies(partial, full, radius * unit)
+        if copies is not None:
+            return _match_on_copies(partial, full, *copies, opts, timings, t_start)
     if opts.method == "pfm":
         opts = dataclasses.replace(opts, k=opts.pfm_k)  # PFM's own basis size (its released code's)
     with timed(timings, "prepare"):  # wall time; the stages inside are summed over both shapes

@@ -403,3 +403,17 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
     assert sequence.match.zoom_k == SEQUENCE_MATCH_DEFAULTS["zoom_k"] < MatchOptions().zoom_k
     assert not sequence.export.contact_sheet  # one sheet for the sequence, not one per frame
     assert sequence_config(load_pipeline("sequence_to_template", ["match.zoom_k=120"])).match.zoom_k == 120
+
+
+def test_a_pair_finer_than_the_shot_spacing_is_matched_on_working_copies(bumpy, bumpy_part):
+    """A SHOT radius of 0.2 sqrt(area) puts the sample spacing at about 800 vertices over the sphere:
+    both shapes are matched on copies of that density, and the map and confidence come back per
+    vertex of the meshes themselves."""
+    options = {**FAST, "shot_radius": 0.2}
+    res = match_partial(bumpy_part, bumpy, MatchOptions(**options))
+    copies = res.report()["details"]["working_copies"]
+    assert copies["full_vertices"] < bumpy.n_vertices / 2 and copies["partial_vertices"] < bumpy_part.n_vertices / 2
+    assert res.map.shape == (bumpy_part.n_vertices,) and res.assessment.vertex_confidence.shape == res.map.shape
+    assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
+    itself = match_partial(bumpy_part, bumpy, MatchOptions(**options, working_copies=False))
+    assert "working_copies" not in itself.details and itself.map.shape == res.map.shape
