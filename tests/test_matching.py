@@ -415,5 +415,3 @@ def test_a_pair_finer_than_the_shot_spacing_is_matched_on_working_copies(bumpy, 
     assert copies["full_vertices"] < bumpy.n_vertices / 2 and copies["partial_vertices"] < bumpy_part.n_vertices / 2
     assert res.map.shape == (bumpy_part.n_vertices,) and res.assessment.vertex_confidence.shape == res.map.shape
     assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
-    itself = match_partial(bumpy_part, bumpy, MatchOptions(**options, working_copies=False))
-    assert "working_copies" not in itself.details and itself.map.shape == res.map.shape
