@@ -527,8 +527,10 @@ class MapJudge:
         """The assessment of one (p,) map."""
         from .confidence import assess_map
 
+        # The tear test judges whole parts only: a smaller part's map tears around its own narrow
+        # necks on maps that are only partly wrong (docs/design.md, "Tears").
         return assess_map(self.part_distances, self._full_distances(match), match, self.unit,
-                          self.orientation(match), self.torn_area(match))
+                          self.orientation(match), self.torn_area(match) if self.whole_part else None)
 
     def torn_pieces(self, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The pieces the tears of a (p,) map cut the part into: :func:`~scanmatch.confidence.torn_pieces`."""

@@ -291,7 +291,8 @@ TORN_ALTERNATIVES = 2
 def _untorn_alternative(result: MatchResult, match: np.ndarray, figures: dict, options: MatchOptions,
                         judge: MapJudge, settled: Callable[[MatchResult], tuple[np.ndarray, dict]],
                         ) -> tuple[np.ndarray, dict]:
-    """The final (p,) map, or that of another candidate when the winner's tears a block off.
+    """The final (p,) map, or that of another candidate when the winner's tears a block off (a whole
+    part only: :attr:`~scanmatch.matching.MapJudge.whole_part`).
 
     A map that tears off a block (:data:`~scanmatch.confidence.TORN_AREA_FLAG`: the hips turned
     half a turn against the torso) fits the descriptors and keeps most distances, so the pick can
@@ -301,8 +302,10 @@ def _untorn_alternative(result: MatchResult, match: np.ndarray, figures: dict, o
     replaces the winner. Tested on the final map, not at the pick: a candidate with a limb on
     its twin tears too, and the mirror handling mends that. ``figures`` gets ``torn_fallback``.
     """
+    if not judge.whole_part or result.candidates is None or len(result.candidates) < 2:
+        return match, figures  # the tear test judges whole parts only, as the flag does
     torn = judge.torn_area(match)
-    if torn < TORN_AREA_FLAG or result.candidates is None or len(result.candidates) < 2:
+    if torn < TORN_AREA_FLAG:
         return match, figures
     others = [i for i in np.argsort(result.candidate_objectives, kind="stable") if i != result.chosen]
     untorn = [i for i in others

@@ -73,8 +73,9 @@ def test_limb_swap_hypotheses_run_only_when_asked_and_leave_a_right_map_alone():
 
 
 def test_a_final_map_that_tears_a_block_off_gives_way_to_an_untorn_candidate():
-    """The winner's map replaced by one with the lower half turned half a turn about the axis (torn
-    along the equator): the finish takes the best other candidate whose map tears nothing off."""
+    """The winner's map of a whole part replaced by one with the lower half turned half a turn about
+    the axis (torn along the equator): the finish takes the best other candidate whose map tears
+    nothing off. The tear test judges whole parts only."""
     import dataclasses
 
     from scipy.spatial import cKDTree
@@ -84,7 +85,7 @@ def test_a_final_map_that_tears_a_block_off_gives_way_to_an_untorn_candidate():
 
     v, f = ridged_sphere(3)
     full = Mesh(v, f, name="full")
-    part = submesh(full, v[:, 0] < 0.55, name="part")
+    part = Mesh(v[:, [1, 0, 2]] * [1.0, -1.0, 1.0], f, name="whole")  # the whole shape, turned a quarter
     options = MatchOptions(k=30, starts=3, refine_rounds=2, agreement=0, zoom_k=0, cache=False)
     result = match_partial(part, full, MatchOptions(**{**options.__dict__, "assess": False}))
     kept, figures, assessment = finish_match(result, None, options)
@@ -97,3 +98,6 @@ def test_a_final_map_that_tears_a_block_off_gives_way_to_an_untorn_candidate():
     fallback = figures["torn_fallback"]
     assert fallback["replaced_by"] not in (None, result.chosen) and not assessment.flagged
     assert np.array_equal(replaced, candidate_result(result, fallback["replaced_by"], options).map)
+    half = submesh(full, v[:, 0] < 0.55, name="part")
+    result = match_partial(half, full, MatchOptions(**{**options.__dict__, "assess": False}))
+    assert "torn_area" not in MapJudge(result.partial, result.full)(result.map).figures
