@@ -260,6 +260,9 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
         The final (p,) int64 map, the report's extra sections (``orientation`` when mirrors
         were handled) and the map's assessment (None with ``assess`` off).
     """
+    if len(result.map) != result.partial.mesh.n_vertices:
+        raise ValueError("finish_match: the result was solved on working copies (pass a prepared template, as "
+                         "the pipeline does, or match with working_copies off)")
     # The distortion pick's judge when the solver built one: its distances are the same.
     judge = result.judge or MapJudge(result.partial, result.full)
 
