@@ -430,9 +430,10 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     unit = common_unit(full)
     radius = descriptor_radius(full, opts, unit)
     if opts.working_copies and opts.method == "fspm" and prepared_full is None:
-        with timed(timings, "working_copies"):
-            copies = working_copies(partial, full, radius * unit)
-        if copies is not None:
+        t_copies = time.perf_counter()
+        copies = working_copies(partial, full, radius * unit)
+        if copies is not None:  # the stage is timed only when it made copies
+            timings["working_copies"] = time.perf_counter() - t_copies
             return _match_on_copies(partial, full, *copies, opts, timings, t_start)
     if opts.method == "pfm":
         opts = dataclasses.replace(opts, k=opts.pfm_k)  # PFM's own basis size (its released code's)
