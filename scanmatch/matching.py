@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from . import correspondence as corr
+from .confidence import TORN_AREA_FLAG
 from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
@@ -454,6 +455,11 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     if opts.assess:
         with timed(timings, "confidence"):
             judge = result.judge or MapJudge(prepared_partial, prepared_full)
+            if opts.method == "fspm":  # a final answer: a torn map gives way as in the pipeline
+                _, figures, replacement = untorn_alternative(result, result.map, {}, opts, judge)
+                result = replacement or result
+                if "torn_fallback" in figures:
+                    result.details = {**result.details, "torn_fallback": figures["torn_fallback"]}
             result.assessment = judge(result.map)
     result.timings = {**timings, **result.timings, "total": time.perf_counter() - t_start}
     return result
@@ -822,6 +828,54 @@ def candidate_result(result: MatchResult, index: int, opts: MatchOptions) -> Mat
     match, unzoomed, _ = _zoomed_winner(result.partial, result.full, opts, result.problem, match, result.timings)
     return dataclasses.replace(result, map=match, Q=Q, chosen=index, unzoomed_map=unzoomed,
                                objective=float(result.candidate_objectives[index]))
+
+
+#: Candidates tried in place of a winner whose final map tears a block off (:func:`untorn_alternative`).
+TORN_ALTERNATIVES = 2
+
+
+def _as_solved(result: MatchResult) -> tuple[np.ndarray, dict]:
+    """The finish of :func:`match_partial`: a candidate's map as it is (no mirror handling)."""
+    return result.map, {}
+
+
+def untorn_alternative(result: MatchResult, match: np.ndarray, figures: dict, options: MatchOptions,
+                       judge: MapJudge,
+                       settled: Callable[[MatchResult], tuple[np.ndarray, dict]] = _as_solved,
+                       ) -> tuple[np.ndarray, dict, MatchResult | None]:
+    """The final (p,) map, or that of another candidate when the winner's tears a block off (a whole
+    part only: :attr:`MapJudge.whole_part`).
+
+    A map that tears off a block (:data:`~scanmatch.confidence.TORN_AREA_FLAG`: the hips turned
+    half a turn against the torso) fits the descriptors and keeps most distances, so the pick can
+    prefer it, and no mirror repairs a turn. Then the other candidates whose own maps tear nothing
+    off, best objective first (at most :data:`TORN_ALTERNATIVES`), go through the same finish
+    (``settled``: the pipeline's mirror handling and ZoomOut; :func:`match_partial`: none), and
+    the first whose final map tears nothing off replaces the winner. Tested on the final map, not
+    at the pick: a candidate with a limb on its twin tears too, and the mirror handling mends that.
+
+    Returns:
+        The map, ``figures`` (the replacement's own when one was taken) with ``torn_fallback``
+        when the winner tore, and the replacement's :func:`candidate_result` (None: kept).
+    """
+    if not judge.whole_part or result.candidates is None or len(result.candidates) < 2:
+        return match, figures, None  # the tear test judges whole parts only, as the flag does
+    torn = judge.torn_area(match)
+    if torn < TORN_AREA_FLAG:
+        return match, figures, None
+    others = [i for i in np.argsort(result.candidate_objectives, kind="stable") if i != result.chosen]
+    untorn = [i for i in others
+              if judge.torn_area(final_map(result.partial, result.full, result.candidates[i])) < TORN_AREA_FLAG]
+    report = {"torn_area": round(torn, 4), "tried": [], "replaced_by": None}
+    for index in untorn[:TORN_ALTERNATIVES]:
+        replacement = candidate_result(result, int(index), options)
+        alternative, alternative_figures = settled(replacement)
+        alternative_torn = judge.torn_area(alternative)
+        report["tried"].append({"candidate": int(index), "torn_area": round(alternative_torn, 4)})
+        if alternative_torn < TORN_AREA_FLAG:
+            report["replaced_by"] = int(index)
+            return alternative, {**alternative_figures, "torn_fallback": report}, replacement
+    return match, {**figures, "torn_fallback": report}, None
 
 
 #: Part x full vertex pairs beyond which the final map searches coarse, then locally.

@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .confidence import TORN_AREA_FLAG
 from .correspondence import (
     MAX_LABELLED_PARTS,
     ORIENTATION_SLACK,
@@ -38,12 +37,11 @@ from .correspondence import (
 from .matching import (
     MapJudge,
     MatchResult,
-    candidate_result,
     common_unit,
-    final_map,
     geodesic_solver,
     part_geodesics,
     refine_from_map,
+    untorn_alternative,
     zoomed_map,
 )
 from .mesh import Mesh, vertex_normals
@@ -282,46 +280,9 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
         return match, figures
 
     match, figures = settled(result)
-    match, figures = _untorn_alternative(result, match, figures, options, judge, settled)
+    match, figures, _ = untorn_alternative(result, match, figures, options, judge, settled)
     assessment = judge(match) if options.assess else None
     return match, figures, assessment
-
-
-#: Candidates tried in place of a winner whose final map tears a block off (:func:`_untorn_alternative`).
-TORN_ALTERNATIVES = 2
-
-
-def _untorn_alternative(result: MatchResult, match: np.ndarray, figures: dict, options: MatchOptions,
-                        judge: MapJudge, settled: Callable[[MatchResult], tuple[np.ndarray, dict]],
-                        ) -> tuple[np.ndarray, dict]:
-    """The final (p,) map, or that of another candidate when the winner's tears a block off (a whole
-    part only: :attr:`~scanmatch.matching.MapJudge.whole_part`).
-
-    A map that tears off a block (:data:`~scanmatch.confidence.TORN_AREA_FLAG`: the hips turned
-    half a turn against the torso) fits the descriptors and keeps most distances, so the pick can
-    prefer it, and no mirror repairs a turn. Then the other candidates whose own maps tear nothing
-    off, best objective first (at most :data:`TORN_ALTERNATIVES`), go through the same finish
-    (``settled``: mirror handling, ZoomOut), and the first whose final map tears nothing off
-    replaces the winner. Tested on the final map, not at the pick: a candidate with a limb on
-    its twin tears too, and the mirror handling mends that. ``figures`` gets ``torn_fallback``.
-    """
-    if not judge.whole_part or result.candidates is None or len(result.candidates) < 2:
-        return match, figures  # the tear test judges whole parts only, as the flag does
-    torn = judge.torn_area(match)
-    if torn < TORN_AREA_FLAG:
-        return match, figures
-    others = [i for i in np.argsort(result.candidate_objectives, kind="stable") if i != result.chosen]
-    untorn = [i for i in others
-              if judge.torn_area(final_map(result.partial, result.full, result.candidates[i])) < TORN_AREA_FLAG]
-    report = {"torn_area": round(torn, 4), "tried": [], "replaced_by": None}
-    for index in untorn[:TORN_ALTERNATIVES]:
-        alternative, alternative_figures = settled(candidate_result(result, int(index), options))
-        alternative_torn = judge.torn_area(alternative)
-        report["tried"].append({"candidate": int(index), "torn_area": round(alternative_torn, 4)})
-        if alternative_torn < TORN_AREA_FLAG:
-            report["replaced_by"] = int(index)
-            return alternative, {**alternative_figures, "torn_fallback": report}
-    return match, {**figures, "torn_fallback": report}
 
 
 def mirror_in_place(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
