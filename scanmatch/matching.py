@@ -40,7 +40,6 @@ from .mesh import (
     component_count,
     decimate,
     surface_area,
-    unique_edges,
     validate_mesh,
     vertex_areas,
 )
@@ -495,28 +494,25 @@ class MapJudge:
                  orientation: Callable[[np.ndarray], float] | None = None) -> None:
         """``orientation``: the shapes' :func:`~scanmatch.correspondence.orientation_scorer` when
         the caller has one already."""
-        from .mesh import edge_length_graph, graph_distances
+        from .mesh import edge_length_graph, edge_lengths, graph_distances
 
         mesh_p, mesh_f = partial.mesh, full.mesh
         self.sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
         # Kept: a distortion restricted to part of the part (``within``) takes sources of its own.
-        self.part_graph = edge_length_graph(mesh_p.vertices, mesh_p.faces)
+        # The edges serve the distances and the tear test (:func:`~scanmatch.confidence.torn_pieces`).
+        self.part_edges, self.part_edge_lengths = edge_lengths(mesh_p.vertices, mesh_p.faces)
+        full_edges = edge_lengths(mesh_f.vertices, mesh_f.faces)
+        self.part_graph = edge_length_graph(mesh_p.vertices, mesh_p.faces, (self.part_edges, self.part_edge_lengths))
         self.part_distances = graph_distances(self.part_graph, self.sources)
-        self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces)
+        self.full_graph = edge_length_graph(mesh_f.vertices, mesh_f.faces, full_edges)
+        self.full_edge_length = float(np.median(full_edges[1]))
         self._orientation = orientation
         self._orientation_signs = None
         self._meshes = (mesh_p, mesh_f)
         self.unit = common_unit(mesh_f)
         self.whole_part = bool(surface_area(mesh_p.vertices, mesh_p.faces)
                                >= WHOLE_PART_AREA * surface_area(mesh_f.vertices, mesh_f.faces))
-        # The tear test's part edges and areas (:func:`~scanmatch.confidence.torn_pieces`).
-        self.part_edges = unique_edges(mesh_p.faces)[0]
-        self.part_edge_lengths = np.linalg.norm(mesh_p.vertices[self.part_edges[:, 0]]
-                                                - mesh_p.vertices[self.part_edges[:, 1]], axis=1)
         self.part_vertex_area = vertex_areas(mesh_p.vertices, mesh_p.faces)
-        full_edges = unique_edges(mesh_f.faces)[0]
-        self.full_edge_length = float(np.median(np.linalg.norm(mesh_f.vertices[full_edges[:, 0]]
-                                                               - mesh_f.vertices[full_edges[:, 1]], axis=1)))
 
     @property
     def orientation(self) -> Callable[[np.ndarray], float]:

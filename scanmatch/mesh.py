@@ -121,10 +121,17 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return np.stack([keys // base, keys % base], axis=1), inverse.ravel(), counts
 
 
-def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
-    """(n, n) sparse graph of the mesh edges weighted by their lengths (undirected, each edge once)."""
+def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh's unique edges (E, 2) int64 (:func:`unique_edges`) and their lengths (E,) float."""
     edges, _, _ = unique_edges(faces)
-    lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    return edges, np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+
+
+def edge_length_graph(vertices: np.ndarray, faces: np.ndarray,
+                      edges: tuple[np.ndarray, np.ndarray] | None = None) -> sp.csr_matrix:
+    """(n, n) sparse graph of the mesh edges weighted by their lengths (undirected, each edge once);
+    ``edges``: the mesh's :func:`edge_lengths` when the caller has them."""
+    edges, lengths = edge_lengths(vertices, faces) if edges is None else edges
     n = len(vertices)
     return sp.coo_matrix((lengths, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
 
