@@ -33,10 +33,10 @@ from .descriptors import SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import (
-    CARRY_NEIGHBOURS,
     Mesh,
     canonical_coordinates,
     carry,
+    carry_weights,
     component_count,
     decimate,
     surface_area,
@@ -294,7 +294,7 @@ def working_copies(partial: Mesh, full: Mesh, radius: float) -> tuple[Mesh, Mesh
 
 
 def carry_map(copy_map: np.ndarray, copy_partial: np.ndarray, copy_full: np.ndarray, partial: np.ndarray,
-              full: np.ndarray, spacing: float) -> np.ndarray:
+              full: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """A point map between working copies carried to the meshes they were made from.
 
     Each part vertex takes the blend (:func:`~scanmatch.mesh.carry`) of the images of its nearest
@@ -309,17 +309,16 @@ def carry_map(copy_map: np.ndarray, copy_partial: np.ndarray, copy_full: np.ndar
         spacing: the copies' vertex spacing.
 
     Returns:
-        (p,) int64 full vertex per part vertex.
+        (p,) int64 full vertex per part vertex, and (p,) int64 the nearest part-copy vertex of each
+        (to carry per-vertex figures along).
     """
     images = copy_full[copy_map]
-    blend = carry(images, copy_partial, partial)
-    k = min(CARRY_NEIGHBOURS, len(copy_partial))
-    _, idx = cKDTree(copy_partial).query(partial, k=k)
-    idx = idx.reshape(len(partial), k)
-    spread = np.linalg.norm(images[idx] - blend[:, None], axis=2).max(axis=1)
-    nearest = images[idx[:, 0]]
-    target = np.where((spread < CARRY_SPREAD * spacing)[:, None], blend, nearest)
-    return cKDTree(full).query(target)[1].astype(np.int64)
+    idx, weights = carry_weights(copy_partial, partial)
+    neighbours = images[idx]
+    blend = np.einsum("tk,tkq->tq", weights, neighbours)
+    spread = np.linalg.norm(neighbours - blend[:, None], axis=2).max(axis=1)
+    target = np.where((spread < CARRY_SPREAD * spacing)[:, None], blend, neighbours[:, 0])
+    return cKDTree(full).query(target)[1].astype(np.int64), idx[:, 0].astype(np.int64)
 
 
 #: Images of neighbouring copy vertices more than this many copy spacings apart are not blended
@@ -338,10 +337,9 @@ def _match_on_copies(partial: Mesh, full: Mesh, copy_partial: Mesh, copy_full: M
     result = match_partial(copy_partial, copy_full, dataclasses.replace(opts, working_copies=False))
     spacing = float(np.sqrt(surface_area(copy_full.vertices, copy_full.faces) / copy_full.n_vertices))
     with timed(timings, "map"):
-        result.map = carry_map(result.map, copy_partial.vertices, copy_full.vertices, partial.vertices,
-                               full.vertices, spacing)
+        result.map, nearest = carry_map(result.map, copy_partial.vertices, copy_full.vertices, partial.vertices,
+                                        full.vertices, spacing)
     if result.assessment is not None:
-        nearest = cKDTree(copy_partial.vertices).query(partial.vertices)[1]
         result.assessment = dataclasses.replace(result.assessment,
                                                 vertex_confidence=result.assessment.vertex_confidence[nearest])
     result.unzoomed_map = None

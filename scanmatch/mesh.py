@@ -458,9 +458,16 @@ def carry(values: np.ndarray, points: np.ndarray, targets: np.ndarray) -> np.nda
     A blend rather than the nearest point's row: that row is constant over each point's cell and
     jumps between cells, while the field it samples varies continuously.
     """
+    idx, w = carry_weights(points, targets)
+    return np.einsum("tk,tkq->tq", w, values[idx])
+
+
+def carry_weights(points: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The blend of :func:`carry`: for each target (t, 3) its nearest :data:`CARRY_NEIGHBOURS`
+    ``points`` (s, 3), nearest first, (t, k) int, and their inverse-distance weights (t, k) float."""
     k = min(CARRY_NEIGHBOURS, len(points))
     dist, idx = cKDTree(points).query(targets, k=k)
     dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
     w = 1.0 / np.maximum(dist, 1e-12 * max(float(dist.max()), 1e-300))
     w /= w.sum(axis=1, keepdims=True)
-    return np.einsum("tk,tkq->tq", w, values[idx])
+    return idx, w
