@@ -818,12 +818,15 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
                        details={"zoom_k": zoomed}, unzoomed_map=unzoomed)
 
 
-def candidate_result(result: MatchResult, index: int, opts: MatchOptions) -> MatchResult:
-    """``result`` as if its candidate ``index`` had won the pick: that candidate's point map,
-    zoomed as the winner's was (the ZoomOut's seconds are added to ``result.timings``)."""
+def candidate_result(result: MatchResult, index: int, opts: MatchOptions,
+                     match: np.ndarray | None = None) -> MatchResult:
+    """``result`` as if its candidate ``index`` had won the pick: that candidate's point map
+    (``match`` when the caller has it already), zoomed as the winner's was (the ZoomOut's seconds
+    are added to ``result.timings``)."""
     Q = result.candidates[index]
-    with timed(result.timings, "map"):
-        match = final_map(result.partial, result.full, Q)
+    if match is None:
+        with timed(result.timings, "map"):
+            match = final_map(result.partial, result.full, Q)
     match, unzoomed, _ = _zoomed_winner(result.partial, result.full, opts, result.problem, match, result.timings)
     return dataclasses.replace(result, map=match, Q=Q, chosen=index, unzoomed_map=unzoomed,
                                objective=float(result.candidate_objectives[index]))
@@ -862,17 +865,17 @@ def untorn_alternative(result: MatchResult, match: np.ndarray, figures: dict, op
     torn = judge.torn_area(match)
     if torn < TORN_AREA_FLAG:
         return match, figures, None
-    others = [i for i in np.argsort(result.candidate_objectives, kind="stable") if i != result.chosen]
-    untorn = [i for i in others
-              if judge.torn_area(final_map(result.partial, result.full, result.candidates[i])) < TORN_AREA_FLAG]
+    others = [int(i) for i in np.argsort(result.candidate_objectives, kind="stable") if i != result.chosen]
+    own_maps = {i: final_map(result.partial, result.full, result.candidates[i]) for i in others}
+    untorn = [i for i in others if judge.torn_area(own_maps[i]) < TORN_AREA_FLAG]
     report = {"torn_area": round(torn, 4), "tried": [], "replaced_by": None}
     for index in untorn[:TORN_ALTERNATIVES]:
-        replacement = candidate_result(result, int(index), options)
+        replacement = candidate_result(result, index, options, own_maps[index])
         alternative, alternative_figures = settled(replacement)
         alternative_torn = judge.torn_area(alternative)
-        report["tried"].append({"candidate": int(index), "torn_area": round(alternative_torn, 4)})
+        report["tried"].append({"candidate": index, "torn_area": round(alternative_torn, 4)})
         if alternative_torn < TORN_AREA_FLAG:
-            report["replaced_by"] = int(index)
+            report["replaced_by"] = index
             return alternative, {**alternative_figures, "torn_fallback": report}, replacement
     return match, {**figures, "torn_fallback": report}, None
 
