@@ -14,18 +14,19 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import evaluation as ev
 from . import io
 from .correspondence import spectral_map
 from .errors import InputError
 from .matching import MatchOptions, match_partial
-from .mesh import Mesh, random_rigid_motion, subdivide, surface_area
+from .mesh import Mesh, decimate, random_rigid_motion, subdivide, surface_area
 
 TIMING_KEYS = ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "zoom", "total")
 
@@ -106,13 +107,18 @@ def shrec16_subset(pairs: list[tuple[str, str, Path, Path]], limit: int | None =
 
 
 def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets: list[str] | None = None,
-                        limit: int | None = None, seed: int = 0, stride: int = 1, half: str | None = None) -> int:
+                        limit: int | None = None, seed: int = 0, stride: int = 1, half: str | None = None,
+                        remesh: float | None = None) -> int:
     """Match every partial shape to its null shape and score it (Princeton protocol).
 
     Every partial shape is moved by a seeded random rigid motion first, so
     shapes stored in their null pose cannot profit from extrinsic alignment.
     ``limit``, ``stride`` and ``half`` select a subset (:func:`shrec16_subset`);
     each shape is moved as in the run of every shape of ``sets``.
+    ``remesh`` (a fraction in (0, 1)): both shapes of every pair are matched
+    as quadric-decimated copies of about that fraction of their vertices,
+    another triangulation of the same surfaces (:func:`remeshed_pair`), and
+    scored on the originals: how much a map depends on the meshing.
     Writes ``per_shape.csv``, ``summary.json``, ``summary.txt`` and
     ``cumulative.png`` into ``out``.
     """
@@ -132,8 +138,9 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
             full = io.read_mesh(null_path)
             bar.set_postfix_str(f"geodesics {cls}")
             geo = ev.cached_geodesic_matrix(full.vertices, full.faces)
-            nulls[cls] = (full, geo, surface_area(full.vertices, full.faces))
-        full, geo, full_area = nulls[cls]
+            nulls[cls] = (full, geo, surface_area(full.vertices, full.faces),
+                          remeshed(full, remesh) if remesh else None)
+        full, geo, full_area, full_copy = nulls[cls]
         partial = io.read_mesh(partial_path)
         gt_face, gt_bary = io.read_baryc_gt(partial_path.with_suffix(".baryc_gt"))
         sym_face, sym_bary = io.read_baryc_gt(partial_path.with_suffix(".baryc_gt_sym"))
@@ -141,9 +148,17 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
         offset = np.linalg.norm(partial.vertices[valid] - _gt_positions(full, gt_face, gt_bary)[valid], axis=1)
         null_pose = bool(np.median(offset) < 1e-3 * np.sqrt(full_area))
         R, t = _rigid_motion(seed * 100003 + i)
-        moved = Mesh(partial.vertices @ R.T + t, partial.faces, name=partial.name)
         bar.set_postfix_str(partial_path.stem)
-        result = match_partial(moved, full, options)
+        if remesh:
+            part_copy = remeshed(partial, remesh)
+            moved = Mesh(part_copy.vertices @ R.T + t, part_copy.faces, name=partial.name)
+            result = match_partial(moved, full_copy, options)
+            on_originals = remeshed_pair(partial, full, part_copy, full_copy)
+            result.map = on_originals(result.map)
+        else:
+            moved = Mesh(partial.vertices @ R.T + t, partial.faces, name=partial.name)
+            result = match_partial(moved, full, options)
+            on_originals = None
         err_direct = ev.point_errors(geo, full.faces, result.map, gt_face, gt_bary, full_area)
         err_sym = ev.point_errors(geo, full.faces, result.map, sym_face, sym_bary, full_area)
         err, used_sym = ev.symmetric_best(err_direct, err_sym)
@@ -151,6 +166,7 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
         candidate_errors = []
         for Q in result.candidates:
             m, _ = spectral_map(result.partial.basis.evecs, result.full.basis.evecs, Q)
+            m = on_originals(m) if on_originals else m
             c_err, _ = ev.symmetric_best(ev.point_errors(geo, full.faces, m, gt_face, gt_bary, full_area),
                                          ev.point_errors(geo, full.faces, m, sym_face, sym_bary, full_area))
             candidate_errors.append(float(np.nanmean(c_err)))
@@ -173,7 +189,7 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
     bar.close()
 
     write_rows_csv(out_dir / "per_shape.csv", rows)
-    summary = {"options": asdict(options), "pose_seed": seed, "groups": {}}
+    summary = {"options": asdict(options), "pose_seed": seed, "remesh": remesh, "groups": {}}
     for group, errs in sorted(errors_by_group.items()):
         all_err = np.concatenate(errs)
         members = [r for r in rows if group in (r["set"], f"{r['set']}/{r['class']}",
@@ -213,6 +229,24 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
     print(text, end="")
     print(f"wrote {out_dir}/per_shape.csv, summary.json, summary.txt, cumulative.png")
     return 0
+
+
+def remeshed(mesh: Mesh, fraction: float) -> Mesh:
+    """A quadric-decimated copy of ``mesh`` with about ``fraction`` of its vertices."""
+    return Mesh(*decimate(mesh.vertices, mesh.faces, max(4, round(fraction * mesh.n_vertices))), name=mesh.name)
+
+
+def remeshed_pair(partial: Mesh, full: Mesh, part_copy: Mesh,
+                  full_copy: Mesh) -> Callable[[np.ndarray], np.ndarray]:
+    """The function that carries a map between two copies (:func:`remeshed`) to their originals.
+
+    Each original part vertex takes the image of its nearest part-copy vertex, and that image
+    its nearest original full vertex: (c,) full-copy vertex per part-copy vertex ->
+    (p,) full vertex per part vertex. The SHREC'16 ground truth stays on the originals.
+    """
+    nearest_copy = cKDTree(part_copy.vertices).query(partial.vertices)[1]
+    full_tree = cKDTree(full.vertices)
+    return lambda copy_map: full_tree.query(full_copy.vertices[copy_map[nearest_copy]])[1].astype(np.int64)
 
 
 #: Error x100 above which a map counts as failed when checking the matcher's confidence flag.
@@ -664,7 +698,6 @@ def run_scaling(out: str, data: str | None = None, repeats: int = 3) -> int:
     runs; the MADMM iteration counts are reported so per-iteration costs
     can be compared too.
     """
-    from scipy.spatial import cKDTree
     from threadpoolctl import threadpool_limits
 
     from .laplacian import cached_eigenbasis

@@ -22,6 +22,17 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"scanmatch: error: {message} (see `{self.prog} --help`)\n")
 
 
+def _fraction(text: str) -> float:
+    """argparse type: a number strictly between 0 and 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"{text} is not between 0 and 1 (exclusive)")
+    return value
+
+
 def _flag(f) -> str:
     return f.metadata.get("cli") or "--" + f.name.replace("_", "-")
 
@@ -184,7 +195,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "shrec16-partial":
         return bench.run_shrec16_partial(args.data, args.out, _match_options(args),
                                          sets=args.sets, limit=args.limit, seed=args.pose_seed,
-                                         stride=args.stride, half=args.half)
+                                         stride=args.stride, half=args.half, remesh=args.remesh)
     if args.suite == "shrec16-topology":
         return bench.run_shrec16_topology(args.data, args.out, _match_options(args), limit=args.limit,
                                           seed=args.pose_seed)
@@ -428,6 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--half", choices=["odd", "even"], default=None,
                    help="shrec16-partial: only the shapes with odd (or even) numbers in every class, to tune on "
                         "one half and check on the other (each shape moved as in the full run)")
+    b.add_argument("--remesh", type=_fraction, default=None, metavar="FRACTION",
+                   help="shrec16-partial: match quadric-decimated copies of both shapes with about this fraction "
+                        "of their vertices (another triangulation of the same surfaces), scored on the originals")
     b.add_argument("--pose-seed", type=int, default=0,
                    help="seed of the rigid motion applied to partial shapes (shrec16-partial, shrec16-topology)")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")

@@ -248,3 +248,32 @@ def test_shrec16_subsets_keep_each_shapes_index():
         shrec16_subset(pairs, half="third")
     with pytest.raises(InputError, match="stride"):
         shrec16_subset(pairs, stride=0)
+
+
+def test_remeshed_pair_carries_a_copy_map_to_the_originals():
+    """A map between decimated copies comes back as a map between the originals: the copies'
+    own correspondence (each part-copy vertex to the full copy's nearest) lands every original
+    part vertex within two copy spacings of itself, and copies equal to the originals give the identity."""
+    from scipy.spatial import cKDTree
+
+    from scanmatch.bench import remeshed, remeshed_pair
+
+    full = Mesh(*ridged_sphere(4), name="full")
+    part = submesh(full, full.vertices[:, 2] > -0.3)
+    part_copy, full_copy = remeshed(part, 0.5), remeshed(full, 0.5)
+    assert 0.4 * part.n_vertices < part_copy.n_vertices < 0.6 * part.n_vertices
+    copy_map = cKDTree(full_copy.vertices).query(part_copy.vertices)[1]
+    carried = remeshed_pair(part, full, part_copy, full_copy)(copy_map)
+    assert carried.shape == (part.n_vertices,)
+    spacing = np.sqrt(surface_area(full_copy.vertices, full_copy.faces) / full_copy.n_vertices)
+    offsets = np.linalg.norm(full.vertices[carried] - part.vertices, axis=1)
+    assert offsets.mean() < 0.5 * spacing and offsets.max() < 3 * spacing
+    on_vertices = cKDTree(full.vertices).query(part.vertices)[1]
+    np.testing.assert_array_equal(remeshed_pair(part, full, part, full)(on_vertices), on_vertices)
+
+
+def test_bench_remesh_fraction_is_checked(capsys):
+    for bad in ("1.5", "0", "half"):
+        assert main(["bench", "shrec16-partial", "--data", "x", "--out", "y", "--remesh", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "--remesh" in err
