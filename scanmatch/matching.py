@@ -1153,7 +1153,33 @@ def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOpti
         more, more_timings = (further.result() if further
                               else _further_candidates(partial, full, opts, problem, seeds[2:]))
     add_timings(timings, more_timings)  # summed over both processes, like preparation
-    return first.joined(more)
+    found = first.joined(more)
+    if judge is None or not opts.distorted_starts or judge.distortions(found.Qs).min() <= opts.further_distortion:
+        return found
+    return found.joined(_distorted_starts(partial, full, opts, problem, seeds[-1] + 1, timings))
+
+
+def _distorted_starts(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,
+                      first_seed: int, timings: dict[str, float]) -> _Candidates:
+    """The ``opts.distorted_starts`` further random starts from ``first_seed`` on, solved when
+    every candidate so far is distorted: no start has found the basin of the right map, and the
+    solver's basins on a shape depend on its triangulation, so more random starts are what raise
+    the odds. In two batches, the second in a forked child when side jobs are allowed (the same
+    bits either way: a start's batch mates change only round-off, and the batches are the same)."""
+    seeds = list(range(first_seed, first_seed + opts.distorted_starts))
+    if len(seeds) == 1:
+        found, own = _further_candidates(partial, full, opts, problem, seeds)
+        add_timings(timings, own)
+        return found
+    half = (len(seeds) + 1) // 2
+    (here, here_timings), (there, there_timings) = run_pair(
+        "solving the starts for distorted maps",
+        lambda: _further_candidates(partial, full, opts, problem, seeds[:half]),
+        lambda: _further_candidates(partial, full, opts, problem, seeds[half:]),
+        side_jobs_allowed(opts.workers))
+    add_timings(timings, here_timings)
+    add_timings(timings, there_timings)
+    return here.joined(there)
 
 
 def _pick(partial: PreparedShape, full: PreparedShape, opts: MatchOptions, problem: SpectralProblem,

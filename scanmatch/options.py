@@ -171,6 +171,9 @@ class MatchOptions:
     further_distortion: float = option(0.05, "distortion pick: starts beyond two also when the first two maps' "
                                              "lowest geodesic distortion is above this (units of sqrt(full area))",
                                        ge=0)
+    distorted_starts: int = option(6, "distortion pick: this many more starts when every candidate's map is still "
+                                      "distorted by more than further_distortion (no start found the right basin; "
+                                      "0 = none)", ge=0)
     pick: str = option("distortion", "the winning candidate: lowest geodesic distortion of its map (see "
                                      "confidence), lowest eq. 14 objective, or consensus (the medoid map; needs 3+ "
                                      "candidates); fspm-p2p: the distortion on the first shape's "

@@ -260,7 +260,7 @@ def test_distortion_pick_takes_the_least_distorted_map(bumpy, bumpy_part):
 
 def test_further_starts_when_both_first_maps_are_distorted(bumpy, bumpy_part):
     # The first two maps always "agree" here; whether the third start is solved is the distortion's call.
-    three = {**FAST, "starts": 3, "agreement": 1e9}
+    three = {**FAST, "starts": 3, "agreement": 1e9, "distorted_starts": 0}
     relaxed = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=1e9))
     assert relaxed.candidates.shape[0] == 2
     strict = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=0, workers=2))
@@ -268,6 +268,26 @@ def test_further_starts_when_both_first_maps_are_distorted(bumpy, bumpy_part):
     serial = match_partial(bumpy_part, bumpy, MatchOptions(**three, further_distortion=0, workers=1))
     np.testing.assert_array_equal(strict.map, serial.map)
     np.testing.assert_array_equal(strict.candidates[:2], relaxed.candidates)
+
+
+def test_more_starts_when_every_candidate_is_distorted(bumpy, bumpy_part):
+    # Every real map has some distortion > 0, so further_distortion=0 asks for every tier of starts.
+    three = {**FAST, "starts": 3, "agreement": 1e9, "further_distortion": 0}
+    without = match_partial(bumpy_part, bumpy, MatchOptions(**three, distorted_starts=0))
+    with_more = match_partial(bumpy_part, bumpy, MatchOptions(**three, distorted_starts=3, workers=2))
+    assert with_more.candidates.shape[0] == 3 + 3
+    np.testing.assert_array_equal(with_more.candidates[:3], without.candidates)
+    # The same candidates with the second batch solved here instead of in a child.
+    serial = match_partial(bumpy_part, bumpy, MatchOptions(**three, distorted_starts=3, workers=1))
+    np.testing.assert_array_equal(with_more.candidates, serial.candidates)
+    assert with_more.chosen == int(np.argmin(with_more.candidate_distortions))
+    one = match_partial(bumpy_part, bumpy, MatchOptions(**three, distorted_starts=1))
+    assert one.candidates.shape[0] == 4
+    # A candidate below the bound settles it: no further tier.
+    settled = match_partial(bumpy_part, bumpy, MatchOptions(**{**three, "further_distortion": 1e9}, distorted_starts=3))
+    assert settled.candidates.shape[0] == 2
+    with pytest.raises(InputError, match="distorted_starts"):
+        MatchOptions(distorted_starts=-1).validate()
 
 
 def test_slanted_zoomout_sharpens_a_blocky_map():
