@@ -180,6 +180,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .errors import InputError
 
         raise InputError("--half is for shrec16-partial without --methods")
+    if args.remesh and (args.suite != "shrec16-partial" or args.methods):
+        from .errors import InputError
+
+        raise InputError("--remesh is for shrec16-partial without --methods")
     if args.suite == "shrec16-partial" and args.methods:
         from .comparison import compare_methods, parse_methods, shrec16_scored_pairs
 

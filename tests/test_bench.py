@@ -277,3 +277,5 @@ def test_bench_remesh_fraction_is_checked(capsys):
         assert main(["bench", "shrec16-partial", "--data", "x", "--out", "y", "--remesh", bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "--remesh" in err
+    assert main(["bench", "shrec16-topology", "--data", "x", "--out", "y", "--remesh", "0.8"]) == 2
+    assert "--remesh is for shrec16-partial" in capsys.readouterr().err
