@@ -29,7 +29,7 @@ from threadpoolctl import threadpool_limits
 
 from . import correspondence as corr
 from .confidence import TORN_AREA_FLAG
-from .descriptors import SHOT_DIM, sampled_shot, shot_radius
+from .descriptors import DEFAULT_SPACING_FACTOR, SHOT_DIM, sampled_shot, shot_radius
 from .errors import InputError
 from .laplacian import Eigenbasis, cached_eigenbasis
 from .mesh import (
@@ -257,27 +257,37 @@ def _prepare_validated_pair(partial: Mesh, full: Mesh, options: MatchOptions, un
 
 
 #: A pair is matched on working copies when one of its shapes has this many times the vertices of
-#: its copy: a mesh only a little finer than SHOT's sample spacing costs about what its copy would
-#: (its SHOT is sampled already), and keeping its own triangulation keeps its map.
+#: its copy: a mesh only a little finer than its copy costs about what the copy would, and keeping
+#: its own triangulation keeps its map.
 WORKING_COPY_FACTOR = 2.0
+
+#: The working copies' mean vertex spacing is the SHOT radius over this: the spacing at which
+#: :func:`~scanmatch.descriptors.shot_radius`'s resolution floor meets its relative radius, the
+#: coarsest mesh whose SHOT support keeps the relative radius (about 50 vertices in it).
+COPY_SPACINGS = DEFAULT_SPACING_FACTOR
 
 
 def working_copies(partial: Mesh, full: Mesh, radius: float) -> tuple[Mesh, Mesh] | None:
-    """Copies of a dense pair at SHOT's sample spacing, or None when neither shape is
-    :data:`WORKING_COPY_FACTOR` times finer.
+    """Copies of a dense pair at a vertex spacing of ``radius`` / :data:`COPY_SPACINGS`, or None
+    when neither shape is :data:`WORKING_COPY_FACTOR` times finer.
 
     Both shapes get the vertex count of that spacing over their own area
     (:func:`~scanmatch.descriptors.shot_sample_count`), so the copies share one
     density whatever the inputs' (quadric edge collapse; a shape already at or
     below it is kept as it is). Every part of the match then costs what it
     does at that density: the eigenbases, SHOT, the candidates' maps, ZoomOut.
+    It is also about the density of the meshes the matcher's settings were
+    made on (SHREC'16's 10,000-vertex shapes: a SHOT support of about 50
+    vertices, refinement anchors capped at 1,000 = 10 % of such a part).
+    Copies at SHOT's sample spacing (radius / 4 sqrt 2, twice the vertices)
+    measured less accurate (docs/benchmarks.md, session 17).
 
     Args:
         radius: the SHOT radius in the meshes' units (:func:`descriptor_radius` x :func:`common_unit`).
     """
     from .descriptors import shot_sample_count
 
-    counts = [shot_sample_count(mesh.vertices, mesh.faces, radius) for mesh in (partial, full)]
+    counts = [shot_sample_count(mesh.vertices, mesh.faces, radius, COPY_SPACINGS) for mesh in (partial, full)]
     if all(mesh.n_vertices < WORKING_COPY_FACTOR * count for mesh, count in zip((partial, full), counts)):
         return None
     copies = []

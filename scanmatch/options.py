@@ -190,10 +190,11 @@ class MatchOptions:
                                                    "(empty: the area-ratio rank alone)", gt=0)
     p2p_refine_rounds: int = option(10, "fspm-p2p: refinement rounds (both bases move, so from the descriptor "
                                         "solve it takes more rounds to settle than fspm's)", ge=0)
-    working_copies: bool = option(True, "fspm: a pair with a shape of twice the vertices of SHOT's sample spacing "
-                                        "or more (a full shape beyond about 40,000) is matched on copies decimated "
-                                        "to that spacing and the map carried back to every vertex, so a dense pair "
-                                        "costs about what one at that density does", cli="--no-working-copies")
+    working_copies: bool = option(True, "fspm: a pair with a shape of twice the vertices of a mesh spaced at the "
+                                        "SHOT radius / 4 or more (a full shape beyond about 20,000 at the default "
+                                        "radius) is matched on copies decimated to that spacing and the map carried "
+                                        "back to every vertex, so a dense pair costs about what one at that density "
+                                        "does", cli="--no-working-copies")
     assess: bool = option(True, "measure how sure the map is (geodesic distortion, orientation) and flag a map "
                                 "that is probably wrong", cli="--no-assess")
     cache: bool = option(True, "read and write the eigenbasis cache", cli="--no-cache")

@@ -426,7 +426,7 @@ def test_zoom_size_follows_the_slanted_diagonal(bumpy, bumpy_part):
 
 
 def test_a_pair_finer_than_the_shot_spacing_is_matched_on_working_copies(bumpy, bumpy_part):
-    """A SHOT radius of 0.2 sqrt(area) puts the sample spacing at about 800 vertices over the sphere:
+    """A SHOT radius of 0.2 sqrt(area) puts the copies' spacing at about 400 vertices over the sphere:
     both shapes are matched on copies of that density, and the map and confidence come back per
     vertex of the meshes themselves."""
     options = {**FAST, "shot_radius": 0.2}
