@@ -416,7 +416,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
             template matched to many scans: :func:`scanmatch.template_cache.prepare_template`);
             only the part is prepared then. The map is the same bits.
 
-    A pair finer than SHOT's sample spacing is solved on decimated copies
+    A pair with a shape twice as fine as its working copy would be is solved on decimated copies
     (:func:`working_copies`, option ``working_copies``) and its map carried
     back. With ``assess``, a whole part's map that tears a block off gives
     way to an untorn candidate (:func:`untorn_alternative`) before it is judged.
