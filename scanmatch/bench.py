@@ -23,9 +23,8 @@ from scipy.spatial import cKDTree
 
 from . import evaluation as ev
 from . import io
-from .correspondence import spectral_map
 from .errors import InputError
-from .matching import MatchOptions, match_partial
+from .matching import MatchOptions, candidate_map, match_partial
 from .mesh import Mesh, decimate, random_rigid_motion, subdivide, surface_area
 
 TIMING_KEYS = ("laplacian", "eigen", "descriptors", "solver", "refine", "map", "zoom", "total")
@@ -164,8 +163,8 @@ def run_shrec16_partial(data: str | None, out: str, options: MatchOptions, sets:
         err, used_sym = ev.symmetric_best(err_direct, err_sym)
         # How good the pick among the candidates is: the first seed alone, and the best candidate in hindsight.
         candidate_errors = []
-        for Q in result.candidates:
-            m, _ = spectral_map(result.partial.basis.evecs, result.full.basis.evecs, Q)
+        for index in range(len(result.candidates)):
+            m = candidate_map(result, index, moved, full_copy if remesh else full)
             m = on_originals(m) if on_originals else m
             c_err, _ = ev.symmetric_best(ev.point_errors(geo, full.faces, m, gt_face, gt_bary, full_area),
                                          ev.point_errors(geo, full.faces, m, sym_face, sym_bary, full_area))

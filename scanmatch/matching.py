@@ -345,10 +345,9 @@ def _match_on_copies(partial: Mesh, full: Mesh, copy_partial: Mesh, copy_full: M
     ``candidates`` and ``Q`` refer to their bases; ``details["working_copies"]`` says so.
     """
     result = match_partial(copy_partial, copy_full, dataclasses.replace(opts, working_copies=False))
-    spacing = float(np.sqrt(surface_area(copy_full.vertices, copy_full.faces) / copy_full.n_vertices))
     with timed(timings, "map"):
         result.map, nearest = carry_map(result.map, copy_partial.vertices, copy_full.vertices, partial.vertices,
-                                        full.vertices, spacing)
+                                        full.vertices, _spacing(copy_full))
     if result.assessment is not None:
         result.assessment = dataclasses.replace(result.assessment,
                                                 vertex_confidence=result.assessment.vertex_confidence[nearest])
@@ -357,6 +356,28 @@ def _match_on_copies(partial: Mesh, full: Mesh, copy_partial: Mesh, copy_full: M
                                                            "full_vertices": copy_full.n_vertices}}
     result.timings = {**add_timings(dict(result.timings), timings), "total": time.perf_counter() - t_start}
     return result
+
+
+def _spacing(mesh: Mesh) -> float:
+    """The mean vertex spacing sqrt(area / n) of a mesh, in its units."""
+    return float(np.sqrt(surface_area(mesh.vertices, mesh.faces) / mesh.n_vertices))
+
+
+def candidate_map(result: MatchResult, index: int, partial: Mesh, full: Mesh) -> np.ndarray:
+    """(p,) int64 full vertex per vertex of ``partial``: candidate ``index``'s own point map (before
+    any finish), on the meshes that were matched, also when the result was solved on their
+    :func:`working_copies` (its candidates live in the copies' bases; the map is carried back as
+    the final one is).
+
+    Args:
+        result: a :func:`match_partial` result; partial, full: the meshes given to it.
+    """
+    match, _ = corr.spectral_map(result.partial.basis.evecs, result.full.basis.evecs, result.candidates[index])
+    if "working_copies" not in result.details:
+        return match
+    copy_partial, copy_full = result.partial.mesh, result.full.mesh
+    return carry_map(match, copy_partial.vertices, copy_full.vertices, partial.vertices, full.vertices,
+                     _spacing(copy_full))[0]
 
 
 def _check_size(mesh: Mesh, options: MatchOptions) -> None:

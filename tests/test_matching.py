@@ -435,3 +435,10 @@ def test_a_pair_finer_than_the_shot_spacing_is_matched_on_working_copies(bumpy, 
     assert copies["full_vertices"] < bumpy.n_vertices / 2 and copies["partial_vertices"] < bumpy_part.n_vertices / 2
     assert res.map.shape == (bumpy_part.n_vertices,) and res.assessment.vertex_confidence.shape == res.map.shape
     assert _mean_euclidean_error(bumpy, res.map, _part_truth(bumpy, bumpy_part)) < 0.05
+    # Each candidate's own map comes back per vertex of the meshes too (the benchmarks score them).
+    from scanmatch.matching import candidate_map
+
+    for index in range(len(res.candidates)):
+        assert candidate_map(res, index, bumpy_part, bumpy).shape == (bumpy_part.n_vertices,)
+    winner = candidate_map(res, res.chosen, bumpy_part, bumpy)
+    assert _mean_euclidean_error(bumpy, winner, _part_truth(bumpy, bumpy_part)) < 0.1
