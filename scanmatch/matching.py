@@ -437,7 +437,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
             template matched to many scans: :func:`scanmatch.template_cache.prepare_template`);
             only the part is prepared then. The map is the same bits.
 
-    A pair with a shape twice as fine as its working copy would be is solved on decimated copies
+    A pair with a shape of twice its working copy's vertices or more is solved on decimated copies
     (:func:`working_copies`, option ``working_copies``) and its map carried
     back. With ``assess``, a whole part's map that tears a block off gives
     way to an untorn candidate (:func:`untorn_alternative`) before it is judged.
@@ -1166,6 +1166,8 @@ def _all_candidates(partial: PreparedShape, full: PreparedShape, opts: MatchOpti
     start often repeats. When side jobs are allowed the rest start at once
     in a forked child, in case they are needed (the same bits as solving them
     afterwards here; the child is killed when the first two settle it).
+    When every one of those is still distorted (with the ``judge``),
+    :func:`_distorted_starts` adds ``opts.distorted_starts`` more.
     """
     if not _adaptive_starts(opts):
         return _candidates(partial, full, opts, problem, seeds, timings)
