@@ -897,11 +897,14 @@ def untorn_alternative(result: MatchResult, match: np.ndarray, figures: dict, op
     if torn < TORN_AREA_FLAG:
         return match, figures, None
     others = [int(i) for i in np.argsort(result.candidate_objectives, kind="stable") if i != result.chosen]
-    own_maps = {i: final_map(result.partial, result.full, result.candidates[i]) for i in others}
-    untorn = [i for i in others if judge.torn_area(own_maps[i]) < TORN_AREA_FLAG]
     report = {"torn_area": round(torn, 4), "tried": [], "replaced_by": None}
-    for index in untorn[:TORN_ALTERNATIVES]:
-        replacement = candidate_result(result, index, options, own_maps[index])
+    for index in others:  # mapped one by one, until TORN_ALTERNATIVES untorn ones have been tried
+        if len(report["tried"]) == TORN_ALTERNATIVES:
+            break
+        own_map = final_map(result.partial, result.full, result.candidates[index])
+        if judge.torn_area(own_map) >= TORN_AREA_FLAG:
+            continue
+        replacement = candidate_result(result, index, options, own_map)
         alternative, alternative_figures = settled(replacement)
         alternative_torn = judge.torn_area(alternative)
         report["tried"].append({"candidate": index, "torn_area": round(alternative_torn, 4)})
