@@ -631,12 +631,22 @@ def relabel_mirrored_parts(part_vertices: np.ndarray, part_faces: np.ndarray, fu
 REVERSED_CELL = 0.5
 #: ... and only a cell holding at least this many test triangles is judged (fewer are noise).
 REVERSED_CELL_TRIANGLES = 20
+#: A cell is mirrored *in place* when mirroring moves the centroid of its images by less than this
+#: many times their spread (root-mean-square distance from that centroid): a region on the symmetry
+#: plane swaps its sides and stays where it is, while one off the plane moves across the body.
+IN_PLACE_SHIFT = 1.0
+#: A cell mirrored in place is kept mirrored when its triangles then come out right by more than
+#: this on average (more of them right than wrong), not :data:`REVERSED_CELL`: in place, the
+#: orientation is the only evidence between the two, and on the plane the template's symmetry map
+#: is least exact (a face's left and right are not mirror images vertex for vertex), so a head
+#: mirrored back comes out less clearly right than a limb does.
+REVERSED_CELL_IN_PLACE = 0.0
 
 
 def mirror_reversed_cells(cells: np.ndarray, anchors: np.ndarray, signs: Callable[[np.ndarray], np.ndarray],
                           match: np.ndarray, symmetry: np.ndarray,
                           accept: Callable[[np.ndarray, np.ndarray], bool] | None = None,
-                          ) -> tuple[np.ndarray, dict]:
+                          full_positions: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Mirror, cell by cell, the regions of a map whose own surface is laid on its mirror image.
 
     A region on the symmetry plane (the head, the middle of the torso)
@@ -648,8 +658,10 @@ def mirror_reversed_cells(cells: np.ndarray, anchors: np.ndarray, signs: Callabl
     score. Its own test triangles do see it: their images
     wind the wrong way. So each cell whose triangles come out reversed (mean
     below -:data:`REVERSED_CELL`) is mirrored, and kept mirrored only if its
-    triangles then come out right (above +:data:`REVERSED_CELL`) and
-    ``accept`` agrees.
+    triangles then come out right (above +:data:`REVERSED_CELL`, or above
+    :data:`REVERSED_CELL_IN_PLACE` for a cell mirrored in place, see
+    :data:`IN_PLACE_SHIFT`, when ``full_positions`` are given) and ``accept``
+    agrees.
 
     Args:
         cells: (p,) int cell per part vertex (:func:`geodesic_cells`; -1: none).
@@ -659,15 +671,18 @@ def mirror_reversed_cells(cells: np.ndarray, anchors: np.ndarray, signs: Callabl
         symmetry: (n,) int the full shape's left/right self-map.
         accept: optional ``(match, mirrored) -> keep?`` for each cell's change (the caller's
             distortion test: a mirrored cell off the symmetry plane moves to the other side).
+        full_positions: optional (n, 3) float the full shape's vertices, to tell the cells
+            mirrored in place; without them every cell needs +:data:`REVERSED_CELL`.
 
     Returns:
-        The (p,) map and figures: the cells tested and the fraction of part vertices mirrored.
+        The (p,) map and figures: the cells tested, those of them in place, and the fraction of
+        part vertices mirrored.
     """
     out = np.array(match, copy=True)
     anchor_cell = cells[anchors]
     before = signs(out)
     mirrored = np.zeros(len(out), dtype=bool)
-    reversed_cells = 0
+    reversed_cells = in_place_cells = 0
     for cell in np.unique(anchor_cell[anchor_cell >= 0]):
         own = anchor_cell == cell
         if own.sum() < REVERSED_CELL_TRIANGLES or before[own].mean() >= -REVERSED_CELL:
@@ -676,9 +691,22 @@ def mirror_reversed_cells(cells: np.ndarray, anchors: np.ndarray, signs: Callabl
         trial = out.copy()
         members = cells == cell
         trial[members] = symmetry[out[members]]
-        if signs(trial)[own].mean() > REVERSED_CELL and (accept is None or accept(out, trial)):
+        in_place = full_positions is not None and mirrored_in_place(full_positions[out[members]],
+                                                                     full_positions[trial[members]])
+        in_place_cells += int(in_place)
+        needed = REVERSED_CELL_IN_PLACE if in_place else REVERSED_CELL
+        if signs(trial)[own].mean() > needed and (accept is None or accept(out, trial)):
             out, mirrored = trial, mirrored | members
-    return out, {"reversed_cells": reversed_cells, "mirrored_fraction": round(float(mirrored.mean()), 4)}
+    return out, {"reversed_cells": reversed_cells, "in_place_cells": in_place_cells,
+                 "mirrored_fraction": round(float(mirrored.mean()), 4)}
+
+
+def mirrored_in_place(images: np.ndarray, mirrored_images: np.ndarray) -> bool:
+    """Whether a region's (m, 3) images and their (m, 3) mirror images lie in one place: the
+    centroid moves by less than :data:`IN_PLACE_SHIFT` times the images' spread."""
+    centre = images.mean(axis=0)
+    spread = float(np.sqrt(np.mean(np.sum((images - centre) ** 2, axis=1))))
+    return bool(np.linalg.norm(mirrored_images.mean(axis=0) - centre) < IN_PLACE_SHIFT * spread)
 
 
 #: A limb-swap hypothesis mirrors the cells of the part most of whose vertices map into the limb

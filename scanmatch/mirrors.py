@@ -301,4 +301,5 @@ def mirror_in_place(result: MatchResult, match: np.ndarray, symmetry: np.ndarray
     anchors, signs = judge.orientation_signs  # the triangles of the judge's orientation score
     return mirror_reversed_cells(
         cells, anchors, signs, match, symmetry,
-        accept=lambda kept, mirrored: judge.distortion(mirrored) <= judge.distortion(kept) * (1 + IN_PLACE_SLACK))
+        accept=lambda kept, mirrored: judge.distortion(mirrored) <= judge.distortion(kept) * (1 + IN_PLACE_SLACK),
+        full_positions=result.full.mesh.vertices)

@@ -227,3 +227,25 @@ def test_a_head_mirrored_in_place_is_mirrored_back_by_its_own_triangles(body):
     assert np.array_equal(right, truth) and info["reversed_cells"] == 0
     refused, info = mirror_reversed_cells(cells, anchors, signs, mirrored, sym, accept=lambda kept, new: False)
     assert np.array_equal(refused, mirrored) and info["reversed_cells"] >= 1 and info["mirrored_fraction"] == 0
+
+    # When mirroring back leaves the triangles only weakly right (+0.3 at most, as on a real head
+    # whose template symmetry is inexact), only a cell that stays in place is mirrored back.
+    def weakly(region):
+        return lambda match: np.where(region[anchors], np.minimum(signs(match), 0.3), signs(match))
+
+    assert 0 < weakly(head)(truth)[head[anchors]].mean() < 0.5
+    unproven, info = mirror_reversed_cells(cells, anchors, weakly(head), mirrored, sym)
+    assert np.array_equal(unproven, mirrored) and info["in_place_cells"] == 0
+    in_place, info = mirror_reversed_cells(cells, anchors, weakly(head), mirrored, sym, full_positions=v)
+    assert np.array_equal(in_place, truth) and info["in_place_cells"] == info["reversed_cells"] >= 1
+    # An arm laid on the other arm moves across the body: it still needs its triangles clearly right.
+    arm = skeleton.part_mask("left_elbow", "left_wrist", "left_hand_tip")
+    arm_cells = [c for c in np.unique(cells[arm]) if arm[cells == c].mean() > 0.8]
+    swapped_arm = np.isin(cells, arm_cells)
+    assert swapped_arm.any()
+    crossed = truth.copy()
+    crossed[swapped_arm] = sym[swapped_arm]
+    kept, info = mirror_reversed_cells(cells, anchors, weakly(swapped_arm), crossed, sym, full_positions=v)
+    assert info["reversed_cells"] >= 1 and info["in_place_cells"] == 0 and np.array_equal(kept, crossed)
+    _, info = mirror_reversed_cells(cells, anchors, signs, crossed, sym, full_positions=v)
+    assert info["in_place_cells"] == 0 and info["mirrored_fraction"] > 0  # clearly right: mirrored back
