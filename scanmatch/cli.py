@@ -22,6 +22,17 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"scanmatch: error: {message} (see `{self.prog} --help`)\n")
 
 
+def _positive(text: str) -> int:
+    """argparse type: a whole number of at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} is not at least 1")
+    return value
+
+
 def _fraction(text: str) -> float:
     """argparse type: a number strictly between 0 and 1."""
     try:
@@ -174,8 +185,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "scaling" and args.methods:
         from .comparison import parse_methods, runtime_curve
 
-        runtime_curve(args.data, args.out, parse_methods(args.methods), _match_options(args), args.shapes)
+        runtime_curve(args.data, args.out, parse_methods(args.methods), _match_options(args), args.shapes,
+                      args.orders)
         return 0
+    if args.orders != 1:
+        from .errors import InputError
+
+        raise InputError("--orders is for scaling with --methods")
     if args.half and (args.suite != "shrec16-partial" or args.methods):
         from .errors import InputError
 
@@ -438,6 +454,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--shapes", nargs="+", default=None, metavar="SET/SHAPE",
                    help="scaling --methods: these SHREC'16 parts (e.g. holes/holes_dog_shape_1; default "
                         "cuts/cuts_david_shape_1)")
+    b.add_argument("--orders", type=_positive, default=1, metavar="N",
+                   help="scaling --methods: match every level N times, as given and then with the vertices "
+                        "in other random orders, and report the mean error per level over them")
     b.add_argument("--stride", type=int, default=1,
                    help="every STRIDE-th shape of each set only (a spread-out subset for slow methods)")
     b.add_argument("--half", choices=["odd", "even"], default=None,

@@ -16,9 +16,10 @@ import dataclasses
 import re
 import statistics
 import sys
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,7 @@ from . import evaluation as ev
 from . import io
 from .errors import InputError
 from .matching import MatchOptions, match_partial
-from .mesh import Mesh, surface_area
+from .mesh import Mesh, reordered, surface_area
 from .options import MATCH_METHODS
 
 #: Upper edges of Figure 11's bins of missing area (fraction of the full shape).
@@ -296,7 +297,7 @@ RUNTIME_SHAPES = ("cuts/cuts_david_shape_1",)
 
 
 def runtime_curve(data: str | None, out: str, methods: list[str], options: MatchOptions,
-                  shapes: Sequence[str] | None = None) -> dict:
+                  shapes: Sequence[str] | None = None, orders: int = 1) -> dict:
     """Figure 13: each method's time per match against the vertex count, with the accuracy kept.
 
     Each SHREC'16 pair of ``shapes`` (default :data:`RUNTIME_SHAPES`; e.g.
@@ -308,6 +309,15 @@ def runtime_curve(data: str | None, out: str, methods: list[str], options: Match
     part vertices, each matched full vertex taken to its nearest original
     one, so every level is scored on the same ground truth (the ground truth
     itself, carried to the nearest fine vertex, scores as it does at 10k).
+
+    With ``orders`` > 1 every level is matched that many times: as given,
+    then with both meshes' vertices and faces in other random orders
+    (:func:`~scanmatch.mesh.reordered`; the map is put back in the given
+    order). The same surfaces and triangulations, but the matcher's samples,
+    sources and starts are drawn anew, and a dense pair's working copies
+    come out another way where collapse costs tie: the spread of a level's
+    error over orders is what one match of it is worth, and the means per
+    level (``mean_direct_x100_by_level``) are what compare across levels.
     Writes ``runtime.json`` and ``runtime.png`` into ``out``.
     """
     from scipy.spatial import cKDTree
@@ -340,25 +350,35 @@ def runtime_curve(data: str | None, out: str, methods: list[str], options: Match
             for method in methods:
                 if level > RUNTIME_MAX_LEVEL.get(method, max(RUNTIME_LEVELS)):
                     continue
-                result = match_partial(fine_part, fine_full, dataclasses.replace(options, method=method, cache=False))
-                _, on_original = original.query(fine_full.vertices[result.map[:part.n_vertices]])
-                direct, forgiven, _ = score(on_original)
-                row = {"pair": pair, "method": method, "vertices_full": fine_full.n_vertices,
-                       "vertices_partial": fine_part.n_vertices,
-                       "error_direct_x100": round(100 * float(np.nanmean(direct)), 2),
-                       "error_x100": round(100 * float(np.nanmean(forgiven)), 2),
-                       **{f"{key}_s": round(value, 3) for key, value in result.timings.items()}}
-                rows.append(row)
-                print(f"{part_path.stem} {method:9s} {row['vertices_full']:7d} vertices: total {row['total_s']:.2f} s, "
-                      f"descriptors {row.get('descriptors_s', 0):.2f} s, solver+refine "
-                      f"{row.get('solver_s', 0) + row.get('refine_s', 0):.2f} s, map {row.get('map_s', 0):.2f} s, "
-                      f"error {row['error_x100']:.2f} (direct {row['error_direct_x100']:.2f})", flush=True)
+                for order_seed in range(orders):
+                    row = _runtime_row(fine_part, fine_full, dataclasses.replace(options, method=method, cache=False),
+                                       order_seed, part.n_vertices, original, score)
+                    row = {"pair": pair, "method": method, "level": level, **row}
+                    rows.append(row)
+                    print(f"{part_path.stem} {method:9s} {row['vertices_full']:7d} vertices"
+                          f"{f' (order {order_seed})' if orders > 1 else ''}: total {row['total_s']:.2f} s, "
+                          f"descriptors {row.get('descriptors_s', 0):.2f} s, solver+refine "
+                          f"{row.get('solver_s', 0) + row.get('refine_s', 0):.2f} s, map {row.get('map_s', 0):.2f} s, "
+                          f"error {row['error_x100']:.2f} (direct {row['error_direct_x100']:.2f})", flush=True)
         for method in methods:
-            mine = [r for r in rows if r["method"] == method and r["pair"] == pair]
-            if len(mine) > 1:
-                ratio = round(mine[-1]["total_s"] / mine[0]["total_s"], 2)
+            levels = sorted({r["level"] for r in rows if r["method"] == method and r["pair"] == pair})
+            if len(levels) > 1:
+                seconds = [statistics.median(r["total_s"] for r in rows if r["method"] == method
+                                             and r["pair"] == pair and r["level"] == level)
+                           for level in (levels[0], levels[-1])]
+                ratio = round(seconds[1] / seconds[0], 2)
                 summary.setdefault("total_ratios", {}).setdefault(pair, {})[method] = ratio
                 summary.setdefault(f"{method}_total_ratio", ratio)  # the first pair's
+    summary["orders"] = orders
+    summary["mean_direct_x100_by_level"] = {
+        method: {str(level): round(statistics.mean(r["error_direct_x100"] for r in mine), 2)
+                 for level in RUNTIME_LEVELS
+                 if (mine := [r for r in rows if r["method"] == method and r["level"] == level])}
+        for method in methods}
+    for method, by_level in summary["mean_direct_x100_by_level"].items():
+        print(f"{method}: mean direct error per level (x{', x'.join(str(4 ** int(lv)) for lv in by_level)} "
+              f"the vertices, over pairs{' and orders' if orders > 1 else ''}): "
+              f"{' / '.join(f'{value:.2f}' for value in by_level.values())}")
     summary["pair"] = summary["pairs"][0] if len(summary["pairs"]) == 1 else ", ".join(summary["pairs"])
     summary["rows"] = rows
     out_dir = Path(out)
@@ -367,6 +387,30 @@ def runtime_curve(data: str | None, out: str, methods: list[str], options: Match
     _plot_runtime(rows, methods, out_dir / "runtime.png")
     print(f"wrote {out_dir}/runtime.json, runtime.png")
     return summary
+
+
+def _runtime_row(part: Mesh, full: Mesh, options: MatchOptions, order_seed: int, scored: int,
+                 original: Any, score: Callable) -> dict:
+    """One match of :func:`runtime_curve`: ``part`` and ``full`` as given (``order_seed`` 0) or
+    reordered with that seed, its error on the first ``scored`` part vertices (the original ones) and
+    its stage seconds. ``original``: a cKDTree of the original full vertices; ``score``: the
+    pair's barycentric scorer."""
+    part_order, full_order = np.arange(part.n_vertices), np.arange(full.n_vertices)
+    matched_part, matched_full = part, full
+    if order_seed:
+        v, f, part_order = reordered(part.vertices, part.faces, order_seed)
+        matched_part = Mesh(v, f, name=part.name)
+        v, f, full_order = reordered(full.vertices, full.faces, order_seed)
+        matched_full = Mesh(v, f, name=full.name)
+    result = match_partial(matched_part, matched_full, options)
+    match = np.empty(part.n_vertices, dtype=np.int64)
+    match[part_order] = full_order[result.map]  # back in the given order
+    _, on_original = original.query(full.vertices[match[:scored]])
+    direct, forgiven, _ = score(on_original)
+    return {"order": order_seed, "vertices_full": full.n_vertices, "vertices_partial": part.n_vertices,
+            "error_direct_x100": round(100 * float(np.nanmean(direct)), 2),
+            "error_x100": round(100 * float(np.nanmean(forgiven)), 2),
+            **{f"{key}_s": round(value, 3) for key, value in result.timings.items()}}
 
 
 def _plot_runtime(rows: list[dict], methods: list[str], path: Path) -> None:
@@ -378,8 +422,8 @@ def _plot_runtime(rows: list[dict], methods: list[str], path: Path) -> None:
     ax = fig.add_subplot(1, 1, 1)
     pairs = list(dict.fromkeys(r["pair"] for r in rows))
     for pair in pairs:
-        for method in methods:
-            mine = [r for r in rows if r["method"] == method and r["pair"] == pair]
+        for method in methods:  # the matches in the given order: one point per level
+            mine = [r for r in rows if r["method"] == method and r["pair"] == pair and r.get("order", 0) == 0]
             name = method if len(pairs) == 1 else f"{pair.split(' ')[0]} {method}"
             ax.plot([r["vertices_full"] for r in mine], [r["total_s"] for r in mine], marker="o",
                     label=f"{name} total")

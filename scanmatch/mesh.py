@@ -430,6 +430,20 @@ def random_rigid_motion(seed: int = 0, translation_scale: float = 1.0) -> tuple[
     return q, rng.standard_normal(3) * translation_scale
 
 
+def reordered(vertices: np.ndarray, faces: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The same mesh with its vertices and faces in a random order (reproducible from ``seed``).
+
+    Returns:
+        (n, 3) vertices, (m, 3) faces, and (n,) int64 ``order``: new vertex i is old vertex
+        ``order[i]``.
+    """
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(vertices))
+    new_index = np.empty_like(order)
+    new_index[order] = np.arange(len(order))
+    return np.asarray(vertices)[order], new_index[np.asarray(faces)][rng.permutation(len(faces))], order
+
+
 def decimate(vertices: np.ndarray, faces: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
     """A copy of a mesh with about ``count`` vertices (quadric edge collapse, Open3D).
 

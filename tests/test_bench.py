@@ -279,3 +279,12 @@ def test_bench_remesh_fraction_is_checked(capsys):
         assert err.count("\n") == 1 and "--remesh" in err
     assert main(["bench", "shrec16-topology", "--data", "x", "--out", "y", "--remesh", "0.8"]) == 2
     assert "--remesh is for shrec16-partial" in capsys.readouterr().err
+
+
+def test_bench_orders_are_checked(capsys):
+    for bad in ("0", "two"):
+        assert main(["bench", "scaling", "--data", "x", "--out", "y", "--methods", "fspm", "--orders", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "--orders" in err
+    assert main(["bench", "shrec16-partial", "--data", "x", "--out", "y", "--orders", "3"]) == 2
+    assert "--orders is for scaling with --methods" in capsys.readouterr().err

@@ -442,3 +442,27 @@ def test_a_pair_finer_than_the_shot_spacing_is_matched_on_working_copies(bumpy, 
         assert candidate_map(res, index, bumpy_part, bumpy).shape == (bumpy_part.n_vertices,)
     winner = candidate_map(res, res.chosen, bumpy_part, bumpy)
     assert _mean_euclidean_error(bumpy, winner, _part_truth(bumpy, bumpy_part)) < 0.1
+
+
+def test_a_pair_matched_in_another_vertex_order_is_scored_in_the_given_one(bumpy, bumpy_part):
+    """``bench scaling --orders``: the same mesh in another order, matched, and its map put back."""
+    from scipy.spatial import cKDTree
+
+    from scanmatch.comparison import _runtime_row
+    from scanmatch.mesh import reordered
+
+    v, f, order = reordered(bumpy.vertices, bumpy.faces, 3)
+    assert not np.array_equal(order, np.arange(bumpy.n_vertices))
+    assert np.array_equal(v, bumpy.vertices[order])
+    assert {tuple(sorted(face)) for face in order[f]} == {tuple(sorted(face)) for face in bumpy.faces}
+
+    truth, area = _part_truth(bumpy, bumpy_part), surface_area(bumpy.vertices, bumpy.faces)
+
+    def score(on_original):
+        errors = np.linalg.norm(bumpy.vertices[on_original] - bumpy.vertices[truth], axis=1) / np.sqrt(area)
+        return errors, errors, None
+
+    rows = [_runtime_row(bumpy_part, bumpy, MatchOptions(**FAST), seed, bumpy_part.n_vertices,
+                         cKDTree(bumpy.vertices), score) for seed in (0, 1)]
+    assert [row["order"] for row in rows] == [0, 1]
+    assert all(row["error_direct_x100"] < 5 and row["total_s"] > 0 for row in rows)
