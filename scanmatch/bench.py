@@ -518,10 +518,13 @@ def run_shrec16_topology(data: str | None, out: str, options: MatchOptions, limi
     forgives symmetric solutions (the better of direct and mirrored ground
     truth per shape: ``symmetric``); the direct error is reported beside it.
     As in shrec16-partial, every kid is first moved by a seeded random rigid
-    motion. Each kid is matched as the scan pipeline's match stage does
-    (:func:`scanmatch.mirrors.finish_match`: the solver, then the mirror
-    handling with kid00's left/right map, ``kid00_sym.txt`` when present,
-    else one detected on kid00 as the pipeline does). Writes
+    motion. Each kid is matched as the scan pipeline's match stage does: with
+    its solver settings (``scanmatch bench`` passes
+    :data:`~scanmatch.options.PIPELINE_MATCH_DEFAULTS` under the flags given:
+    coarse-basis starts, longer solves, the consensus pick, the orientation
+    term kept in refinement), then :func:`scanmatch.mirrors.finish_match`
+    (the mirror handling with kid00's left/right map, ``kid00_sym.txt`` when
+    present, else one detected on kid00 as the pipeline does). Writes
     ``per_shape.csv``, ``summary.json``, ``summary.txt``,
     ``cumulative.png`` and every kid's map (``maps/kidXX.map``, a kid00
     vertex per kid vertex, 0-based) into ``out``, so a new confidence or

@@ -69,8 +69,8 @@ def add_option_flags(parser: argparse.ArgumentParser, options_class: type, title
         help_text = f.metadata["help"].replace("%", "%%")
         shown = ", ".join(map(str, default)) or "none" if isinstance(default, tuple) else default
         kwargs: dict[str, Any] = {"dest": f.name, "help": f"{help_text} (default: {shown})"}
-        if hint is bool:
-            kwargs.update(action="store_false" if default else "store_true",
+        if hint is bool:  # None when not given, so that the caller's defaults stand (options_from_args)
+            kwargs.update(action="store_false" if default else "store_true", default=None,
                           help=f"turn off: {help_text}" if default else help_text)
         elif isinstance(default, tuple):
             kwargs.update(action="append", type=typing.get_args(hint)[0], metavar="N",
@@ -103,10 +103,11 @@ def options_from_args(options_class: type, args: argparse.Namespace, overrides: 
     return options
 
 
-def _match_options(args: argparse.Namespace):
+def _match_options(args: argparse.Namespace, defaults: dict | None = None):
+    """The matcher options of the command line over ``defaults`` (the commands' own by default)."""
     from .options import COMMAND_DEFAULTS, MatchOptions
 
-    return options_from_args(MatchOptions, args, COMMAND_DEFAULTS)
+    return options_from_args(MatchOptions, args, COMMAND_DEFAULTS if defaults is None else defaults)
 
 
 def _add_match_options(parser: argparse.ArgumentParser) -> None:
@@ -217,8 +218,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                                          sets=args.sets, limit=args.limit, seed=args.pose_seed,
                                          stride=args.stride, half=args.half, remesh=args.remesh)
     if args.suite == "shrec16-topology":
-        return bench.run_shrec16_topology(args.data, args.out, _match_options(args), limit=args.limit,
-                                          seed=args.pose_seed)
+        from .options import PIPELINE_MATCH_DEFAULTS
+
+        # Whole bodies with glued parts, as the scan pipeline's reconstructions are: its matcher's settings.
+        return bench.run_shrec16_topology(args.data, args.out, _match_options(args, PIPELINE_MATCH_DEFAULTS),
+                                          limit=args.limit, seed=args.pose_seed)
     if args.suite == "scaling":
         return bench.run_scaling(args.out, data=args.data, repeats=args.repeats)
     if args.suite == "faust-scans":

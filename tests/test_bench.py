@@ -194,6 +194,10 @@ def test_shrec16_topology_bench_end_to_end(tmp_path, monkeypatch, capsys):
     assert float(row["symmetric"]) <= float(row["direct"])  # the mirror covers every vertex here
     summary = json.loads((out / "summary.json").read_text())
     assert summary["kids"] == 1 and summary["skipped"] == ["kid02"]
+    # The scan pipeline's matcher settings, under the flags given.
+    assert summary["options"]["pick"] == "consensus" and summary["options"]["coarse_ks"] == [30]
+    assert summary["options"]["starts"] == 2 and summary["options"]["k"] == 30
+    assert summary["options"]["refine_orientation"]  # a flag not given keeps the pipeline's value
     assert summary["reference_symmetry"] == {"source": "kid00_sym.txt"}
     assert summary["mean_symmetric_x100"] == pytest.approx(float(row["symmetric"]), abs=0.01)
     assert "kid01" in capsys.readouterr().out
