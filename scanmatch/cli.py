@@ -53,7 +53,7 @@ def add_option_flags(parser: argparse.ArgumentParser, options_class: type, title
     """One flag per field of an options dataclass (see :mod:`scanmatch.options`).
 
     Flags are ``--name-with-dashes`` unless the field names another; a
-    boolean that defaults to true gets its ``--no-...`` flag; a tuple option
+    boolean gets ``--name`` and ``--no-name``; a tuple option
     is a repeatable flag. Fields whose ``cli`` metadata is ``""`` get none.
     Values are checked after parsing, by :func:`options_from_args`, with the
     library's own rules.
@@ -69,9 +69,15 @@ def add_option_flags(parser: argparse.ArgumentParser, options_class: type, title
         help_text = f.metadata["help"].replace("%", "%%")
         shown = ", ".join(map(str, default)) or "none" if isinstance(default, tuple) else default
         kwargs: dict[str, Any] = {"dest": f.name, "help": f"{help_text} (default: {shown})"}
-        if hint is bool:  # None when not given, so that the caller's defaults stand (options_from_args)
-            kwargs.update(action="store_false" if default else "store_true", default=None,
-                          help=f"turn off: {help_text}" if default else help_text)
+        if hint is bool:
+            # Both --name and --no-name, None when neither is given, so that the caller's defaults
+            # stand (options_from_args): a command whose defaults differ (a bench running with the
+            # pipeline's) can still be switched either way.
+            name = _flag(f)
+            kwargs.update(action=argparse.BooleanOptionalAction, default=None,
+                          help=f"{help_text} (default: {'on' if default else 'off'})")
+            group.add_argument("--" + name.removeprefix("--no-").removeprefix("--"), **kwargs)
+            continue
         elif isinstance(default, tuple):
             kwargs.update(action="append", type=typing.get_args(hint)[0], metavar="N",
                           help=f"{help_text} (repeatable; default: {shown})")

@@ -118,3 +118,25 @@ def test_match_process_prepares_on_two_cores_with_the_same_map(pair, capsys, tmp
     code, _, _ = _run(["match", *args, "--out", tmp_path / "one.map", "--workers", "1"], capsys)
     assert code == 0
     assert (tmp_path / "two.map").read_text() == (tmp_path / "one.map").read_text()
+
+
+def test_every_switch_can_be_turned_either_way_and_a_switch_not_given_keeps_the_callers_default():
+    """A bench that runs with the pipeline's matcher settings (the orientation term on) must still
+    be able to turn it off, and a command's own defaults must not be overridden by a switch
+    nobody gave."""
+    import argparse
+
+    from scanmatch.cli import _match_options, add_option_flags
+    from scanmatch.options import COMMAND_DEFAULTS, PIPELINE_MATCH_DEFAULTS, MatchOptions
+
+    parser = argparse.ArgumentParser()
+    add_option_flags(parser, MatchOptions, "matcher options", COMMAND_DEFAULTS)
+    pipeline_on = PIPELINE_MATCH_DEFAULTS["refine_orientation"]
+    assert pipeline_on and not MatchOptions().refine_orientation
+    for given, command, pipeline in (([], False, True), (["--refine-orientation"], True, True),
+                                     (["--no-refine-orientation"], False, False)):
+        args = parser.parse_args(given)
+        assert _match_options(args).refine_orientation is command
+        assert _match_options(args, PIPELINE_MATCH_DEFAULTS).refine_orientation is pipeline
+    assert _match_options(parser.parse_args(["--no-assess"])).assess is False
+    assert _match_options(parser.parse_args(["--assess"])).assess is True
