@@ -45,7 +45,7 @@ from .mesh import (
 )
 from .options import MatchOptions
 from .orientation import orientation_operators
-from .parallel import SideJob, run_pair, shared_array, side_jobs_allowed
+from .parallel import SideJob, one_blas_thread, run_pair, shared_array, side_jobs_allowed
 from .solver import (
     OrientationTerm,
     SolverOptions,
@@ -425,6 +425,7 @@ def descriptor_radius(full: Mesh, options: MatchOptions, unit: float | None = No
 PART_AREA_BOUNDS = (1e-3, 10.0)
 
 
+@one_blas_thread
 def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None,
                   prepared_full: PreparedShape | None = None) -> MatchResult:
     """Dense map from a partial shape to a full shape (FSPM, part-to-full).
@@ -642,6 +643,7 @@ class MapJudge:
         return graph_distances(self.full_graph, match[self.sources if sources is None else sources])
 
 
+@one_blas_thread
 def refine_from_map(result: MatchResult, match: np.ndarray, opts: MatchOptions) -> np.ndarray:
     """The matcher's refinement rounds started from a point map (p,) instead of a solver candidate.
 
@@ -675,6 +677,7 @@ def _refined_from_map(partial: PreparedShape, full: PreparedShape, problem: Spec
         return corr.spectral_map(phi.evecs, psi.evecs, refined[0])[0], refined[0], int(iterations[0])
 
 
+@one_blas_thread
 def match_from_map(partial: Mesh, full: PreparedShape, start_map: np.ndarray,
                    options: MatchOptions) -> MatchResult:
     """A match warm-started from a point map instead of solver starts (tracking: the previous
@@ -836,6 +839,7 @@ def refinement_samples(partial: PreparedShape, opts: MatchOptions) -> np.ndarray
     return corr.farthest_point_sampling(partial.mesh.vertices, count)
 
 
+@one_blas_thread
 def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOptions) -> MatchResult:
     """The spectral part of the matcher: solve, refine, pick, map (no vertex-sized solve).
 

@@ -46,6 +46,7 @@ from .matching import (
 )
 from .options import MatchOptions
 from .orientation import orientation_operators
+from .parallel import one_blas_thread
 
 #: A method's solver: (partial, full, problem, opts) -> (candidate transforms, point map, re-solve, extra);
 #: ``extra`` may hold ``refinement`` (refine_rounds' keywords), ``zoom`` and ``pick``
@@ -218,6 +219,7 @@ def _pfm(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
 SOLVERS = {"jad": _jad, "fspm-p2p": _p2p, "pfm": _pfm}
 
 
+@one_blas_thread
 def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptions) -> MatchResult:
     """Match two prepared shapes with ``opts.method`` (any of :data:`~scanmatch.options.MATCH_METHODS`
     but ``fspm``).

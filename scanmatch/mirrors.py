@@ -46,6 +46,7 @@ from .matching import (
 )
 from .mesh import Mesh, vertex_normals
 from .options import MatchOptions
+from .parallel import one_blas_thread
 from .symmetry import symmetric_limbs
 from .turns import normal_agreement, resolve_turn_in_frame
 
@@ -77,6 +78,7 @@ class MirrorOutcome:
     judge: MapJudge | None = None
 
 
+@one_blas_thread
 def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
                    options: MatchOptions, judge: MapJudge | None = None,
                    shared_frame: bool = False, limb_swaps: bool = False) -> MirrorOutcome:
@@ -242,6 +244,7 @@ def settle_limb_swaps(match: np.ndarray, symmetry: np.ndarray, part_mesh: Mesh, 
     return best, figures
 
 
+@one_blas_thread
 def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: MatchOptions,
                  shared_frame: bool = False,
                  limb_swaps: bool = False) -> tuple[np.ndarray, dict, MapAssessment | None]:

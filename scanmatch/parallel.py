@@ -8,16 +8,20 @@ through :func:`shared_array` memory the child writes into (a SHOT field
 through the pipe would be pickled and copied, a cost of the same order as
 the work saved). Results are
 the same bits as running the function here.
+
+The matcher's entry points run on one BLAS thread (:func:`one_blas_thread`),
+so a map is the same bits on one core or many.
 """
 
 from __future__ import annotations
 
+import functools
 import mmap
 import multiprocessing as mp
 import os
 import signal
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -35,6 +39,27 @@ def usable_cpu_count() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):  # no affinity on this platform (macOS, Windows)
         return max(1, os.cpu_count() or 1)
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def one_blas_thread(fn: _F) -> _F:
+    """``fn`` run with BLAS limited to one thread.
+
+    The matcher's dense algebra is small (k ~ 50 to 200 columns): threads
+    gain nothing there, and they sum in another order than one thread does,
+    so the round-off, and through a solver's and a refinement's iterations the
+    map itself, would depend on how many cores the machine lets BLAS use.
+    """
+    @functools.wraps(fn)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return wrapped  # type: ignore[return-value]
 
 
 _BATCH_WORKER = False

@@ -96,3 +96,24 @@ def test_a_forked_child_knows_it_is_a_worker():
     assert not in_worker_process()
     assert SideJob("asking", in_worker_process).result() is True
     assert SideJob("deciding", side_jobs_allowed, 0).result() is False
+
+
+def test_the_matchers_entry_points_run_on_one_blas_thread():
+    """Threads would sum in another order than one thread does: a map would then depend on how many
+    cores BLAS may use (a TOPKIDS kid came out 7.4 on one core and 16.6 on two)."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from scanmatch.matching import match_from_map, match_partial, match_prepared, refine_from_map
+    from scanmatch.methods import match_baseline
+    from scanmatch.mirrors import finish_match, settle_mirrors
+    from scanmatch.parallel import one_blas_thread
+
+    @one_blas_thread
+    def blas_threads():
+        return {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"}
+
+    with threadpool_limits(limits=2, user_api="blas"):
+        assert blas_threads() <= {1}
+    for entry in (match_partial, match_prepared, match_from_map, refine_from_map, match_baseline,
+                  settle_mirrors, finish_match):
+        assert entry.__wrapped__ is not None, entry.__name__
