@@ -143,46 +143,32 @@ def mean_distortion(per_vertex: np.ndarray) -> float:
     return float(per_vertex[reached].mean()) if reached.any() else float("inf")
 
 
-def torn_edges(edges: np.ndarray, edge_lengths: np.ndarray, full_vertices: np.ndarray, full_edge_length: float,
-               match: np.ndarray) -> np.ndarray:
-    """Which part edges a map tears: their endpoints' images lie :data:`TEAR_STRETCH` times farther
-    apart than the edge is long (or than ``full_edge_length``, when that is longer).
+def torn_pieces(edges: np.ndarray, edge_lengths: np.ndarray, vertex_area: np.ndarray,
+                full_vertices: np.ndarray, full_edge_length: float, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pieces a map's tears cut the part into.
 
     Args:
         edges: (E, 2) int the part's edges.
         edge_lengths: (E,) float their lengths, in the full shape's units.
+        vertex_area: (p,) float the part's vertex areas (any scale).
         full_vertices: (n, 3) float the full shape's vertices.
         full_edge_length: a typical (median) edge length of the full shape.
         match: (p,) int full vertex per part vertex (-1: unmatched, never torn).
 
     Returns:
-        (E,) bool.
+        ``(labels, shares)``: labels (p,) int the piece of every part vertex
+        (edges torn by :data:`TEAR_STRETCH` removed); shares (k,) float each
+        piece's share of the part's area, the largest first (labels are
+        ranks into it).
     """
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     match = np.asarray(match)
+    n = len(match)
     a, b = match[edges[:, 0]], match[edges[:, 1]]
     matched = (a >= 0) & (b >= 0)
     jump = np.zeros(len(edges))
     jump[matched] = np.linalg.norm(full_vertices[a[matched]] - full_vertices[b[matched]], axis=1)
-    return jump > TEAR_STRETCH * np.maximum(edge_lengths, full_edge_length)
-
-
-def torn_pieces(edges: np.ndarray, vertex_area: np.ndarray, torn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The pieces a map's tears cut the part into.
-
-    Args:
-        edges: (E, 2) int the part's edges.
-        vertex_area: (p,) float the part's vertex areas (any scale).
-        torn: (E,) bool the edges the map tears (:func:`torn_edges`).
-
-    Returns:
-        ``(labels, shares)``: labels (p,) int the piece of every part vertex
-        (torn edges removed); shares (k,) float each piece's share of the
-        part's area, the largest first (labels are ranks into it).
-    """
-    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    n = len(vertex_area)
-    kept = edges[~np.asarray(torn, dtype=bool)]
+    kept = edges[jump <= TEAR_STRETCH * np.maximum(edge_lengths, full_edge_length)]
     graph = sp.coo_matrix((np.ones(len(kept)), (kept[:, 0], kept[:, 1])), shape=(n, n))
     _, labels = connected_components(graph, directed=False)
     area = np.bincount(labels, weights=vertex_area, minlength=labels.max(initial=-1) + 1)
@@ -193,37 +179,6 @@ def torn_pieces(edges: np.ndarray, vertex_area: np.ndarray, torn: np.ndarray) ->
     return rank[labels], area[order] / total if total > 0 else area[order]
 
 
-def glue_cut_edges(edges: np.ndarray, torn: np.ndarray, labels: np.ndarray, shares: np.ndarray) -> np.ndarray:
-    """The part's edges that remain when it is cut along the tears of a map that cut nothing off.
-
-    A topological merge (a hand glued to the hip, an arm fused with the
-    torso) joins on the scan what lies apart on the template, and a correct
-    map tears the bridge along a loop that cuts nothing off: the hand stays
-    joined to the body through its arm. Distances that run through such a
-    bridge are the merge's shortcuts; on the part cut there they run the
-    long way, as on the template. A tear that does cut a block off (a limb
-    laid on the wrong limb, a turned half) is no shortcut but the error
-    itself: its edges are kept, so distances still cross it and show it.
-    Pieces below :data:`TORN_PIECE_MIN_AREA` (a patch of the bridge mapped
-    on its own) are left cut off: joined back, they would carry the
-    shortcut across.
-
-    Args:
-        edges: (E, 2) int the part's edges.
-        torn: (E,) bool the edges the map tears (:func:`torn_edges`).
-        labels, shares: the :func:`torn_pieces` of the same tears.
-
-    Returns:
-        (E,) bool the edges kept.
-    """
-    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    torn = np.asarray(torn, dtype=bool)
-    first, second = labels[edges[:, 0]], labels[edges[:, 1]]
-    large = np.asarray(shares) >= TORN_PIECE_MIN_AREA
-    joins_blocks = (first != second) & large[first] & large[second]
-    return ~torn | joins_blocks
-
-
 def torn_area(shares: np.ndarray) -> float:
     """The share of the part's area that a map's tears cut off its largest piece, from the
     :func:`torn_pieces` shares (k,): the pieces of at least :data:`TORN_PIECE_MIN_AREA` after the first."""
@@ -232,8 +187,7 @@ def torn_area(shares: np.ndarray) -> float:
 
 
 def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np.ndarray, unit: float,
-               orientation_score: float | None = None, torn: float | None = None,
-               cut_part_distances: np.ndarray | None = None) -> MapAssessment:
+               orientation_score: float | None = None, torn: float | None = None) -> MapAssessment:
     """Confidence of a map from its geodesic distortion and its orientation score.
 
     Args:
@@ -244,32 +198,17 @@ def assess_map(part_distances: np.ndarray, full_distances: np.ndarray, match: np
         orientation_score: the map's orientation score in [-1, 1], or None
             when it cannot be computed (then only distortion is judged).
         torn: the map's :func:`torn_area`, or None when not measured.
-        cut_part_distances: (s, p) float the same sources' geodesics on the
-            part cut at the map's glue tears (:func:`glue_cut_edges`), or
-            None. The distortion is then the lower of the two readings: a
-            correct map of a merged scan agrees with the template once the
-            shortcuts are cut, while a map torn where the scan is whole only
-            gets detours (longer distances) from the cut, and agrees better
-            uncut.
 
     Returns:
         :class:`MapAssessment`.
     """
     per_vertex = vertex_distortion(part_distances, full_distances, match, unit)
     distortion = mean_distortion(per_vertex)
-    cut_at_glue = False
-    if cut_part_distances is not None:
-        cut_per_vertex = vertex_distortion(cut_part_distances, full_distances, match, unit)
-        cut_distortion = mean_distortion(cut_per_vertex)
-        if cut_distortion < distortion:
-            per_vertex, distortion, cut_at_glue = cut_per_vertex, cut_distortion, True
     confidence = np.clip(1.0 - np.nan_to_num(per_vertex, nan=DISTORTION_ZERO_CONFIDENCE)
                          / DISTORTION_ZERO_CONFIDENCE, 0.0, 1.0)
     low = float((confidence < 0.5).mean())
     score, reasons = judge_figures(distortion, low, orientation_score, torn)
     figures = {"distortion": round(distortion, 5), "low_confidence_fraction": round(low, 4)}
-    if cut_part_distances is not None:
-        figures["cut_at_glue"] = cut_at_glue
     if orientation_score is not None:
         figures["orientation_score"] = round(float(orientation_score), 4)
     if torn is not None:

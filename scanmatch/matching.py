@@ -563,39 +563,19 @@ class MapJudge:
 
     def __call__(self, match: np.ndarray) -> MapAssessment:
         """The assessment of one (p,) map."""
-        from .confidence import assess_map, glue_cut_edges, torn_area
-        from .mesh import edge_length_graph, graph_distances
+        from .confidence import assess_map
 
-        # The tear test and the cut at glue tears judge whole parts only: a smaller part's map
-        # tears around its own narrow necks on maps that are only partly wrong (docs/design.md,
-        # "Tears"), and a part with room to spare is not glued shut the way a whole scan is.
-        torn = cut_distances = None
-        if self.whole_part:
-            torn_mask = self.torn_edges(match)
-            labels, shares = self.torn_pieces(match, torn_mask)
-            torn = torn_area(shares)
-            kept = glue_cut_edges(self.part_edges, torn_mask, labels, shares)
-            if not kept.all():
-                mesh_p = self._meshes[0]
-                cut_graph = edge_length_graph(mesh_p.vertices, mesh_p.faces,
-                                              (self.part_edges[kept], self.part_edge_lengths[kept]))
-                cut_distances = graph_distances(cut_graph, self.sources)
+        # The tear test judges whole parts only: a smaller part's map tears around its own narrow
+        # necks on maps that are only partly wrong (docs/design.md, "Tears").
         return assess_map(self.part_distances, self._full_distances(match), match, self.unit,
-                          self.orientation(match), torn, cut_distances)
+                          self.orientation(match), self.torn_area(match) if self.whole_part else None)
 
-    def torn_edges(self, match: np.ndarray) -> np.ndarray:
-        """(E,) bool the part edges a (p,) map tears: :func:`~scanmatch.confidence.torn_edges`."""
-        from .confidence import torn_edges
-
-        return torn_edges(self.part_edges, self.part_edge_lengths, self._meshes[1].vertices,
-                          self.full_edge_length, match)
-
-    def torn_pieces(self, match: np.ndarray, torn: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The pieces the tears of a (p,) map cut the part into: :func:`~scanmatch.confidence.torn_pieces`
-        (``torn``: the map's :meth:`torn_edges`, when the caller has them)."""
+    def torn_pieces(self, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pieces the tears of a (p,) map cut the part into: :func:`~scanmatch.confidence.torn_pieces`."""
         from .confidence import torn_pieces
 
-        return torn_pieces(self.part_edges, self.part_vertex_area, self.torn_edges(match) if torn is None else torn)
+        return torn_pieces(self.part_edges, self.part_edge_lengths, self.part_vertex_area,
+                           self._meshes[1].vertices, self.full_edge_length, match)
 
     def torn_area(self, match: np.ndarray) -> float:
         """The share of the part a (p,) map's tears cut off: :func:`~scanmatch.confidence.torn_area`."""

@@ -123,7 +123,7 @@ def test_a_block_turned_against_the_rest_is_torn_off_and_flagged(body):
     waist. An arm laid on its twin is torn off too, but it is less than a limb's share of the area."""
     from scipy.spatial import cKDTree
 
-    from scanmatch.confidence import torn_area, torn_edges, torn_pieces
+    from scanmatch.confidence import torn_area, torn_pieces
     from scanmatch.mesh import unique_edges, vertex_areas
 
     mesh, symmetry = body[0], body[1]
@@ -133,7 +133,7 @@ def test_a_block_turned_against_the_rest_is_torn_off_and_flagged(body):
     area = vertex_areas(v, f)
 
     def torn(match):
-        labels, shares = torn_pieces(edges, area, torn_edges(edges, lengths, v, float(np.median(lengths)), match))
+        labels, shares = torn_pieces(edges, lengths, area, v, float(np.median(lengths)), match)
         assert labels.shape == (mesh.n_vertices,) and shares[0] == shares.max()
         return torn_area(shares)
 
@@ -152,53 +152,3 @@ def test_a_block_turned_against_the_rest_is_torn_off_and_flagged(body):
     assert 0.01 < torn(np.where(arm, symmetry, identity)) < TORN_AREA_FLAG
     # Unmatched vertices (-1) tear nothing.
     assert torn(np.where(arm, -1, identity)) == 0.0
-
-
-def test_distances_cut_at_glue_tears_forgive_a_merge_not_a_swapped_arm(body):
-    """Both hands glued to the hips by short bridge edges: the correct map tears the bridges, which
-    cut nothing off, so the part is cut there and its distances run the long way, as on the
-    template; the glued scan's correct map is then sure again. An arm laid on its twin is torn off
-    at the shoulder: those tears are kept, and the arm stays unsure with or without the glue."""
-    from scanmatch.confidence import glue_cut_edges, torn_edges, torn_pieces
-    from scanmatch.mesh import unique_edges, vertex_areas
-
-    mesh, symmetry, graph, sources = body
-    v, f = mesh.vertices, mesh.faces
-    unit = np.sqrt(surface_area(v, f))
-    hands = [int(np.argmax(v[:, 0])), int(np.argmin(v[:, 0]))]
-    hips = [int(np.argmin(np.linalg.norm(v - [side * 0.15, 0.85, 0.0], axis=1))) for side in (1, -1)]
-    mesh_edges = unique_edges(f)[0]
-    edges = np.vstack([mesh_edges, np.column_stack([hands, hips])])
-    lengths = np.r_[np.linalg.norm(v[mesh_edges[:, 0]] - v[mesh_edges[:, 1]], axis=1), 0.01, 0.01]
-    glued = edge_length_graph(v, f, (edges, lengths))
-    area = vertex_areas(v, f)
-    identity = np.arange(mesh.n_vertices)
-    arm = v[:, 0] > 0.35 * v[:, 0].max()
-
-    def assess(match):
-        torn = torn_edges(edges, lengths, v, float(np.median(lengths)), match)
-        kept = glue_cut_edges(edges, torn, *torn_pieces(edges, area, torn))
-        cut = graph_distances(edge_length_graph(v, f, (edges[kept], lengths[kept])), sources)
-        full = graph_distances(graph, match[sources])
-        uncut = assess_map(graph_distances(glued, sources), full, match, unit)
-        return uncut, assess_map(graph_distances(glued, sources), full, match, unit, cut_part_distances=cut), kept
-
-    uncut, result, kept = assess(identity)
-    assert (~kept).sum() == 2 and not kept[-2:].any()  # exactly the two bridges are cut
-    assert uncut.figures["low_confidence_fraction"] > 0.5
-    assert result.figures["cut_at_glue"] and result.figures["distortion"] < 1e-9 and not result.flagged
-    uncut, result, kept = assess(np.where(arm, symmetry, identity))
-    assert kept[:len(mesh_edges)].all()  # the shoulder's tears cut the arm off: none of them is cut
-    assert result.vertex_confidence[arm].mean() < 0.5
-
-
-def test_glue_cut_leaves_a_sliver_cut_off_and_keeps_tears_between_blocks():
-    """Pieces 0 and 1 are blocks, piece 2 a sliver: a tear inside block 0 is a shortcut (cut), the
-    tear between the two blocks is the map's error (kept), the sliver's tears are cut."""
-    from scanmatch.confidence import glue_cut_edges
-
-    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [0, 4]])
-    labels = np.array([0, 0, 1, 2, 0])
-    shares = np.array([0.6, 0.395, 0.005])
-    torn = np.array([True, True, True, True, False])
-    assert glue_cut_edges(edges, torn, labels, shares).tolist() == [False, True, False, False, True]
