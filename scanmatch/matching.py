@@ -651,10 +651,9 @@ def _refined_from_map(partial: PreparedShape, full: PreparedShape, problem: Spec
     phi, psi, samples = partial.basis, full.basis, problem.samples
     start = corr.procrustes_stiefel(psi.evecs[match[samples]], phi.evecs[samples, :problem.rank],
                                     np.ones(len(samples)))
-    with threadpool_limits(limits=1, user_api="blas"):
-        refined, iterations = _refine(phi, psi, problem.evals, start[None], problem.rank, samples, opts,
-                                      opts.refine_rounds, problem.orientation)
-        return corr.spectral_map(phi.evecs, psi.evecs, refined[0])[0], refined[0], int(iterations[0])
+    refined, iterations = _refine(phi, psi, problem.evals, start[None], problem.rank, samples, opts,
+                                  opts.refine_rounds, problem.orientation)
+    return corr.spectral_map(phi.evecs, psi.evecs, refined[0])[0], refined[0], int(iterations[0])
 
 
 @one_blas_thread
@@ -686,13 +685,11 @@ def match_from_map(partial: Mesh, full: PreparedShape, start_map: np.ndarray,
     unit = common_unit(full.mesh)
     with timed(timings, "prepare"):
         prepared_partial = prepare_shape(partial, opts, unit, descriptor_radius(full.mesh, opts, unit), timings)
-    with threadpool_limits(limits=1, user_api="blas"):
-        problem = spectral_problem(prepared_partial, full, opts, timings=timings)
+    problem = spectral_problem(prepared_partial, full, opts, timings=timings)
     with timed(timings, "refine"):
         match, Q, iterations = _refined_from_map(prepared_partial, full, problem, start_map, opts)
     # The same ZoomOut as a cold match's winner, so that a frame's warm and cold maps compare at one resolution.
-    with threadpool_limits(limits=1, user_api="blas"):
-        match, unzoomed, zoomed = _zoomed_winner(prepared_partial, full, opts, problem, match, timings)
+    match, unzoomed, zoomed = _zoomed_winner(prepared_partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=0, refine_iterations=iterations,
                        objective=float(objective(Q[None], problem.evals, problem.A[:problem.rank], problem.B,
@@ -830,19 +827,18 @@ def match_prepared(partial: PreparedShape, full: PreparedShape, options: MatchOp
     opts = options
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
-    with threadpool_limits(limits=1, user_api="blas"):
-        problem = spectral_problem(partial, full, opts, timings=timings)
-        seeds = list(range(opts.seed, opts.seed + opts.starts))
-        judge = CandidateJudge(partial, full, timings) if opts.pick == "distortion" else None
-        found = _all_candidates(partial, full, opts, problem, seeds, timings, judge)
-        if judge is not None:
-            judge.distortions(found.Qs)  # every candidate mapped and judged, each under its own stage
-        with timed(timings, "refine"):  # the pick compares refined candidates: part of refinement
-            objectives, best = _pick(partial, full, opts, problem, found.Qs, judge)
-        Q = found.Qs[best]
-        with timed(timings, "map"):  # the distortion pick has mapped every candidate already
-            match = final_map(partial, full, Q) if judge is None else judge.maps[best]
-        match, unzoomed, zoomed = _zoomed_winner(partial, full, opts, problem, match, timings)
+    problem = spectral_problem(partial, full, opts, timings=timings)
+    seeds = list(range(opts.seed, opts.seed + opts.starts))
+    judge = CandidateJudge(partial, full, timings) if opts.pick == "distortion" else None
+    found = _all_candidates(partial, full, opts, problem, seeds, timings, judge)
+    if judge is not None:
+        judge.distortions(found.Qs)  # every candidate mapped and judged, each under its own stage
+    with timed(timings, "refine"):  # the pick compares refined candidates: part of refinement
+        objectives, best = _pick(partial, full, opts, problem, found.Qs, judge)
+    Q = found.Qs[best]
+    with timed(timings, "map"):  # the distortion pick has mapped every candidate already
+        match = final_map(partial, full, Q) if judge is None else judge.maps[best]
+    match, unzoomed, zoomed = _zoomed_winner(partial, full, opts, problem, match, timings)
     timings["total"] = time.perf_counter() - t_start
     return MatchResult(map=match, Q=Q, k=opts.k, rank=problem.rank, iterations=found.solver_iterations,
                        refine_iterations=found.refine_iterations, objective=float(objectives[best]),

@@ -23,7 +23,6 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from . import baselines as bl
 from . import correspondence as corr
@@ -242,40 +241,39 @@ def match_baseline(partial: PreparedShape, full: PreparedShape, opts: MatchOptio
     phi, psi = partial.basis, full.basis
     extra: dict = {}
     unzoomed = None
-    with threadpool_limits(limits=1, user_api="blas"):
-        problem = spectral_problem(partial, full, plain)
-        if opts.method == "fmap":
-            k0 = min(bl.ZOOMOUT_START, opts.k)
-            with timed(timings, "solver"):
-                C0 = bl.fit_functional_map(problem.A[:k0], problem.B[:k0])
-                match, _ = bl.functional_map_matches(phi.evecs[:, :k0], psi.evecs[:, :k0], C0)
-            with timed(timings, "refine"):
-                C, match = bl.zoomout(phi.evecs, psi.evecs, phi.mass, match, k0, opts.k)
-            transform, rank = C, opts.k
-        else:
-            with timed(timings, "solver"):
-                transforms, point_map, resolve, extra = SOLVERS[opts.method](partial, full, problem, opts)
-            refinement = extra.pop("refinement", {})
-            with timed(timings, "refine"):
-                transforms = [refine_rounds(partial, full, problem, opts, transform, point_map, resolve,
-                                            **refinement) for transform in transforms]
-            with timed(timings, "map"):
-                maps = [point_map(transform, phi.evecs, psi.evecs)[0] for transform in transforms]
-            pick = extra.pop("pick", None)
-            best = 0
-            if pick is not None and len(transforms) > 1:
-                with timed(timings, "refine"):  # the pick counts as refinement, as fspm's does
-                    best, candidate_objectives, candidate_distortions = pick(transforms, maps)
-            transform, match = transforms[best], maps[best]
-            zoom = extra.pop("zoom", None)
-            if zoom is not None and opts.zoom_k > opts.k:
-                with timed(timings, "zoom"):
-                    fit = zoom(transform, match)
-                size = zoom_size(partial, full, opts, **fit)
-                if size > opts.k:
-                    unzoomed, match = match, zoomed_map(partial, full, opts, problem, match, timings, **fit)
-                extra["zoom_k"] = size if size > opts.k else 0
-            rank = extra.get("rank", problem.rank)
+    problem = spectral_problem(partial, full, plain)
+    if opts.method == "fmap":
+        k0 = min(bl.ZOOMOUT_START, opts.k)
+        with timed(timings, "solver"):
+            C0 = bl.fit_functional_map(problem.A[:k0], problem.B[:k0])
+            match, _ = bl.functional_map_matches(phi.evecs[:, :k0], psi.evecs[:, :k0], C0)
+        with timed(timings, "refine"):
+            C, match = bl.zoomout(phi.evecs, psi.evecs, phi.mass, match, k0, opts.k)
+        transform, rank = C, opts.k
+    else:
+        with timed(timings, "solver"):
+            transforms, point_map, resolve, extra = SOLVERS[opts.method](partial, full, problem, opts)
+        refinement = extra.pop("refinement", {})
+        with timed(timings, "refine"):
+            transforms = [refine_rounds(partial, full, problem, opts, transform, point_map, resolve,
+                                        **refinement) for transform in transforms]
+        with timed(timings, "map"):
+            maps = [point_map(transform, phi.evecs, psi.evecs)[0] for transform in transforms]
+        pick = extra.pop("pick", None)
+        best = 0
+        if pick is not None and len(transforms) > 1:
+            with timed(timings, "refine"):  # the pick counts as refinement, as fspm's does
+                best, candidate_objectives, candidate_distortions = pick(transforms, maps)
+        transform, match = transforms[best], maps[best]
+        zoom = extra.pop("zoom", None)
+        if zoom is not None and opts.zoom_k > opts.k:
+            with timed(timings, "zoom"):
+                fit = zoom(transform, match)
+            size = zoom_size(partial, full, opts, **fit)
+            if size > opts.k:
+                unzoomed, match = match, zoomed_map(partial, full, opts, problem, match, timings, **fit)
+            extra["zoom_k"] = size if size > opts.k else 0
+        rank = extra.get("rank", problem.rank)
     timings["total"] = time.perf_counter() - t_start
     Q = transform[1] if opts.method == "fspm-p2p" else transform[0] if opts.method == "pfm" else transform
     several = candidate_objectives is not None
