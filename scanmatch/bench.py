@@ -789,9 +789,13 @@ def scan_pairs(data: Path) -> list[Path]:
     return folders
 
 
-def scan_pair_runs(data: str | None, suite: str, out_dir: Path,
-                   overrides: list[str] | None) -> Iterator[tuple[Path, Path, dict]]:
+def scan_pair_runs(data: str | None, suite: str, out_dir: Path, overrides: list[str] | None,
+                   give_symmetry: bool = True) -> Iterator[tuple[Path, Path, dict]]:
     """Every pair folder of a scan benchmark through the scan pipeline: (pair folder, run folder, report).
+
+    ``give_symmetry`` False runs the pipeline without the pair's template symmetry, as most users run
+    it (the pipeline then detects its own); the report is then scored here with the true symmetry,
+    so its symmetric figures and mirror fraction are measured against the truth all the same.
 
     Raises:
         InputError: no ``data``, a bad pair folder, or a pair whose run failed (naming it).
@@ -802,14 +806,24 @@ def scan_pair_runs(data: str | None, suite: str, out_dir: Path,
         raise InputError(f"--data is required for {suite} (a folder made by python -m data_tools.faust_scans)")
     for folder in scan_pairs(Path(data)):
         run = out_dir / "runs" / folder.name
-        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()]
+        inputs = [f"inputs.{key}={folder / file}" for key, file in SCAN_PAIR_FILES.items()
+                  if give_symmetry or key != "template_symmetry"]
         (_, report, error), = run_pipeline("scan_to_template", run, overrides=[*inputs, *(overrides or [])])
         if error:
             raise InputError(f"{folder.name}: {error}")
+        if not give_symmetry:
+            from .export import score_scan_map
+
+            template = io.read_mesh(folder / SCAN_PAIR_FILES["template"])
+            symmetry = io.read_map(folder / SCAN_PAIR_FILES["template_symmetry"], n_expected=template.n_vertices,
+                                   n_target=template.n_vertices)
+            report["evaluation"] = score_scan_map(run / "scan_to_template.map",
+                                                  folder / SCAN_PAIR_FILES["scan_ground_truth"], template, symmetry)
         yield folder, run, report
 
 
-def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = None) -> int:
+def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = None,
+                    give_symmetry: bool = True) -> int:
     """Every scan pair of a benchmark folder through the whole scan pipeline, scored.
 
     ``data`` holds one folder per pair with :data:`SCAN_PAIR_FILES` (made
@@ -820,11 +834,12 @@ def run_faust_scans(data: str | None, out: str, overrides: list[str] | None = No
     pairs came out flipped, and the mirror fraction (scored points closer to
     the mirrored ground truth than to the direct one). When the reports carry
     the matcher's confidence, its flag is checked against the pairs whose
-    direct error exceeds :data:`FAILED_ERROR_X100`.
+    direct error exceeds :data:`FAILED_ERROR_X100`. ``give_symmetry`` False: the pipeline gets no
+    template symmetry and detects its own (:func:`scan_pair_runs`).
     """
     out_dir = Path(out)
     rows = []
-    for folder, _, report in scan_pair_runs(data, "faust-scans", out_dir, overrides):
+    for folder, _, report in scan_pair_runs(data, "faust-scans", out_dir, overrides, give_symmetry):
         name = folder.name
         ev_ = report["evaluation"]
         row = {"pair": name, "scan_points": report["stages"]["load"]["points"], "seconds": report["seconds"],

@@ -207,6 +207,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .errors import InputError
 
         raise InputError("--remesh is for shrec16-partial without --methods")
+    if args.symmetry != "given" and args.suite != "faust-scans":
+        from .errors import InputError
+
+        raise InputError("--symmetry is for faust-scans")
     if args.suite == "shrec16-partial" and args.methods:
         from .comparison import compare_methods, parse_methods, shrec16_scored_pairs
 
@@ -232,7 +236,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "scaling":
         return bench.run_scaling(args.out, data=args.data, repeats=args.repeats)
     if args.suite == "faust-scans":
-        return bench.run_faust_scans(args.data, args.out, overrides=args.set)
+        return bench.run_faust_scans(args.data, args.out, overrides=args.set,
+                                     give_symmetry=args.symmetry == "given")
     if args.suite == "speed":
         return bench.run_speed(args.data, args.out, repeats=args.repeats)
     if args.suite == "texture":
@@ -477,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "of their vertices (another triangulation of the same surfaces), scored on the originals")
     b.add_argument("--pose-seed", type=int, default=0,
                    help="seed of the rigid motion applied to partial shapes (shrec16-partial, shrec16-topology)")
+    b.add_argument("--symmetry", choices=["given", "detected"], default="given",
+                   help="faust-scans: give the pipeline each pair's template symmetry (given), or let it detect "
+                        "its own as it does for a user without one (detected; scored with the true one)")
     b.add_argument("--repeats", type=int, default=5, help="repeats for timing suites (median reported)")
     b.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
                    help="faust-scans, texture, batch: pipeline overrides (as in `scanmatch run`)")

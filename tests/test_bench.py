@@ -123,20 +123,64 @@ def test_write_rows_csv_header_holds_optional_columns(tmp_path):
     assert rows == [{"a": "1", "flagged": ""}, {"a": "2", "flagged": "True"}]
 
 
-def test_score_scan_map_mirror_fraction(tmp_path):
+def _grid_scan_pair(folder) -> tuple[Mesh, np.ndarray, np.ndarray]:
+    """A scan pair folder (the files of ``bench.SCAN_PAIR_FILES``) on the grid: the scan is the grid's
+    vertices, ground truth the identity. Returns the grid, its mirror map and a map whose rightmost
+    column lies on its mirror (4 of the 19 scored points) and whose first point is discarded."""
     grid, mirror = _grid(5, 4)
+    folder.mkdir(parents=True, exist_ok=True)
     truth = np.arange(grid.n_vertices)
-    pred = np.where(grid.vertices[:, 0] > 1, mirror, truth)  # the rightmost column maps to its mirror
-    pred[0] = -1  # a discarded point: not scored
+    pred = np.where(grid.vertices[:, 0] > 1, mirror, truth)
+    pred[0] = -1
     # Ground truth as weight 1 on a corner of one incident face, as data_tools.faust_scans writes it.
     face = np.array([np.flatnonzero((grid.faces == v).any(axis=1))[0] for v in truth])
     bary = (grid.faces[face] == truth[:, None]).astype(float)
+    (folder / "scan.gt.txt").write_text("".join(f"{f} {b[0]} {b[1]} {b[2]}\n" for f, b in zip(face, bary)))
+    io.write_mesh(folder / "template.ply", grid)
+    io.write_mesh(folder / "scan.ply", grid)
+    io.write_map(folder / "template_symmetry.map", mirror)
+    return grid, mirror, pred
+
+
+def test_score_scan_map_mirror_fraction(tmp_path):
+    grid, mirror, pred = _grid_scan_pair(tmp_path)
     io.write_map(tmp_path / "scan.map", pred)
-    (tmp_path / "scan.gt.txt").write_text("".join(f"{f} {b[0]} {b[1]} {b[2]}\n" for f, b in zip(face, bary)))
     result = score_scan_map(tmp_path / "scan.map", tmp_path / "scan.gt.txt", grid, mirror)
     assert result["points_scored"] == 19 and not result["flipped"]
     assert result["mirror_fraction"] == pytest.approx(4 / 19, abs=1e-4)  # 1 column x 4 rows of 19 points
     assert "mirror_fraction" not in score_scan_map(tmp_path / "scan.map", tmp_path / "scan.gt.txt", grid, None)
+
+
+@pytest.mark.parametrize("give_symmetry", [True, False])
+def test_scan_pair_runs_detected_symmetry_is_scored_with_the_true_one(tmp_path, monkeypatch, give_symmetry):
+    import scanmatch.pipeline
+    from scanmatch.bench import scan_pair_runs
+
+    _, _, pred = _grid_scan_pair(tmp_path / "data" / "pair")
+    seen = []
+
+    def fake_pipeline(name, run, overrides):
+        # What the pipeline reports without a given symmetry: no symmetric figures.
+        seen.append(overrides)
+        run.mkdir(parents=True)
+        io.write_map(run / "scan_to_template.map", pred)
+        return [(None, {"evaluation": {"error_direct_x100": 1.0}}, None)]
+
+    monkeypatch.setattr(scanmatch.pipeline, "run_pipeline", fake_pipeline)
+    (_, _, report), = scan_pair_runs(str(tmp_path / "data"), "faust-scans", tmp_path / "out", None, give_symmetry)
+    given = any(item.startswith("inputs.template_symmetry=") for item in seen[0])
+    assert given == give_symmetry
+    if give_symmetry:  # the pipeline's own evaluation stands
+        assert report["evaluation"] == {"error_direct_x100": 1.0}
+    else:  # scored here, against the true mirror map the pipeline was not given
+        assert report["evaluation"]["mirror_fraction"] == pytest.approx(4 / 19, abs=1e-4)
+        assert report["evaluation"]["points_scored"] == 19
+
+
+def test_bench_symmetry_is_for_faust_scans(capsys):
+    assert main(["bench", "shrec16-topology", "--data", "x", "--out", "y", "--symmetry", "detected"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--symmetry is for faust-scans" in err
 
 
 def test_inter_subject_pairs_differ_in_person_and_are_reproducible():
