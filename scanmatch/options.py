@@ -244,6 +244,9 @@ class OnScanOptions:
                                     "template vertices placed nearest to a scan vertex): fills the template regions "
                                     "a many-to-one map leaves without matches although the scan covers them "
                                     "(0 = never)", ge=0)
+    read_back: bool = option(True, "the map delivered is read back from the placed template: each scan vertex "
+                                   "takes the nearest visible placed template vertex that faces its way (the smooth "
+                                   "placement averages out the matcher's local slips); false: the matcher's own map")
 
 
 @dataclass

@@ -558,10 +558,11 @@ class ScanMatch:
 
     Attributes:
         mesh: the cleaned, reconstructed and remeshed scan (v vertices).
-        mesh_map: (v,) int64, the template vertex of each mesh vertex.
+        mesh_map: (v,) int64, the template vertex of each mesh vertex (read back from the template
+            placed on the scan unless ``on_scan.read_back`` is off, as ``scanmatch run`` delivers it).
         scan_map: (p,) int64, the template vertex of each input point, -1 for
             a point discarded as an outlier.
-        report: per-stage figures (the ``stages`` part of ``report.json``).
+        report: per-stage figures (the ``stages`` part of ``report.json``, ``template_on_scan`` included).
         confidence: (v,) float in [0, 1] per mesh vertex, how sure its match
             is (None with ``match.assess`` off).
     """
@@ -690,9 +691,27 @@ def match_scan(points: np.ndarray, template: Mesh, *, faces: np.ndarray | None =
     clean, mesh, matched = _scan_stages(cfg, load, "", template, template_symmetry, "", stage)
     from .export import scan_point_map
 
-    scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, matched["map"])
+    _, mesh_map, figures["template_on_scan"] = _placed_and_read_back(cfg, mesh, template, matched)
+    scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, mesh_map)
     figures["warnings"] = scan_warnings(figures)
-    return ScanMatch(mesh, matched["map"], scan_map, figures, matched.get("confidence"))
+    return ScanMatch(mesh, mesh_map, scan_map, figures, matched.get("confidence"))
+
+
+def _placed_and_read_back(cfg: PipelineConfig, mesh: Mesh, template: Mesh,
+                          matched: dict) -> tuple[TemplateOnScan, np.ndarray, dict]:
+    """The template placed on the scan mesh from the match, the (v,) map delivered (read back from
+    the placement, or the matcher's with ``on_scan.read_back`` off) and the placement's figures."""
+    from .tracking import read_back_map, template_on_scan
+
+    matcher_map = matched["map"]
+    on_scan = template_on_scan(mesh.vertices, mesh.faces, matcher_map, template.vertices, template.faces,
+                               matched.get("confidence"), **cfg.on_scan.model_dump(exclude={"read_back"}))
+    figures = on_scan.report()
+    if not cfg.on_scan.read_back:
+        return on_scan, matcher_map, figures
+    delivered = read_back_map(mesh.vertices, mesh.faces, on_scan, template.faces, matcher_map)
+    figures["read_back_changed_fraction"] = round(float((delivered != matcher_map).mean()), 4)
+    return on_scan, delivered, figures
 
 
 @dataclass
@@ -746,8 +765,9 @@ class ScanOutputs:
     """What one finished scan hands to a caller beyond its report (a sequence's next frame).
 
     Attributes:
-        mesh: the scan mesh (v vertices); map: (v,) int64 its template vertices;
-        confidence: (v,) float or None; on_scan: the template on the scan.
+        mesh: the scan mesh (v vertices); map: (v,) int64 its template vertices (the map delivered:
+        read back from ``on_scan`` unless ``on_scan.read_back`` is false); confidence: (v,) float or
+        None, the matcher's; on_scan: the template on the scan.
     """
 
     mesh: Mesh
@@ -766,8 +786,6 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
                      matcher_key: str = "") -> tuple[dict, ScanOutputs]:
     """:func:`run_scan`, also returning the scan's arrays; ``context``: the template read once
     (a sequence), ``matcher``/``matcher_key``: the match stage's replacement (see :func:`_scan_stages`)."""
-    from .tracking import template_on_scan
-
     cfg, out = job.config, job.out
     out.mkdir(parents=True, exist_ok=True)
     store = StageStore(out)
@@ -835,11 +853,10 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
     mesh_map = matched["map"]  # the match's work (or its loading) is done here, not inside the export's time
     t0, cpu0 = time.perf_counter(), time.process_time()
     # Before the export: its contact sheet shows the template's coverage from this file.
-    on_scan = template_on_scan(mesh.vertices, mesh.faces, mesh_map, template.vertices, template.faces,
-                               matched.get("confidence"), **cfg.on_scan.model_dump())
+    on_scan, mesh_map, on_scan_figures = _placed_and_read_back(cfg, mesh, template, matched)
     io.write_npz(out / "template_on_scan.npz", on_scan.arrays())
     on_scan_record = StageRecord("template_on_scan", "", False, time.perf_counter() - t0,
-                                 {**on_scan.report(), "cpu_seconds": round(time.process_time() - cpu0, 3)})
+                                 {**on_scan_figures, "cpu_seconds": round(time.process_time() - cpu0, 3)})
 
     if progress:
         progress("export")
@@ -881,7 +898,7 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
 
     report["cache_bytes"] = stage_bytes(out)
     io.write_json(out / "report.json", report)
-    return report, ScanOutputs(mesh, matched["map"], matched.get("confidence"), on_scan)
+    return report, ScanOutputs(mesh, mesh_map, matched.get("confidence"), on_scan)
 
 
 class _LazyArrays(Mapping):

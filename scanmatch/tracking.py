@@ -22,6 +22,13 @@ template vertices placed nearest to some scan vertex; a few rounds of
 non-rigid ICP, point to surface), which leave no such holes where the scan
 is.
 
+:func:`read_back_map` reads a scan-to-template map back from the placed
+template: each scan vertex takes the nearest visible placed template vertex
+that faces its way. The placement is a smooth deformation fitted to the
+whole map at once, so where the matcher's map slips locally (a patch slid
+across the midline, a clump of stray matches) the placed template does not
+follow it, and the map read back from it is the smoother, more accurate one.
+
 A template vertex is *visible* when inlier correspondences land within a
 few scan edge lengths of it on the template (the scan covers that part of
 the body) and its displaced position lies on the scan's surface rather
@@ -82,6 +89,53 @@ class TemplateOnScan:
                 "inlier_fraction": round(self.inlier_fraction, 4),
                 "mean_visible_confidence": round(float(self.confidence[self.visible].mean()), 4)
                 if self.visible.any() else 0.0}
+
+
+#: A scan vertex reads its template vertex back only from a placed template vertex whose surface faces
+#: its way (cosine of the two normals above this): where two sheets of the placed template touch (a
+#: hand glued to the hip, the thighs pressed together), the nearest placed vertex may lie on the other
+#: sheet, which faces the other way.
+READ_BACK_NORMAL_AGREEMENT = 0.5
+#: ... looked for among this many nearest visible placed template vertices (else the map's own match).
+READ_BACK_CANDIDATES = 16
+
+
+def read_back_map(scan_vertices: np.ndarray, scan_faces: np.ndarray, placement: TemplateOnScan,
+                  template_faces: np.ndarray, scan_map: np.ndarray) -> np.ndarray:
+    """The scan-to-template map read back from the template placed on the scan.
+
+    Each scan vertex takes, of its :data:`READ_BACK_CANDIDATES` nearest visible placed template
+    vertices (nearest first), the first whose placed normal agrees with its own by
+    :data:`READ_BACK_NORMAL_AGREEMENT`; a vertex with none such (or with no visible template vertex
+    at all) keeps its match in ``scan_map``.
+
+    Args:
+        scan_vertices: (v, 3) float and scan_faces: (f, 3) int the scan mesh.
+        placement: :func:`template_on_scan` of this scan.
+        template_faces: (F, 3) int the template's faces (for the placed template's normals).
+        scan_map: (v,) int the map the placement was fitted to.
+
+    Returns:
+        (v,) int64 template vertex per scan vertex.
+    """
+    from scipy.spatial import cKDTree
+
+    from .mesh import vertex_normals
+
+    scan_vertices = np.asarray(scan_vertices, dtype=np.float64)
+    fallback = np.asarray(scan_map, dtype=np.int64)
+    visible = np.flatnonzero(placement.visible)
+    if len(visible) == 0:
+        return fallback.copy()
+    count = min(READ_BACK_CANDIDATES, len(visible))
+    placed = placement.positions.astype(np.float64)
+    _, nearest = cKDTree(placed[visible]).query(scan_vertices, k=count)
+    candidates = visible[nearest.reshape(len(scan_vertices), count)]
+    placed_normals = vertex_normals(placed, template_faces)
+    agreement = np.einsum("vkc,vc->vk", placed_normals[candidates], vertex_normals(scan_vertices, scan_faces))
+    facing = agreement > READ_BACK_NORMAL_AGREEMENT
+    first = np.argmax(facing, axis=1)
+    return np.where(facing.any(axis=1), candidates[np.arange(len(candidates)), first], fallback).astype(np.int64)
 
 
 def closest_points(vertices: np.ndarray, faces: np.ndarray,

@@ -169,7 +169,7 @@ def test_in_memory_entry_gives_the_runs_maps(finished_run, scan_inputs):
     assert np.array_equal(result.scan_map, io.read_map(finished_run / "scan_to_template.map"))
     assert result.mesh.n_vertices == io.read_mesh(finished_run / "mesh.ply").n_vertices
     assert set(result.report) == {"template_symmetry", "clean", "normals", "reconstruct", "remesh", "match",
-                                  "warnings"}
+                                  "template_on_scan", "warnings"}
 
 
 @pytest.mark.parametrize("points, message", [

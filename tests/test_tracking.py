@@ -8,7 +8,15 @@ from data_tools.shapes import bumpy_sphere, subdivide
 from scanmatch.errors import InputError
 from scanmatch.mesh import Mesh, mean_edge_length, submesh
 from scanmatch.pointcache import PointCacheWriter, read_pc2
-from scanmatch.tracking import TemporalConsistency, carry_map, closest_points, nearest_inverse, template_on_scan
+from scanmatch.tracking import (
+    TemplateOnScan,
+    TemporalConsistency,
+    carry_map,
+    closest_points,
+    nearest_inverse,
+    read_back_map,
+    template_on_scan,
+)
 
 
 def _rotation(degrees: float) -> np.ndarray:
@@ -91,6 +99,56 @@ def test_a_region_the_map_misses_is_placed_by_the_closest_point_rounds(half_scan
     # Where the scan does not reach (the lower part of the sphere), nothing became visible.
     assert (rounds.visible & ~half_scan["covered"]).sum() <= (alone.visible & ~half_scan["covered"]).sum() + \
         0.01 * T.n_vertices
+
+
+def test_the_map_read_back_from_the_placement_mends_the_corrupted_matches(half_scan):
+    from scipy.spatial import cKDTree
+
+    T, scan, edge = half_scan["template"], half_scan["scan"], half_scan["edge"]
+    _, true_map = cKDTree(T.vertices).query((scan.vertices - np.array([0.5, -0.2, 0.1])) @ _rotation(30.0))
+    placed = template_on_scan(scan.vertices, scan.faces, half_scan["map"], T.vertices, T.faces)
+    read = read_back_map(scan.vertices, scan.faces, placed, T.faces, half_scan["map"])
+    assert read.shape == (scan.n_vertices,) and read.dtype == np.int64
+
+    def off(m):  # template-space distance of each match from the nearest-vertex truth, in edge lengths
+        return np.linalg.norm(T.vertices[m] - T.vertices[true_map], axis=1) / edge
+
+    corrupted = off(half_scan["map"]) > 3  # the fixture's 5 % random matches, nearly all far off
+    assert 0.04 < corrupted.mean() < 0.05
+    assert (off(read)[corrupted] < 1.5).mean() > 0.95  # read back: next to the truth
+    assert off(read).mean() < 0.7 * off(half_scan["map"]).mean()
+    # The right matches stay within a ring: a scan vertex between two template vertices may take either.
+    assert np.quantile(off(read)[~corrupted], 0.95) < 1.5
+    # Without any visible placed vertex the map is kept as it is.
+    hidden = TemplateOnScan(placed.positions, np.zeros(T.n_vertices, bool), placed.face, placed.barycentric,
+                            placed.confidence, placed.inlier_fraction)
+    np.testing.assert_array_equal(read_back_map(scan.vertices, scan.faces, hidden, T.faces, half_scan["map"]),
+                                  half_scan["map"])
+
+
+def _plate(z: float, flip: bool = False, nx: int = 6) -> Mesh:
+    """A flat square grid at height z, facing +z (or -z when flipped), spacing 1."""
+    x, y = np.meshgrid(np.arange(nx, dtype=float), np.arange(nx, dtype=float), indexing="ij")
+    vertices = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)])
+    idx = np.arange(nx * nx).reshape(nx, nx)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.vstack([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    return Mesh(vertices, faces[:, ::-1] if flip else faces)
+
+
+def test_read_back_skips_a_placed_sheet_that_faces_the_other_way():
+    """Two sheets of the placed template pressed together (a hand on the hip): the scan surface facing
+    up lies nearer to the sheet above it, which faces down; its matches come from the sheet below."""
+    from scipy.spatial import cKDTree
+
+    below, above, scan = _plate(0.0), _plate(1.0, flip=True), _plate(0.6)
+    n = below.n_vertices
+    template = Mesh(np.vstack([below.vertices, above.vertices]), np.vstack([below.faces, above.faces + n]))
+    placed = TemplateOnScan(template.vertices.astype(np.float32), np.ones(2 * n, bool), np.zeros(2 * n, np.int64),
+                            np.zeros((2 * n, 3), np.float32), np.ones(2 * n, np.float32), 1.0)
+    assert (cKDTree(template.vertices).query(scan.vertices)[1] >= n).all()  # nearest: the sheet above
+    read = read_back_map(scan.vertices, scan.faces, placed, template.faces, np.full(n, -1))
+    np.testing.assert_array_equal(read, np.arange(n))  # the sheet below, vertex under vertex
 
 
 def test_closest_points_on_a_triangle():
