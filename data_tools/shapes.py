@@ -10,6 +10,19 @@ import numpy as np
 from scanmatch.mesh import random_rigid_motion, split_faces, subdivide  # noqa: F401 (re-exported)
 
 
+def flat_grid(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """A flat grid of nx by ny vertices at unit spacing in the plane z = 0, facing +z.
+
+    Vertex (i, j) sits at (i, j, 0) with index ``i * ny + j``; each grid square is split into two
+    triangles along its diagonal from (i, j) to (i + 1, j + 1).
+    """
+    x, y = np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float), indexing="ij")
+    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    return vertices, np.vstack([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+
+
 def icosphere(subdivisions: int = 3, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Geodesic sphere: an icosahedron split ``subdivisions`` times, projected."""
     t = (1.0 + 5 ** 0.5) / 2.0

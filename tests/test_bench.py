@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from data_tools.faust_scans import default_pairs, inter_subject_pairs
-from data_tools.shapes import ridged_sphere
+from data_tools.shapes import flat_grid, ridged_sphere
 from scanmatch import io
 from scanmatch.bench import (
     flag_precision_recall,
@@ -28,12 +28,9 @@ from scanmatch.mesh import Mesh, submesh, surface_area
 
 def _grid(nx: int = 5, ny: int = 4) -> tuple[Mesh, np.ndarray]:
     """A flat grid symmetric about x = 0 and its mirror map (column c <-> nx - 1 - c)."""
-    x, y = np.meshgrid(np.arange(nx) - (nx - 1) / 2, np.arange(ny), indexing="ij")
-    vertices = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)]).astype(float)
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    quads = [(idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]) for i in range(nx - 1) for j in range(ny - 1)]
-    faces = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
-    mirror = idx[::-1, :].ravel()  # vertex (i, j) -> (nx - 1 - i, j)
+    vertices, faces = flat_grid(nx, ny)
+    vertices[:, 0] -= (nx - 1) / 2
+    mirror = np.arange(nx * ny).reshape(nx, ny)[::-1, :].ravel()  # vertex (i, j) -> (nx - 1 - i, j)
     return Mesh(vertices, faces), mirror
 
 

@@ -4,7 +4,7 @@ shapes with known answers."""
 import numpy as np
 import pytest
 
-from data_tools.shapes import bumpy_sphere, subdivide
+from data_tools.shapes import bumpy_sphere, flat_grid, subdivide
 from scanmatch.errors import InputError
 from scanmatch.mesh import Mesh, mean_edge_length, submesh
 from scanmatch.pointcache import PointCacheWriter, read_pc2
@@ -128,11 +128,8 @@ def test_the_map_read_back_from_the_placement_mends_the_corrupted_matches(half_s
 
 def _plate(z: float, flip: bool = False, nx: int = 6) -> Mesh:
     """A flat square grid at height z, facing +z (or -z when flipped), spacing 1."""
-    x, y = np.meshgrid(np.arange(nx, dtype=float), np.arange(nx, dtype=float), indexing="ij")
-    vertices = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)])
-    idx = np.arange(nx * nx).reshape(nx, nx)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    faces = np.vstack([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    vertices, faces = flat_grid(nx, nx)
+    vertices[:, 2] = z
     return Mesh(vertices, faces[:, ::-1] if flip else faces)
 
 
