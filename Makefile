@@ -21,9 +21,10 @@ $(STAMP): pyproject.toml constraints.txt
 demo: $(STAMP)
 	$(PY) -m data_tools.demo
 
-# The linter runs first: code that does not pass it does not pass the tests.
+# The linter runs first: code that does not pass it does not pass the tests. Two pytest workers,
+# one test file each (a file's fixtures are built once): most tests run on one core, and CI has two.
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check scanmatch data_tools tests
