@@ -488,7 +488,7 @@ def match_partial(partial: Mesh, full: Mesh, options: MatchOptions | None = None
     result.partial, result.full = prepared_partial, prepared_full
     if opts.assess:
         with timed(timings, "confidence"):
-            judge = result.judge or MapJudge(prepared_partial, prepared_full)
+            judge = result.judge or MapJudge(prepared_partial.mesh, prepared_full.mesh)
             if opts.method == "fspm":  # a final answer: a torn map gives way as in the pipeline
                 _, figures, replacement = untorn_alternative(result, result.map, {}, opts, judge)
                 result = replacement or result
@@ -510,7 +510,7 @@ WHOLE_PART_AREA = 0.9
 
 
 class MapJudge:
-    """Assesses maps between two prepared shapes (see :mod:`scanmatch.confidence`).
+    """Assesses maps between two meshes (see :mod:`scanmatch.confidence`).
 
     What does not depend on the map is built once: the part's sources and
     their distances, the full shape's edge graph, the orientation test's
@@ -520,13 +520,12 @@ class MapJudge:
     which would make correct maps look distorted.
     """
 
-    def __init__(self, partial: PreparedShape, full: PreparedShape,
-                 orientation: Callable[[np.ndarray], float] | None = None) -> None:
-        """``orientation``: the shapes' :func:`~scanmatch.correspondence.orientation_scorer` when
-        the caller has one already."""
+    def __init__(self, mesh_p: Mesh, mesh_f: Mesh, orientation: Callable[[np.ndarray], float] | None = None) -> None:
+        """``mesh_p``, ``mesh_f``: the part and the full shape (a map sends the part's vertices to the
+        full shape's); ``orientation``: their :func:`~scanmatch.correspondence.orientation_scorer`
+        when the caller has one already."""
         from .mesh import edge_length_graph, edge_lengths, graph_distances
 
-        mesh_p, mesh_f = partial.mesh, full.mesh
         self.sources = corr.farthest_point_sampling(mesh_p.vertices, min(CONFIDENCE_SOURCES, mesh_p.n_vertices))
         # Kept: a distortion restricted to part of the part (``within``) takes sources of its own.
         # The edges serve the distances and the tear test (:func:`~scanmatch.confidence.torn_pieces`).
@@ -698,9 +697,9 @@ def match_from_map(partial: Mesh, full: PreparedShape, start_map: np.ndarray,
                        details={"zoom_k": zoomed}, unzoomed_map=unzoomed)
 
 
-def assess_match(partial: PreparedShape, full: PreparedShape, match: np.ndarray,
+def assess_match(partial: Mesh, full: Mesh, match: np.ndarray,
                  orientation: Callable[[np.ndarray], float] | None = None) -> MapAssessment:
-    """How sure the map ``match`` (p,) of ``partial`` onto ``full`` is (see :class:`MapJudge`)."""
+    """How sure the map ``match`` (p,) of ``partial``'s vertices onto ``full``'s is (see :class:`MapJudge`)."""
     return MapJudge(partial, full, orientation)(match)
 
 
@@ -1141,7 +1140,7 @@ class CandidateJudge:
 
     def __init__(self, partial: PreparedShape, full: PreparedShape, timings: dict[str, float]) -> None:
         self.partial, self.full, self.timings = partial, full, timings
-        self.judge = MapJudge(partial, full)
+        self.judge = MapJudge(partial.mesh, full.mesh)
         self.maps: list[np.ndarray] = []      # (p,) int64 per candidate judged so far
         self._distortions: list[float] = []
 

@@ -153,7 +153,7 @@ def _p2p(partial: PreparedShape, full: PreparedShape, problem: SpectralProblem, 
                                                          opts.mu) for P, Q in PQs])
         distortions, images = None, None
         if opts.pick == "distortion":
-            judge = MapJudge(partial, full)
+            judge = MapJudge(partial.mesh, full.mesh)
             every = np.arange(partial.mesh.n_vertices)
             distortions = np.array([judge.distortion(match, trusted(PQ, every, match))
                                     for PQ, match in zip(PQs, maps)])

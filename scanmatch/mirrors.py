@@ -109,7 +109,7 @@ def settle_mirrors(result: MatchResult, match: np.ndarray, symmetry: np.ndarray,
     # the matcher's geodesic solvers are reused.
     part_d, sources = part_geodesics(result.partial, SWAP_REPAIR_SOURCES)
     full_solver = geodesic_solver(result.full)
-    judge = judge or MapJudge(result.partial, result.full)
+    judge = judge or MapJudge(part_mesh, full_mesh)
     score = judge.orientation
     unit = common_unit(full_mesh)
 
@@ -265,7 +265,7 @@ def finish_match(result: MatchResult, symmetry: np.ndarray | None, options: Matc
         raise ValueError("finish_match: the result was solved on working copies (pass a prepared template, as "
                          "the pipeline does, or match with working_copies off)")
     # The distortion pick's judge when the solver built one: its distances are the same.
-    judge = result.judge or MapJudge(result.partial, result.full)
+    judge = result.judge or MapJudge(result.partial.mesh, result.full.mesh)
 
     def settled(result: MatchResult) -> tuple[np.ndarray, dict]:
         match, figures = result.map, {}

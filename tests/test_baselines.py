@@ -306,8 +306,6 @@ def test_compare_methods_writes_both_figures_and_the_direct_error(bumpy, tmp_pat
 
 
 def test_part_to_part_pick_judges_maps_on_the_overlap_only(bumpy):
-    from types import SimpleNamespace
-
     from scanmatch import correspondence as corr
     from scanmatch.matching import MapJudge
 
@@ -318,7 +316,7 @@ def test_part_to_part_pick_judges_maps_on_the_overlap_only(bumpy):
     truth = np.array([lookup.get(tuple(p), 0) for p in part_a.vertices])
     # The true map on the overlap, every other vertex of A sent to one vertex of B (a part-to-part
     # map's arbitrary matches): distorted as a whole, not where it is meaningful.
-    judge = MapJudge(SimpleNamespace(mesh=part_a), SimpleNamespace(mesh=part_b))  # it reads the meshes only
+    judge = MapJudge(part_a, part_b)
     assert judge.distortion(truth, within=on_b) < 0.2 * judge.distortion(truth)
     assert judge.distortion(truth, within=np.zeros_like(on_b)) == float("inf")
 

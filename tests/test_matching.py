@@ -246,7 +246,7 @@ def test_distortion_pick_takes_the_least_distorted_map(bumpy, bumpy_part):
 
     opts = MatchOptions(**{**FAST, "starts": 3, "agreement": 0, "zoom_k": 0})  # the winner's own map
     res = match_partial(bumpy_part, bumpy, opts)
-    judge = MapJudge(res.partial, res.full)
+    judge = MapJudge(res.partial.mesh, res.full.mesh)
     distortions = [judge.distortion(final_map(res.partial, res.full, Q)) for Q in res.candidates]
     np.testing.assert_allclose(res.candidate_distortions, distortions)
     assert res.chosen == int(np.argmin(distortions))

@@ -18,7 +18,7 @@ def test_distortion_pick_takes_the_least_distorted_candidate():
                            zoom_k=0)  # the pick itself: its map before any ZoomOut
     by_objective = match_partial(part, full, MatchOptions(**{**options.__dict__, "pick": "objective"}))
     result = match_partial(part, full, MatchOptions(**{**options.__dict__, "pick": "distortion"}))
-    judge = MapJudge(result.partial, result.full)
+    judge = MapJudge(result.partial.mesh, result.full.mesh)
     distortions = [judge(final_map(result.partial, result.full, Q)).figures["distortion"] for Q in result.candidates]
     assert result.chosen == int(np.argmin(distortions)) != by_objective.chosen
     assert np.array_equal(result.map, final_map(result.partial, result.full, result.candidates[result.chosen]))
@@ -38,7 +38,7 @@ def test_finish_match_handles_mirrors_only_with_a_symmetry():
     assert settled.shape == (part.n_vertices,) and {"flipped", "regions_mirrored", "joint_relabelling"} <= \
         set(figures["orientation"])
     assert assessment.report()["distortion"] == pytest.approx(
-        MapJudge(result.partial, result.full)(settled).figures["distortion"])
+        MapJudge(result.partial.mesh, result.full.mesh)(settled).figures["distortion"])
 
 
 def test_a_shared_frame_judges_the_whole_body_turn_by_the_normals():
@@ -93,11 +93,11 @@ def test_a_final_map_that_tears_a_block_off_gives_way_to_an_untorn_candidate():
     lower = result.partial.mesh.vertices[:, 2] < 0.0
     turned = result.map.copy()
     turned[lower] = cKDTree(v).query(v[result.map[lower]] * [-1.0, -1.0, 1.0])[1]
-    assert MapJudge(result.partial, result.full).torn_area(turned) >= TORN_AREA_FLAG
+    assert MapJudge(result.partial.mesh, result.full.mesh).torn_area(turned) >= TORN_AREA_FLAG
     replaced, figures, assessment = finish_match(dataclasses.replace(result, map=turned), None, options)
     fallback = figures["torn_fallback"]
     assert fallback["replaced_by"] not in (None, result.chosen) and not assessment.flagged
     assert np.array_equal(replaced, candidate_result(result, fallback["replaced_by"], options).map)
     half = submesh(full, v[:, 0] < 0.55, name="part")
     result = match_partial(half, full, MatchOptions(**{**options.__dict__, "assess": False}))
-    assert "torn_area" not in MapJudge(result.partial, result.full)(result.map).figures
+    assert "torn_area" not in MapJudge(result.partial.mesh, result.full.mesh)(result.map).figures
