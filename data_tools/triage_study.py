@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from scanmatch.bench import FAILED_ERROR_X100
+from scanmatch.pipeline import map_confidence
 
 FIGURES = ("objective", "orientation_score", "distortion", "coverage", "genus", "confidence")
 
@@ -29,7 +30,8 @@ def scan_figures(bench: Path) -> list[dict]:
     rows = []
     for pair in csv.DictReader(open(bench / "per_pair.csv", encoding="utf-8")):
         report = json.loads((bench / "runs" / pair["pair"] / "report.json").read_text())
-        stages, confidence = report["stages"], report["stages"]["match"]["confidence"]
+        stages = report["stages"]
+        confidence = map_confidence(stages)
         template_vertices = report.get("template_vertices") or 6890  # FAUST's, in reports older than the field
         rows.append({"pair": pair["pair"], "direct": float(pair["direct"]), "flagged": bool(confidence["flagged"]),
                      "objective": stages["match"]["objective"], "orientation_score": confidence["orientation_score"],

@@ -183,10 +183,12 @@ def _figure(report: dict | None, *path: str):
 
 def outcome_row(outcome: ScanOutcome) -> dict:
     """The ``batch.csv`` row of one scan (empty cells for figures it does not have)."""
+    from .pipeline import map_confidence
+
     report = outcome.report
     hit = _figure(report, "stages", "export", "template_vertices_hit")
     n_template = _figure(report, "template_vertices")
-    confidence = _figure(report, "stages", "match", "confidence") or {}
+    confidence = map_confidence(_figure(report, "stages") or {}) or {}
     row = {
         "scan": outcome.scan, "out": outcome.out, "status": outcome.status,
         "error": (outcome.error or "").splitlines()[0] if outcome.error else "",

@@ -255,12 +255,14 @@ FAILED_ERROR_X100 = 10.0
 def report_confidence(report: dict) -> dict | None:
     """The ``"confidence"`` entry of a match or pipeline report, None when the report has none.
 
-    Pipeline reports carry the matcher's figures under ``stages.match``, so
-    that is looked at when the top level has no entry.
+    A pipeline report carries it in its stages: the delivered map's
+    (:func:`scanmatch.pipeline.map_confidence`).
     """
+    from .pipeline import map_confidence
+
     confidence = report.get("confidence")
     if confidence is None:
-        confidence = report.get("stages", {}).get("match", {}).get("confidence")
+        return map_confidence(report.get("stages", {}))
     return confidence if isinstance(confidence, dict) else None
 
 

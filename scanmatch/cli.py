@@ -258,7 +258,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .config import load_pipeline
-    from .pipeline import plan, run_pipeline
+    from .pipeline import map_confidence, plan, run_pipeline
 
     config = load_pipeline(args.pipeline, [*(args.set or []), *_run_flag_overrides(args)])
     if args.print_config:
@@ -291,7 +291,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             return
         for warning in report.get("warnings", []):
             print(f"scanmatch: warning: {scan}: {warning}", file=sys.stderr)
-        counts["flagged"] += _warn_if_flagged(scan, report["stages"]["match"].get("confidence"))
+        counts["flagged"] += _warn_if_flagged(scan, map_confidence(report["stages"]))
         target = Path(report["outputs"])
         line = f"{scan}: {report['seconds']:.1f} s -> {target}/mesh_to_template.map, scan_to_template.map, report.json"
         ev = report.get("evaluation")

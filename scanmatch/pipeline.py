@@ -563,7 +563,7 @@ class ScanMatch:
         scan_map: (p,) int64, the template vertex of each input point, -1 for
             a point discarded as an outlier.
         report: per-stage figures (the ``stages`` part of ``report.json``, ``template_on_scan`` included).
-        confidence: (v,) float in [0, 1] per mesh vertex, how sure its match
+        confidence: (v,) float in [0, 1] per mesh vertex, how sure its match in ``mesh_map``
             is (None with ``match.assess`` off).
     """
 
@@ -575,8 +575,8 @@ class ScanMatch:
 
     @property
     def flagged(self) -> bool:
-        """Whether the map is probably wrong (``report["match"]["confidence"]`` says why)."""
-        return bool(self.report.get("match", {}).get("confidence", {}).get("flagged", False))
+        """Whether the map is probably wrong (:func:`map_confidence` of ``report`` says why)."""
+        return bool((map_confidence(self.report) or {}).get("flagged", False))
 
 
 #: Runs one stage: (name, parameters, upstream key, compute) -> (arrays, key).
@@ -691,27 +691,63 @@ def match_scan(points: np.ndarray, template: Mesh, *, faces: np.ndarray | None =
     clean, mesh, matched = _scan_stages(cfg, load, "", template, template_symmetry, "", stage)
     from .export import scan_point_map
 
-    _, mesh_map, figures["template_on_scan"] = _placed_and_read_back(cfg, mesh, template, matched)
-    scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, mesh_map)
+    delivered = _placed_and_read_back(cfg, mesh, template, matched)
+    figures["template_on_scan"] = delivered.figures
+    scan_map = scan_point_map(points, clean["kept_index"], clean["merged_into"], mesh.vertices, delivered.map)
     figures["warnings"] = scan_warnings(figures)
-    return ScanMatch(mesh, mesh_map, scan_map, figures, matched.get("confidence"))
+    return ScanMatch(mesh, delivered.map, scan_map, figures, delivered.confidence)
 
 
-def _placed_and_read_back(cfg: PipelineConfig, mesh: Mesh, template: Mesh,
-                          matched: dict) -> tuple[TemplateOnScan, np.ndarray, dict]:
-    """The template placed on the scan mesh from the match, the (v,) map delivered (read back from
-    the placement, or the matcher's with ``on_scan.read_back`` off) and the placement's figures."""
+@dataclass
+class DeliveredMap:
+    """The map a scan gets, and how sure it is.
+
+    Attributes:
+        on_scan: the template placed on the scan mesh from the matcher's map.
+        map: (v,) int64 the template vertex of each mesh vertex: read back from ``on_scan``, or the
+            matcher's with ``on_scan.read_back`` off.
+        confidence: (v,) float in [0, 1] per mesh vertex, of ``map`` (None with ``match.assess`` off).
+        figures: the ``template_on_scan`` stage's figures; ``confidence`` among them when the read-back
+            changed the map and it was judged again (the one :func:`map_confidence` reports).
+    """
+
+    on_scan: TemplateOnScan
+    map: np.ndarray
+    confidence: np.ndarray | None
+    figures: dict
+
+
+def _placed_and_read_back(cfg: PipelineConfig, mesh: Mesh, template: Mesh, matched: dict) -> DeliveredMap:
+    """The template placed on the scan mesh from the match, and the map delivered from it.
+
+    The confidence the matcher gave describes its own map; a read-back map is judged again (one
+    :class:`~scanmatch.matching.MapJudge` pass), so that the per-vertex confidence, the score and
+    the flag speak for the map the user gets.
+    """
+    from .matching import assess_match
     from .tracking import read_back_map, template_on_scan
 
-    matcher_map = matched["map"]
+    matcher_map, matcher_confidence = matched["map"], matched.get("confidence")
     on_scan = template_on_scan(mesh.vertices, mesh.faces, matcher_map, template.vertices, template.faces,
-                               matched.get("confidence"), **cfg.on_scan.model_dump(exclude={"read_back"}))
+                               matcher_confidence, **cfg.on_scan.model_dump(exclude={"read_back"}))
     figures = on_scan.report()
     if not cfg.on_scan.read_back:
-        return on_scan, matcher_map, figures
+        return DeliveredMap(on_scan, matcher_map, matcher_confidence, figures)
     delivered = read_back_map(mesh.vertices, mesh.faces, on_scan, template.faces, matcher_map)
     figures["read_back_changed_fraction"] = round(float((delivered != matcher_map).mean()), 4)
-    return on_scan, delivered, figures
+    if matcher_confidence is None or np.array_equal(delivered, matcher_map):
+        return DeliveredMap(on_scan, delivered, matcher_confidence, figures)
+    assessment = assess_match(mesh, template, delivered)
+    figures["confidence"] = assessment.report()
+    return DeliveredMap(on_scan, delivered, assessment.vertex_confidence, figures)
+
+
+def map_confidence(stages: dict) -> dict | None:
+    """The confidence figures (score, flag, reasons) of the map a scan was given, from a report's
+    ``stages``: the read-back map's when it was judged again, else the matcher's (None when the
+    map was not assessed)."""
+    confidence = stages.get("template_on_scan", {}).get("confidence") or stages.get("match", {}).get("confidence")
+    return confidence if isinstance(confidence, dict) else None
 
 
 @dataclass
@@ -767,7 +803,7 @@ class ScanOutputs:
     Attributes:
         mesh: the scan mesh (v vertices); map: (v,) int64 its template vertices (the map delivered:
         read back from ``on_scan`` unless ``on_scan.read_back`` is false); confidence: (v,) float or
-        None, the matcher's; on_scan: the template on the scan.
+        None, that map's (:class:`DeliveredMap`); on_scan: the template on the scan.
     """
 
     mesh: Mesh
@@ -850,13 +886,13 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
     symmetry_figures = context.symmetry_figures
     clean, mesh, matched = _scan_stages(cfg, load, k_load, template, symmetry, context.key, stage, matcher,
                                         matcher_key)
-    mesh_map = matched["map"]  # the match's work (or its loading) is done here, not inside the export's time
+    matched["map"]  # the match's work (or its loading) is done here, not inside the placement's time
     t0, cpu0 = time.perf_counter(), time.process_time()
     # Before the export: its contact sheet shows the template's coverage from this file.
-    on_scan, mesh_map, on_scan_figures = _placed_and_read_back(cfg, mesh, template, matched)
-    io.write_npz(out / "template_on_scan.npz", on_scan.arrays())
+    delivered = _placed_and_read_back(cfg, mesh, template, matched)
+    io.write_npz(out / "template_on_scan.npz", delivered.on_scan.arrays())
     on_scan_record = StageRecord("template_on_scan", "", False, time.perf_counter() - t0,
-                                 {**on_scan_figures, "cpu_seconds": round(time.process_time() - cpu0, 3)})
+                                 {**delivered.figures, "cpu_seconds": round(time.process_time() - cpu0, 3)})
 
     if progress:
         progress("export")
@@ -865,7 +901,7 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
 
     atlas = _template_atlas(cfg) if cfg.export.textured or (cfg.export.scan_colors and "colors" in load) else None
     export_figures = export_results(out, load["points"], clean["kept_index"], clean["merged_into"], mesh,
-                                    mesh_map, template, cfg.export.model_dump(), matched.get("confidence"),
+                                    delivered.map, template, cfg.export.model_dump(), delivered.confidence,
                                     atlas=atlas, point_colors=load.get("colors"))
     export_figures["cpu_seconds"] = round(time.process_time() - cpu0, 3)
     records.append(StageRecord("export", "", False, time.perf_counter() - t0, export_figures))
@@ -898,7 +934,7 @@ def run_scan_outputs(job: ScanJob, progress: Callable[[str], None] | None = None
 
     report["cache_bytes"] = stage_bytes(out)
     io.write_json(out / "report.json", report)
-    return report, ScanOutputs(mesh, mesh_map, matched.get("confidence"), on_scan)
+    return report, ScanOutputs(mesh, delivered.map, delivered.confidence, delivered.on_scan)
 
 
 class _LazyArrays(Mapping):

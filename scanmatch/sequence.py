@@ -59,6 +59,7 @@ from .pipeline import (
     _safe_part,
     _stage_match,
     code_version,
+    map_confidence,
     resolve_scans,
     run_scan_outputs,
     template_context,
@@ -548,7 +549,7 @@ def _repair_backwards(t: int, scan: ScanOutputs, rows: list[dict], dirs: list[Pa
 def _frame_row(name: str, report: dict, seconds: float) -> dict:
     """A frame's row of the sequence report, from its scan report."""
     match = report["stages"]["match"]
-    confidence = match.get("confidence", {})
+    confidence = map_confidence(report["stages"]) or {}
     row = {"frame": name, "scan": report["scan"], "seconds": round(seconds, 3),
            "start": match.get("start"), "match_seconds": match.get("seconds"),
            "match_cached": match.get("cached"),
@@ -557,7 +558,7 @@ def _frame_row(name: str, report: dict, seconds: float) -> dict:
            "flagged": bool(confidence.get("flagged", False)), "confidence_score": confidence.get("score"),
            "warnings": report.get("warnings", [])}
     row.update({key: value for key, value in report["stages"]["template_on_scan"].items()
-                if key not in ("seconds", "cached")})
+                if key not in ("seconds", "cached", "confidence")})
     if "evaluation" in report:
         row["evaluation"] = report["evaluation"]
     return row

@@ -9,6 +9,8 @@ from conftest import SMALL_RUN
 
 from scanmatch import io
 from scanmatch.cli import main
+from scanmatch.matching import assess_match
+from scanmatch.pipeline import map_confidence
 
 REPO = Path(__file__).resolve().parents[1]
 PIPELINE = REPO / "pipelines" / "scan_to_template.yaml"
@@ -53,6 +55,10 @@ def test_output_contract(finished_run, scan_inputs):
     # 5.2. The FAUST benchmark measures accuracy and flips on real bodies.
     assert report["evaluation"]["error_direct_x100"] < 15
     assert "regions_mirrored" in report["stages"]["match"]["orientation"]
+    # The read-back changed the map, so the delivered map was judged again and that is what is reported.
+    on_scan_figures = report["stages"]["template_on_scan"]
+    assert on_scan_figures["read_back_changed_fraction"] > 0
+    assert map_confidence(report["stages"]) == on_scan_figures["confidence"] != report["stages"]["match"]["confidence"]
     assert (out / "run.log").read_text().count("done") >= 6
     assert not list(out.rglob("*.tmp*"))
 
@@ -170,6 +176,23 @@ def test_in_memory_entry_gives_the_runs_maps(finished_run, scan_inputs):
     assert result.mesh.n_vertices == io.read_mesh(finished_run / "mesh.ply").n_vertices
     assert set(result.report) == {"template_symmetry", "clean", "normals", "reconstruct", "remesh", "match",
                                   "template_on_scan", "warnings"}
+    # The confidence is the delivered map's, as the run wrote it, not the matcher's.
+    judged = assess_match(result.mesh, template, result.mesh_map)
+    np.testing.assert_array_equal(result.confidence, judged.vertex_confidence)
+    np.testing.assert_allclose(io.read_values(finished_run / "mesh_to_template.confidence"), result.confidence,
+                               atol=1e-4)
+    assert result.flagged == judged.flagged
+    assert result.report["template_on_scan"]["confidence"]["score"] == round(judged.score, 4)
+
+
+def test_the_reported_confidence_is_the_delivered_maps():
+    matcher = {"score": 0.3, "flagged": True, "reasons": ["torn"]}
+    delivered = {"score": 0.8, "flagged": False, "reasons": []}
+    assert map_confidence({"match": {"confidence": matcher}, "template_on_scan": {"confidence": delivered}}) \
+        == delivered
+    # Read-back off (or a map it left as it was): the matcher's map is the delivered one.
+    assert map_confidence({"match": {"confidence": matcher}, "template_on_scan": {}}) == matcher
+    assert map_confidence({"match": {}}) is None
 
 
 @pytest.mark.parametrize("points, message", [
