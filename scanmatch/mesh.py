@@ -430,6 +430,31 @@ def random_rigid_motion(seed: int = 0, translation_scale: float = 1.0) -> tuple[
     return q, rng.standard_normal(3) * translation_scale
 
 
+def rigid_fit(source: np.ndarray, target: np.ndarray,
+              weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The proper rotation and shift that best carry points onto others (Kabsch, least squares).
+
+    Args:
+        source: (p, 3) float points; target: (p, 3) float where each should go.
+        weights: optional (p,) float >= 0 per pair (default: all alike).
+
+    Returns:
+        ``(R, shift)``: (3, 3) rotation (det +1, never a reflection) and (3,) shift, for row
+        vectors: ``source @ R + shift`` is the fit to ``target``.
+    """
+    if weights is None:
+        mu_a, mu_b = source.mean(axis=0), target.mean(axis=0)
+        cross = (source - mu_a).T @ (target - mu_b)
+    else:
+        w = np.asarray(weights, dtype=np.float64) / float(np.sum(weights))
+        mu_a, mu_b = w @ source, w @ target
+        cross = ((source - mu_a) * w[:, None]).T @ (target - mu_b)
+    U, _, Vt = np.linalg.svd(cross)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])  # a rotation, not another reflection
+    R = U @ D @ Vt
+    return R, mu_b - mu_a @ R
+
+
 def reordered(vertices: np.ndarray, faces: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The same mesh with its vertices and faces in a random order (reproducible from ``seed``).
 

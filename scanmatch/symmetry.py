@@ -61,7 +61,7 @@ from .correspondence import farthest_point_sampling, nearest_rows, orientation_s
 from .errors import InputError
 from .evaluation import heat_distance_solver
 from .laplacian import Eigenbasis, cotangent_laplacian, eigenbasis
-from .mesh import Mesh, surface_area, validate_mesh
+from .mesh import Mesh, rigid_fit, surface_area, validate_mesh
 
 __all__ = ["SymmetryResult", "detect_symmetry", "wave_kernel_signature", "mirror_invariant_descriptors",
            "parity_directions", "sign_hypotheses", "zoomout_involution", "reflection_candidate",
@@ -365,12 +365,7 @@ def reflection_candidate(vertices: np.ndarray, axis: np.ndarray, iterations: int
     R, shift = np.eye(3), np.zeros(3)
     for _ in range(iterations):
         _, idx = tree.query(fit @ R + shift)
-        target = x[idx]
-        mu_a, mu_b = fit.mean(axis=0), target.mean(axis=0)
-        U, _, Vt = np.linalg.svd((fit - mu_a).T @ (target - mu_b))
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])  # a rotation, not another reflection
-        new_R = U @ D @ Vt
-        new_shift = mu_b - mu_a @ new_R
+        new_R, new_shift = rigid_fit(fit, x[idx])
         converged = np.allclose(new_R, R, atol=1e-10) and np.allclose(new_shift, shift, atol=1e-10 * np.abs(x).max())
         R, shift = new_R, new_shift
         if converged:

@@ -8,7 +8,10 @@ vertex, and an honest answer where the scan does not cover the template.
 :func:`template_on_scan` inverts the map by a robust non-rigid registration
 of the template onto the scan, in its linear form: each scan vertex ``i``
 matched to template vertex ``m(i)`` says "template vertex m(i) moves by
-``x_i - t_m(i)``". A smooth displacement field on the template is fitted to
+``x_i - t_m(i)``". The template is first turned and moved onto the scan by a
+robust rigid fit to these (so the placement does not depend on the frame the
+scan was captured in: the smoothness term would hold back a turn of the whole
+body). A smooth displacement field on the template is fitted to
 all of these at once (weighted least squares with a cotangent-Laplacian
 smoothness term), and correspondences whose displacement no smooth field
 explains (a hand matched onto the thigh it touches, a stray clump) are
@@ -42,13 +45,14 @@ Pure: arrays in, arrays out.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
 from .laplacian import cotangent_laplacian
-from .mesh import edge_length_graph, mean_edge_length
+from .mesh import edge_length_graph, mean_edge_length, rigid_fit
 from .options import OnScanOptions
 
 _ON_SCAN = OnScanOptions()
@@ -69,6 +73,8 @@ class TemplateOnScan:
             NaN where not visible.
         confidence: (V,) float32 in [0, 1]; 0 where not visible.
         inlier_fraction: the share of correspondences (scan vertices) the robust fit kept.
+        turn_degrees: the angle of the rigid turn that first carried the template onto the scan
+            (:func:`rigid_start`).
     """
 
     positions: np.ndarray
@@ -77,6 +83,7 @@ class TemplateOnScan:
     barycentric: np.ndarray
     confidence: np.ndarray
     inlier_fraction: float
+    turn_degrees: float = 0.0
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays of ``template_on_scan.npz``."""
@@ -86,7 +93,7 @@ class TemplateOnScan:
     def report(self) -> dict:
         """Scalar figures for a report."""
         return {"visible_fraction": round(float(self.visible.mean()), 4),
-                "inlier_fraction": round(self.inlier_fraction, 4),
+                "inlier_fraction": round(self.inlier_fraction, 4), "turn_degrees": round(self.turn_degrees, 1),
                 "mean_visible_confidence": round(float(self.confidence[self.visible].mean()), 4)
                 if self.visible.any() else 0.0}
 
@@ -224,14 +231,22 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
     stiffness, _ = cotangent_laplacian(template_vertices, template_faces)
     graph = edge_length_graph(template_vertices, template_faces)
 
+    scan_map = np.asarray(scan_map, dtype=np.int64)
+    # The smoothness term holds back a turn of the whole body (a rotation's displacement is not
+    # harmonic on a curved surface), so a scan captured turned against the template would be placed
+    # with a smooth bias everywhere. The template is first turned and moved onto the scan by a robust
+    # rigid fit to the matches: the field then carries only the change of pose and shape, and the
+    # placement does not depend on the frame the scan was captured in.
+    start, rotation = rigid_start(template_vertices[scan_map], scan_vertices, prior, edge, rounds)
+    turned = start(template_vertices)
+
     def place(matched: np.ndarray, targets: np.ndarray, weights: np.ndarray) -> TemplateOnScan:
         # The data term carries about one correspondence per template vertex: scaling by their count
         # makes ``smoothness`` mean the same for any pair of resolutions.
         smooth = smoothness * (len(matched) / len(template_vertices)) * stiffness
-        return _place(scan_vertices, scan_faces, matched, targets, weights, template_vertices, graph, smooth, edge,
+        return _place(scan_vertices, scan_faces, matched, targets, weights, turned, graph, smooth, edge,
                       coverage_radius, surface_tolerance, rounds)
 
-    scan_map = np.asarray(scan_map, dtype=np.int64)
     result = place(scan_map, scan_vertices, prior)
     inlier_fraction = result.inlier_fraction
     # A many-to-one map leaves template regions no scan vertex lands on, most where the map is
@@ -252,7 +267,42 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
         on_surface, _, _ = closest_points(scan_vertices, scan_faces, moved[claimed])
         result = place(claimed, on_surface, 0.2 + 0.8 * map_fit_confidence[claimed])
     result.inlier_fraction = inlier_fraction
+    result.turn_degrees = float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
     return result
+
+
+def rigid_start(source: np.ndarray, target: np.ndarray, prior: np.ndarray, edge: float,
+                rounds: int) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
+    """The rigid motion that best carries matched template points onto their scan points, robustly.
+
+    A weighted Kabsch fit (:func:`~scanmatch.mesh.rigid_fit`), refitted ``rounds`` times with the
+    matches' residuals down-weighted as :func:`template_on_scan`'s field fit does (a limb in another
+    pose or a wrong match does not pull the whole body round).
+
+    Args:
+        source: (p, 3) float the matched template vertices; target: (p, 3) float their scan vertices.
+        prior: (p,) float > 0 the matches' weights; edge: the scan's mean edge length.
+        rounds: reweighting rounds.
+
+    Returns:
+        ``(move, R)``: ``move`` maps (n, 3) template points onto the scan; R the (3, 3) rotation.
+    """
+    if len(source) < 3:
+        return (lambda points: points), np.eye(3)
+    weights = prior
+    for _ in range(rounds + 1):
+        R, shift = rigid_fit(source, target, weights)
+        weights = prior * _robust_weights(np.linalg.norm(source @ R + shift - target, axis=1), edge)
+    return (lambda points: points @ R + shift), R
+
+
+def _robust_weights(residual: np.ndarray, edge: float) -> np.ndarray:
+    """(p,) Cauchy weights of the fits' residuals (p,): 1/2 at :data:`ROBUST_SCALE` robust
+    standard deviations."""
+    # The spread of a correct map's residuals is about the scan's edge length (many-to-one
+    # clumps); a floor keeps an almost exact map from rejecting its own small steps.
+    sigma = max(1.4826 * float(np.median(residual)), 0.5 * edge)
+    return 1.0 / (1.0 + (residual / (ROBUST_SCALE * sigma)) ** 2)
 
 
 def _place(scan_vertices: np.ndarray, scan_faces: np.ndarray, matched: np.ndarray, targets: np.ndarray,
@@ -277,11 +327,7 @@ def _place(scan_vertices: np.ndarray, scan_faces: np.ndarray, matched: np.ndarra
         # field that is not constant (a turned limb moves its points differently) is not shrunk
         # towards a constant by the smoothness term, while noise is still averaged out.
         field = field + _fit_field(incidence, smooth, weights, displacement - field[scan_map], scan_map)
-        residual = np.linalg.norm(field[scan_map] - displacement, axis=1)
-        # The spread of a correct map's residuals is about the scan's edge length (many-to-one
-        # clumps); a floor keeps an almost exact map from rejecting its own small steps.
-        sigma = max(1.4826 * float(np.median(residual)), 0.5 * edge)
-        robust = 1.0 / (1.0 + (residual / (ROBUST_SCALE * sigma)) ** 2)
+        robust = _robust_weights(np.linalg.norm(field[scan_map] - displacement, axis=1), edge)
         weights = prior * robust
     inlier = robust >= 0.5
 

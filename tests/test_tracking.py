@@ -73,6 +73,28 @@ def test_template_lands_on_the_scan_where_the_scan_covers_it(half_scan):
     assert (result.confidence[~visible] == 0).all() and (result.confidence[visible] > 0).all()
 
 
+def test_the_placement_does_not_depend_on_how_the_scan_is_turned(half_scan):
+    """The same scan captured turned by 150 degrees: the template lands on it turned alike, and the
+    map read back is the same (the smoothness alone would hold the turn back: a rotation's
+    displacement is not harmonic on a curved surface)."""
+    T, scan, edge = half_scan["template"], half_scan["scan"], half_scan["edge"]
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(np.radians(150.0) * np.array([1.0, 2.0, 2.0]) / 3.0).as_matrix()
+    shift = np.array([1.0, 2.0, -0.5])
+    turned_scan = scan.vertices @ R.T + shift
+    placed = template_on_scan(scan.vertices, scan.faces, half_scan["map"], T.vertices, T.faces)
+    turned = template_on_scan(turned_scan, scan.faces, half_scan["map"], T.vertices, T.faces)
+    assert turned.turn_degrees > 100 and placed.turn_degrees == pytest.approx(30.0, abs=2.0)
+    both = placed.visible & turned.visible
+    assert both.sum() > 0.95 * max(placed.visible.sum(), turned.visible.sum())
+    gap = np.linalg.norm(turned.positions[both] - (placed.positions[both] @ R.T + shift), axis=1)
+    assert np.median(gap) < 0.01 * edge and gap.max() < 0.5 * edge
+    same = read_back_map(scan.vertices, scan.faces, placed, T.faces, half_scan["map"]) == \
+        read_back_map(turned_scan, scan.faces, turned, T.faces, half_scan["map"])
+    assert same.mean() > 0.99
+
+
 def test_a_region_the_map_misses_is_placed_by_the_closest_point_rounds(half_scan):
     """A many-to-one map that lands on no vertex of a covered patch (its scan vertices sent to the
     patch's rim, as a map slid along a limb does): the fit to the map alone leaves the patch
