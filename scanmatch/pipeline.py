@@ -734,8 +734,9 @@ def _placed_and_read_back(cfg: PipelineConfig, mesh: Mesh, template: Mesh, match
     if not cfg.on_scan.read_back:
         return DeliveredMap(on_scan, matcher_map, matcher_confidence, figures)
     delivered = read_back_map(mesh.vertices, mesh.faces, on_scan, template.faces, matcher_map)
-    figures["read_back_changed_fraction"] = round(float((delivered != matcher_map).mean()), 4)
-    if matcher_confidence is None or np.array_equal(delivered, matcher_map):
+    changed = delivered != matcher_map
+    figures["read_back_changed_fraction"] = round(float(changed.mean()), 4)
+    if matcher_confidence is None or not changed.any():
         return DeliveredMap(on_scan, delivered, matcher_confidence, figures)
     assessment = assess_match(mesh, template, delivered)
     figures["confidence"] = assessment.report()

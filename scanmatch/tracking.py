@@ -45,7 +45,6 @@ Pure: arrays in, arrays out.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -237,8 +236,8 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
     # with a smooth bias everywhere. The template is first turned and moved onto the scan by a robust
     # rigid fit to the matches: the field then carries only the change of pose and shape, and the
     # placement does not depend on the frame the scan was captured in.
-    start, rotation = rigid_start(template_vertices[scan_map], scan_vertices, prior, edge, rounds)
-    turned = start(template_vertices)
+    rotation, shift = rigid_start(template_vertices[scan_map], scan_vertices, prior, edge, rounds)
+    turned = template_vertices @ rotation + shift
 
     def place(matched: np.ndarray, targets: np.ndarray, weights: np.ndarray) -> TemplateOnScan:
         # The data term carries about one correspondence per template vertex: scaling by their count
@@ -272,7 +271,7 @@ def template_on_scan(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_map
 
 
 def rigid_start(source: np.ndarray, target: np.ndarray, prior: np.ndarray, edge: float,
-                rounds: int) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
+                rounds: int) -> tuple[np.ndarray, np.ndarray]:
     """The rigid motion that best carries matched template points onto their scan points, robustly.
 
     A weighted Kabsch fit (:func:`~scanmatch.mesh.rigid_fit`), refitted ``rounds`` times with the
@@ -285,15 +284,15 @@ def rigid_start(source: np.ndarray, target: np.ndarray, prior: np.ndarray, edge:
         rounds: reweighting rounds.
 
     Returns:
-        ``(move, R)``: ``move`` maps (n, 3) template points onto the scan; R the (3, 3) rotation.
+        ``(R, shift)`` as :func:`~scanmatch.mesh.rigid_fit`: template points ``@ R + shift`` lie on the scan.
     """
     if len(source) < 3:
-        return (lambda points: points), np.eye(3)
+        return np.eye(3), np.zeros(3)
     weights = prior
     for _ in range(rounds + 1):
         R, shift = rigid_fit(source, target, weights)
         weights = prior * _robust_weights(np.linalg.norm(source @ R + shift - target, axis=1), edge)
-    return (lambda points: points @ R + shift), R
+    return R, shift
 
 
 def _robust_weights(residual: np.ndarray, edge: float) -> np.ndarray:
