@@ -24,6 +24,15 @@ def _rotation(degrees: float) -> np.ndarray:
     return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
 
 
+#: The rigid motion that carries the template's frame to :func:`half_scan`'s scan (degrees about z; shift).
+_SCAN_TURN, _SCAN_SHIFT = 30.0, np.array([0.5, -0.2, 0.1])
+
+
+def _in_template_frame(scan_vertices: np.ndarray) -> np.ndarray:
+    """(n, 3) :func:`half_scan`'s scan points moved back into the template's frame."""
+    return (scan_vertices - _SCAN_SHIFT) @ _rotation(_SCAN_TURN)
+
+
 @pytest.fixture(scope="module")
 def half_scan():
     """A template (bumpy sphere), and as 'scan' its finer upper part moved by a known rigid motion,
@@ -38,7 +47,7 @@ def half_scan():
     corrupted = true_map.copy()
     wrong = rng.choice(len(corrupted), len(corrupted) // 20, replace=False)
     corrupted[wrong] = rng.integers(0, len(tv), len(wrong))
-    R, t = _rotation(30.0), np.array([0.5, -0.2, 0.1])
+    R, t = _rotation(_SCAN_TURN), _SCAN_SHIFT
     scan = Mesh(upper.vertices @ R.T + t, upper.faces)
     truth = tv @ R.T + t
     # Covered: within one template edge length of the scan's surface (as the tracking benchmark counts).
@@ -102,7 +111,7 @@ def test_a_region_the_map_misses_is_placed_by_the_closest_point_rounds(half_scan
     from scipy.spatial import cKDTree
 
     T, scan, truth, edge = half_scan["template"], half_scan["scan"], half_scan["truth"], half_scan["edge"]
-    _, true_map = cKDTree(T.vertices).query((scan.vertices - np.array([0.5, -0.2, 0.1])) @ _rotation(30.0))
+    _, true_map = cKDTree(T.vertices).query(_in_template_frame(scan.vertices))
     top = np.argmax(T.vertices[:, 2])
     patch = np.linalg.norm(T.vertices - T.vertices[top], axis=1) < 6 * edge
     outside = np.flatnonzero(~patch)
@@ -127,7 +136,7 @@ def test_the_map_read_back_from_the_placement_mends_the_corrupted_matches(half_s
     from scipy.spatial import cKDTree
 
     T, scan, edge = half_scan["template"], half_scan["scan"], half_scan["edge"]
-    _, true_map = cKDTree(T.vertices).query((scan.vertices - np.array([0.5, -0.2, 0.1])) @ _rotation(30.0))
+    _, true_map = cKDTree(T.vertices).query(_in_template_frame(scan.vertices))
     placed = template_on_scan(scan.vertices, scan.faces, half_scan["map"], T.vertices, T.faces)
     read = read_back_map(scan.vertices, scan.faces, placed, T.faces, half_scan["map"])
     assert read.shape == (scan.n_vertices,) and read.dtype == np.int64
@@ -243,7 +252,7 @@ def test_closest_point_rounds_keep_a_misplaced_region_unsure(half_scan):
     from scipy.spatial import cKDTree
 
     T, scan = half_scan["template"], half_scan["scan"]
-    in_template_frame = (scan.vertices - np.array([0.5, -0.2, 0.1])) @ _rotation(30.0)
+    in_template_frame = _in_template_frame(scan.vertices)
     tree = cKDTree(T.vertices)
     _, slid = tree.query(in_template_frame)
     patch = in_template_frame[:, 0] > 0.7
